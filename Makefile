@@ -1,0 +1,31 @@
+# promptlam: two commands do everything.
+#   make demo   set up, build, run the main job (outputs under runs/demo/)
+#   make test   set up, check formatting and lints, run every test
+# Both install what they need into git-ignored project folders (.deps, .venv)
+# and are fast the second time.
+
+CARGO ?= cargo
+
+.PHONY: setup build build-release test demo fmt clippy
+
+setup:
+	@bash scripts/setup.sh
+
+build: setup
+	$(CARGO) build --workspace --bins --locked
+
+build-release: setup
+	$(CARGO) build --workspace --bins --release --locked
+
+fmt:
+	$(CARGO) fmt --all -- --check
+
+clippy: setup
+	$(CARGO) clippy --workspace --all-targets --locked -- -D warnings
+
+# End-to-end tests start the real binaries, so they are built first.
+test: setup fmt clippy build
+	$(CARGO) test --workspace --locked
+
+demo: build-release
+	@bash scripts/demo.sh

@@ -1,0 +1,48 @@
+//! Errors of the env crate; each says what was wrong and what to do.
+
+use std::path::PathBuf;
+
+#[derive(Debug, thiserror::Error)]
+pub enum EnvError {
+    #[error("unknown task `{name}`; expected one of: {known}")]
+    UnknownTask { name: String, known: String },
+
+    #[error(
+        "MetaWorld assets not found at {path}: run `make setup` in the repository root, \
+         or set PROMPTLAM_METAWORLD_ASSETS to a folder holding `sawyer_xyz/` and `scene/`"
+    )]
+    AssetsMissing { path: PathBuf },
+
+    #[error("could not load MuJoCo model {path}: {message}")]
+    ModelLoad { path: PathBuf, message: String },
+
+    #[error(
+        "image size {width}x{height} exceeds the model's offscreen buffer {max_width}x{max_height}; \
+         choose a smaller --img-size"
+    )]
+    ImageTooLarge {
+        width: u32,
+        height: u32,
+        max_width: u32,
+        max_height: u32,
+    },
+
+    #[error("image size must be positive, got {width}x{height}")]
+    ZeroImageSize { width: u32, height: u32 },
+
+    #[error(
+        "offscreen rendering failed: {0}; headless rendering needs EGL + Mesa \
+         (Debian: libegl1 libegl-mesa0 libgl1-mesa-dri, installed by `make setup`)"
+    )]
+    Render(String),
+
+    #[error("could not write {path}: {source}")]
+    Write {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+
+    #[error("could not encode {path}: {message}")]
+    Encode { path: PathBuf, message: String },
+}

@@ -1,0 +1,14 @@
+//! Distracting MetaWorld on MuJoCo 3.17, in Rust.
+//!
+//! The MT10 tasks load MetaWorld's own MJCF assets (installed by `make setup`
+//! into `.deps/metaworld-assets`), render offscreen through EGL from the
+//! paper's "moved back" free camera, and never depend on an ML library.
+
+pub mod assets;
+pub mod error;
+pub mod render;
+pub mod tasks;
+
+pub use error::EnvError;
+pub use render::{FrameRenderer, RenderConfig, RgbFrame};
+pub use tasks::Task;

@@ -1,0 +1,129 @@
+#!/usr/bin/env bash
+# One-time, idempotent set-up of everything the build and the tests need.
+#
+# Installs only into git-ignored project folders (.deps/, .venv/), plus the
+# Debian packages for headless OpenGL. Every step writes a stamp holding its
+# exact spec; a step whose stamp matches is skipped, so a second run takes
+# seconds and changes nothing. Each step builds into a temporary folder and
+# renames it into place, so an interrupted run never leaves a half-installed
+# folder behind.
+set -euo pipefail
+
+ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+DEPS="$ROOT/.deps"
+STAMPS="$DEPS/stamps"
+VENV="$ROOT/.venv"
+PYTHON="${PYTHON:-python3}"
+
+TORCH_VERSION="2.11.0"
+# libtorch_cpu needs libcudart and libcupti even on CPU; versions from the
+# cuda-toolkit==13.0.2 pin in torch 2.11.0's METADATA.
+CUDA_RUNTIME="nvidia-cuda-runtime==13.0.96.*"
+CUDA_CUPTI="nvidia-cuda-cupti==13.0.85.*"
+MUJOCO_VERSION="3.17.0"
+METAWORLD_VERSION="3.1.1"
+APT_PACKAGES=(libegl1 libegl-mesa0 libgl1-mesa-dri unzip curl)
+
+log() { printf '[setup] %s\n' "$*"; }
+
+# stamp_ok NAME SPEC: true when step NAME was completed with exactly SPEC.
+stamp_ok() { [[ -f "$STAMPS/$1" && "$(cat "$STAMPS/$1")" == "$2" ]]; }
+stamp_write() { mkdir -p "$STAMPS"; printf '%s' "$2" >"$STAMPS/$1.tmp"; mv "$STAMPS/$1.tmp" "$STAMPS/$1"; }
+
+pip_quiet() { "$@" --disable-pip-version-check --no-input -q; }
+
+setup_apt() {
+  local missing=()
+  for p in "${APT_PACKAGES[@]}"; do
+    dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")
+  done
+  if ((${#missing[@]} == 0)); then return; fi
+  log "installing Debian packages: ${missing[*]}"
+  local sudo=()
+  [[ $(id -u) -eq 0 ]] || sudo=(sudo)
+  "${sudo[@]}" apt-get update -qq
+  DEBIAN_FRONTEND=noninteractive "${sudo[@]}" apt-get install -y -qq --no-install-recommends "${missing[@]}"
+}
+
+# libtorch from the PyPI wheel: torch/ (headers + libs) and nvidia/cu13/lib
+# (cudart, cupti) side by side, which is where libtorch's RUNPATH looks.
+setup_libtorch() {
+  local spec="torch==$TORCH_VERSION $CUDA_RUNTIME $CUDA_CUPTI"
+  stamp_ok libtorch "$spec" && return
+  log "installing libtorch $TORCH_VERSION into .deps/libtorch"
+  rm -rf "$DEPS/libtorch.tmp"
+  pip_quiet "$PYTHON" -m pip install --no-deps --target "$DEPS/libtorch.tmp" \
+    "torch==$TORCH_VERSION" "$CUDA_RUNTIME" "$CUDA_CUPTI"
+  # torch-sys checks this file against the version tch was written for.
+  printf '%s' "$TORCH_VERSION" >"$DEPS/libtorch.tmp/torch/build-version"
+  rm -rf "$DEPS/libtorch"
+  mv "$DEPS/libtorch.tmp" "$DEPS/libtorch"
+  stamp_write libtorch "$spec"
+}
+
+# Fetch one wheel into .deps/wheels (pip's own cache makes a repeat free).
+fetch_wheel() {
+  pip_quiet "$PYTHON" -m pip download --no-deps --dest "$DEPS/wheels" "$1"
+  ls "$DEPS/wheels/$2"-*.whl | head -n 1
+}
+
+# libmujoco.so.3.17.0 from the PyPI wheel, plus the unversioned link that the
+# linker looks for. Debian's libmujoco is 2.2: the wrong ABI.
+setup_mujoco() {
+  local spec="mujoco==$MUJOCO_VERSION"
+  stamp_ok mujoco "$spec" && return
+  log "installing libmujoco $MUJOCO_VERSION into .deps/mujoco"
+  local wheel
+  wheel="$(fetch_wheel "mujoco==$MUJOCO_VERSION" "mujoco-$MUJOCO_VERSION")"
+  rm -rf "$DEPS/mujoco.tmp" && mkdir -p "$DEPS/mujoco.tmp"
+  unzip -q -j "$wheel" "mujoco/libmujoco.so.$MUJOCO_VERSION" -d "$DEPS/mujoco.tmp"
+  ln -s "libmujoco.so.$MUJOCO_VERSION" "$DEPS/mujoco.tmp/libmujoco.so"
+  rm -rf "$DEPS/mujoco"
+  mv "$DEPS/mujoco.tmp" "$DEPS/mujoco"
+  stamp_write mujoco "$spec"
+}
+
+# MetaWorld's MJCF assets (MIT), keeping the tree's layout: the XMLs include
+# meshes and textures by relative path.
+setup_metaworld_assets() {
+  local spec="metaworld==$METAWORLD_VERSION"
+  stamp_ok metaworld-assets "$spec" && return
+  log "installing MetaWorld $METAWORLD_VERSION assets into .deps/metaworld-assets"
+  local wheel
+  wheel="$(fetch_wheel "metaworld==$METAWORLD_VERSION" "metaworld-$METAWORLD_VERSION")"
+  rm -rf "$DEPS/metaworld-assets.tmp" && mkdir -p "$DEPS/metaworld-assets.tmp"
+  unzip -q "$wheel" 'metaworld/assets/*' -d "$DEPS/metaworld-assets.tmp/unpacked"
+  mv "$DEPS/metaworld-assets.tmp/unpacked/metaworld/assets"/* "$DEPS/metaworld-assets.tmp/"
+  rm -rf "$DEPS/metaworld-assets.tmp/unpacked"
+  rm -rf "$DEPS/metaworld-assets"
+  mv "$DEPS/metaworld-assets.tmp" "$DEPS/metaworld-assets"
+  stamp_write metaworld-assets "$spec"
+}
+
+# The Python reference tools. metaworld pins mujoco 3.3.0; we run it on 3.17.0
+# so both sides simulate the same physics, hence the --no-deps installs.
+setup_venv() {
+  local spec
+  spec="$(cat "$ROOT/scripts/requirements-reference.txt") metaworld==$METAWORLD_VERSION mujoco==$MUJOCO_VERSION python=$("$PYTHON" -c 'import sys; print(sys.version)')"
+  stamp_ok venv "$spec" && return
+  log "creating .venv with the Python reference tools"
+  rm -rf "$VENV"
+  "$PYTHON" -m venv "$VENV"
+  pip_quiet "$VENV/bin/python" -m pip install -r "$ROOT/scripts/requirements-reference.txt"
+  pip_quiet "$VENV/bin/python" -m pip install --no-deps \
+    "metaworld==$METAWORLD_VERSION" "mujoco==$MUJOCO_VERSION"
+  "$VENV/bin/python" -c 'import torch, transformers, metaworld, mujoco, h5py; assert mujoco.__version__ == "'"$MUJOCO_VERSION"'", mujoco.__version__'
+  stamp_write venv "$spec"
+}
+
+main() {
+  mkdir -p "$DEPS"
+  setup_apt
+  setup_libtorch
+  setup_mujoco
+  setup_metaworld_assets
+  setup_venv
+  log "ready (.deps, .venv)"
+}
+
+main "$@"
