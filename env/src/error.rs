@@ -36,6 +36,18 @@ pub enum EnvError {
     )]
     Render(String),
 
+    #[error("task `{0}` has no task logic yet")]
+    NotImplemented(&'static str),
+
+    #[error("invalid action: {0}; an action is 4 finite numbers in [-1, 1] (dx, dy, dz, gripper)")]
+    InvalidAction(String),
+
+    #[error("invalid reset vector: {0}")]
+    InvalidResetVector(String),
+
+    #[error("the episode is over (truncated at the horizon) or never started: call reset first")]
+    NeedsReset,
+
     #[error("could not write {path}: {source}")]
     Write {
         path: PathBuf,

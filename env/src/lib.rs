@@ -6,7 +6,10 @@
 
 pub mod assets;
 pub mod error;
+pub mod experts;
 pub mod render;
+pub mod reward;
+pub mod sawyer;
 pub mod tasks;
 
 pub use error::EnvError;

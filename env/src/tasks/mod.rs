@@ -1,4 +1,17 @@
-//! The ten MT10 tasks (MetaWorld v3 names) and the MJCF file each one loads.
+//! The ten MT10 tasks (MetaWorld v3 names), the MJCF file each one loads,
+//! and their task logic (one file per task, ported from metaworld 3.1.1's
+//! `sawyer_*_v3.py` with the v2 rewards it uses by default).
+
+mod button_press_topdown;
+mod door_open;
+mod drawer_close;
+mod drawer_open;
+mod peg_insert_side;
+mod pick_place;
+mod push;
+mod reach;
+mod window_close;
+mod window_open;
 
 use std::fmt;
 use std::path::PathBuf;
@@ -6,6 +19,7 @@ use std::str::FromStr;
 
 use mujoco_rs::prelude::MjModel;
 
+use crate::sawyer::{SawyerEnv, TaskLogic};
 use crate::{EnvError, assets};
 
 /// One MT10 task.
@@ -82,6 +96,26 @@ impl Task {
             message: e.to_string(),
             path,
         })
+    }
+}
+
+impl Task {
+    /// A ready-to-reset env of this task.
+    pub fn make_env(self) -> Result<SawyerEnv, EnvError> {
+        let model = self.load_model()?;
+        let logic: Box<dyn TaskLogic> = match self {
+            Task::Reach => reach::logic(&model)?,
+            Task::Push => push::logic(&model)?,
+            Task::PickPlace => pick_place::logic(&model)?,
+            Task::DoorOpen => door_open::logic(&model)?,
+            Task::DrawerOpen => drawer_open::logic(&model)?,
+            Task::DrawerClose => drawer_close::logic(&model)?,
+            Task::ButtonPressTopdown => button_press_topdown::logic(&model)?,
+            Task::PegInsertSide => peg_insert_side::logic(&model)?,
+            Task::WindowOpen => window_open::logic(&model)?,
+            Task::WindowClose => window_close::logic(&model)?,
+        };
+        SawyerEnv::new(model, logic)
     }
 }
 
