@@ -48,6 +48,30 @@ pub enum EnvError {
     #[error("the episode is over (truncated at the horizon) or never started: call reset first")]
     NeedsReset,
 
+    #[error("invalid --distractors `{0}`; expected none, procedural or davis:PATH")]
+    InvalidDistractors(String),
+
+    #[error("DAVIS videos at {path}: {message}")]
+    Davis { path: PathBuf, message: String },
+
+    #[error("dataset {path}: {message}")]
+    Dataset { path: PathBuf, message: String },
+
+    #[error(
+        "{path} already exists; choose another --out or move it away (it is never overwritten)"
+    )]
+    OutputExists { path: PathBuf },
+
+    #[error(
+        "found an unfinished collection in {path}: pass --resume to continue it, or delete that folder to start over"
+    )]
+    PartialCollection { path: PathBuf },
+
+    #[error(
+        "collection interrupted; finished episodes are kept in {path}: run again with --resume"
+    )]
+    Interrupted { path: PathBuf },
+
     #[error("could not write {path}: {source}")]
     Write {
         path: PathBuf,

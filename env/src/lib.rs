@@ -5,8 +5,12 @@
 //! paper's "moved back" free camera, and never depend on an ML library.
 
 pub mod assets;
+pub mod collect;
+pub mod dataset;
+pub mod distractors;
 pub mod error;
 pub mod experts;
+pub mod grid;
 pub mod render;
 pub mod reward;
 pub mod sawyer;

@@ -7,7 +7,7 @@
 use std::io::Write;
 use std::path::Path;
 
-use mujoco_rs::prelude::{MjData, MjModel, MjvCamera};
+use mujoco_rs::prelude::{MjData, MjModel, MjtObjBase, MjvCamera};
 use mujoco_rs::renderer::MjRenderer;
 use mujoco_rs::wrappers::mj_model::traits::ModelType;
 
@@ -22,6 +22,8 @@ pub struct RenderConfig {
     pub shadows: bool,
     /// 4x multisampling (MetaWorld's own setting).
     pub multisample: bool,
+    /// Hide the table's retaining walls, as the paper does.
+    pub hide_table_borders: bool,
     pub camera: CameraPose,
 }
 
@@ -32,6 +34,7 @@ impl Default for RenderConfig {
             height: 128,
             shadows: false,
             multisample: false,
+            hide_table_borders: true,
             camera: CameraPose::MOVED_BACK,
         }
     }
@@ -122,16 +125,47 @@ impl<W: Write> WriteRgb for image::codecs::png::PngEncoder<W> {
     }
 }
 
+/// Visibility group of the floor: shown in the colour pass, hidden in the
+/// background pass. MetaWorld's assets use groups 0, 1 and 4 (4 holds the
+/// collision meshes, hidden by default), so 3 and 5 are free.
+const FLOOR_GROUP: i32 = 3;
+/// Visibility group never drawn (the table's retaining walls).
+const HIDDEN_GROUP: i32 = 5;
+
+/// Which pixels show background (no geom, or the floor): where a
+/// distractor video goes. Row-major, one entry per pixel.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct BackgroundMask {
+    pub width: u32,
+    pub height: u32,
+    pub background: Vec<bool>,
+}
+
+impl BackgroundMask {
+    pub fn fraction(&self) -> f64 {
+        self.background.iter().filter(|b| **b).count() as f64 / self.background.len().max(1) as f64
+    }
+}
+
 /// Renders frames of one model from one camera.
+///
+/// The background mask comes from a second, depth-only pass with the floor
+/// hidden: a pixel shows the floor or nothing exactly when, without the
+/// floor, its ray hits nothing (every other geom is above the floor). This
+/// is the segmentation pass's answer without needing MuJoCo's segmentation
+/// flags, which the renderer does not expose.
 pub struct FrameRenderer {
     renderer: MjRenderer,
     width: u32,
     height: u32,
+    /// Depth (metres) beyond which a ray has hit nothing but the skybox.
+    background_depth: f32,
 }
 
 impl FrameRenderer {
     /// Applies the visual settings to `model` (they are read when the GL
-    /// context is made) and creates the offscreen context.
+    /// context is made; none of them affects physics) and creates the
+    /// offscreen context.
     pub fn new(model: &mut MjModel, config: &RenderConfig) -> Result<Self, EnvError> {
         let (width, height) = (config.width, config.height);
         if width == 0 || height == 0 {
@@ -154,24 +188,31 @@ impl FrameRenderer {
         if !config.multisample {
             quality.offsamples = 0;
         }
+        assign_visibility_groups(model, config.hide_table_borders);
+        let mut opts = mujoco_rs::prelude::MjvOption::default();
+        opts.geomgroup[HIDDEN_GROUP as usize] = 0;
         let renderer = MjRenderer::builder()
             .width(width)
             .height(height)
             .camera(config.camera.to_mjv(model))
+            .opts(opts)
+            .depth(true)
             .build(model)
             .map_err(|e| EnvError::Render(e.to_string()))?;
+        // The skybox is drawn at tens of model extents (between half the far
+        // plane and the far plane); every geom is within a few extents.
+        let background_depth = 10.0 * model.stat().extent as f32;
         Ok(Self {
             renderer,
             width,
             height,
+            background_depth,
         })
     }
 
     /// Renders the current state of `data`.
     pub fn render<M: ModelType>(&mut self, data: &mut MjData<M>) -> Result<RgbFrame, EnvError> {
-        let render_err = |e: mujoco_rs::renderer::RendererError| EnvError::Render(e.to_string());
-        self.renderer.sync_data(data).map_err(render_err)?;
-        self.renderer.render().map_err(render_err)?;
+        self.pass(data, true)?;
         let pixels = self
             .renderer
             .rgb_flat()
@@ -182,6 +223,56 @@ impl FrameRenderer {
             height: self.height,
             pixels,
         })
+    }
+
+    /// Renders the frame and the mask of its background pixels.
+    pub fn render_with_background<M: ModelType>(
+        &mut self,
+        data: &mut MjData<M>,
+    ) -> Result<(RgbFrame, BackgroundMask), EnvError> {
+        let frame = self.render(data)?;
+        self.pass(data, false)?;
+        let depth = self
+            .renderer
+            .depth_flat()
+            .ok_or_else(|| EnvError::Render("depth output is disabled".into()))?;
+        let mask = BackgroundMask {
+            width: self.width,
+            height: self.height,
+            background: depth.iter().map(|d| *d >= self.background_depth).collect(),
+        };
+        Ok((frame, mask))
+    }
+
+    fn pass<M: ModelType>(
+        &mut self,
+        data: &mut MjData<M>,
+        show_floor: bool,
+    ) -> Result<(), EnvError> {
+        let render_err = |e: mujoco_rs::renderer::RendererError| EnvError::Render(e.to_string());
+        self.renderer.opts_mut().geomgroup[FLOOR_GROUP as usize] = u8::from(show_floor);
+        self.renderer.sync_data(data).map_err(render_err)?;
+        self.renderer.render().map_err(render_err)
+    }
+}
+
+/// Puts the floor in its own group, and the table's retaining walls in the
+/// never-drawn group when asked (their collisions are untouched: groups only
+/// affect drawing).
+fn assign_visibility_groups(model: &mut MjModel, hide_table_borders: bool) {
+    let floor = model.name_to_id(MjtObjBase::mjOBJ_GEOM, "floor");
+    let walls = model.name_to_id(MjtObjBase::mjOBJ_BODY, "RetainingWall");
+    let bodies: Vec<i32> = model.geom_bodyid().to_vec();
+    let groups = model.geom_group_mut();
+    if let Some(floor) = floor {
+        groups[floor] = FLOOR_GROUP;
+    }
+    if let (true, Some(walls)) = (hide_table_borders, walls) {
+        for (geom, body) in bodies.iter().enumerate() {
+            if *body as usize == walls {
+                groups[geom] = HIDDEN_GROUP;
+            }
+        }
     }
 }
 
@@ -210,6 +301,27 @@ mod tests {
             "{} colours",
             frame.distinct_colors()
         );
+    }
+
+    /// Sky and floor are about half the frame from the moved-back camera;
+    /// the mask marks them and nothing of the arm.
+    #[test]
+    fn background_mask_covers_sky_and_floor_only() {
+        let mut model = Task::Reach.load_model().unwrap();
+        let mut renderer = FrameRenderer::new(&mut model, &RenderConfig::default()).unwrap();
+        let mut data = MjData::new(&model);
+        data.forward();
+        let (frame, mask) = renderer.render_with_background(&mut data).unwrap();
+        let fraction = mask.fraction();
+        assert!(
+            (0.3..0.75).contains(&fraction),
+            "background fraction {fraction}"
+        );
+        // The top-left corner is sky; the image centre is table or arm.
+        assert!(mask.background[0]);
+        let centre = (64 * 128 + 64) as usize;
+        assert!(!mask.background[centre]);
+        assert_eq!(frame.pixels.len(), 3 * mask.background.len());
     }
 
     #[test]

@@ -507,6 +507,11 @@ impl SawyerEnv {
         &self.sim
     }
 
+    /// The model, for visual settings (see [`crate::FrameRenderer::new`]).
+    pub fn model_mut(&mut self) -> &mut MjModel {
+        self.sim.model_mut()
+    }
+
     /// The physics data, e.g. for rendering.
     pub fn data_mut(&mut self) -> &mut MjData<Box<MjModel>> {
         &mut self.sim.data
@@ -642,6 +647,35 @@ impl SawyerEnv {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn bad_actions_and_reset_vectors_are_refused_with_the_reason() {
+        let mut env = crate::Task::Reach.make_env().unwrap();
+        assert!(matches!(env.step(&[0.0; 4]), Err(EnvError::NeedsReset)));
+        let err = env.reset_to(&[0.0; 2]).unwrap_err().to_string();
+        assert!(err.contains("expected 6 values, got 2"), "{err}");
+        env.reset_to(&[0.0, 0.6, 0.02, 0.0, 0.85, 0.2]).unwrap();
+        let err = env.step(&[0.0; 3]).unwrap_err().to_string();
+        assert!(err.contains("expected 4 values, got 3"), "{err}");
+        let err = env
+            .step(&[0.0, f64::NAN, 0.0, 0.0])
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("NaN"), "{err}");
+        // A refused action changes nothing: the next good step is step 1.
+        env.step(&[0.0; 4]).unwrap();
+        assert_eq!(env.path_length(), 1);
+    }
+
+    #[test]
+    fn episodes_truncate_at_the_horizon() {
+        let mut env = crate::Task::Reach.make_env().unwrap();
+        env.reset_to(&[0.0, 0.6, 0.02, 0.0, 0.85, 0.2]).unwrap();
+        for t in 1..=MAX_PATH_LENGTH {
+            assert_eq!(env.step(&[0.0; 4]).unwrap().truncated, t == MAX_PATH_LENGTH);
+        }
+        assert!(matches!(env.step(&[0.0; 4]), Err(EnvError::NeedsReset)));
+    }
 
     #[test]
     fn quaternion_of_identity_and_of_a_half_turn() {

@@ -1,11 +1,18 @@
 //! `promptlam-env`: the Distracting MetaWorld command line.
 
 use std::path::PathBuf;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
 
 use anyhow::Context;
 use clap::{Parser, Subcommand};
-use mujoco_rs::prelude::MjData;
+use indicatif::{ProgressBar, ProgressStyle};
+use promptlam_env::collect::{CollectConfig, Progress, Recorder, collect};
+use promptlam_env::distractors::DistractorSpec;
+use promptlam_env::grid::render_task_grid;
 use promptlam_env::{FrameRenderer, RenderConfig, Task};
+use rand::{Rng, SeedableRng};
 
 #[derive(Parser)]
 #[command(version, about = "Distracting MetaWorld (MT10) on MuJoCo 3.17")]
@@ -16,15 +23,60 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
-    /// Render one frame of a task's initial scene to a PNG.
+    /// Collect scripted-expert trajectories into an HDF5 dataset (LAOM layout).
+    Collect {
+        #[arg(long)]
+        task: Task,
+        /// Unlabelled (action-free) trajectories.
+        #[arg(long, default_value_t = 64)]
+        episodes: usize,
+        /// Additional action-labelled trajectories (a separate split).
+        #[arg(long, default_value_t = 16)]
+        labeled: usize,
+        #[arg(long, default_value_t = 128)]
+        img_size: u32,
+        /// none, procedural, or davis:PATH (a DAVIS 2017 folder).
+        #[arg(long, default_value = "procedural")]
+        distractors: DistractorSpec,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        #[arg(long)]
+        out: PathBuf,
+        /// Continue an interrupted collection of the same --out.
+        #[arg(long)]
+        resume: bool,
+        /// Worker threads, each with its own renderer (default: all cores).
+        #[arg(long)]
+        workers: Option<usize>,
+        /// Steps per trajectory (at most the 500-step horizon).
+        #[arg(long, default_value_t = 500)]
+        episode_steps: usize,
+        /// Std of Gaussian noise on the expert's actions.
+        #[arg(long, default_value_t = 0.0)]
+        action_noise: f64,
+    },
+    /// Render one frame of a task after a seeded reset to a PNG.
     Render {
         #[arg(long, default_value = "reach")]
         task: Task,
         #[arg(long, default_value_t = 128)]
         img_size: u32,
-        /// Physics steps to run before rendering.
         #[arg(long, default_value_t = 0)]
+        seed: u64,
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// A PNG grid of all ten tasks: clean | distracted, for a person to look at.
+    Grid {
+        #[arg(long, default_value_t = 128)]
+        img_size: u32,
+        #[arg(long, default_value = "procedural")]
+        distractors: DistractorSpec,
+        /// Expert steps before the snapshot.
+        #[arg(long, default_value_t = 40)]
         steps: usize,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
         #[arg(long)]
         out: PathBuf,
     },
@@ -38,31 +90,116 @@ fn main() -> anyhow::Result<()> {
         .with_writer(std::io::stderr)
         .init();
     match Cli::parse().command {
+        Command::Collect {
+            task,
+            episodes,
+            labeled,
+            img_size,
+            distractors,
+            seed,
+            out,
+            resume,
+            workers,
+            episode_steps,
+            action_noise,
+        } => {
+            let workers = workers
+                .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+            let config = CollectConfig {
+                task,
+                episodes,
+                labeled,
+                img_size,
+                distractors,
+                seed,
+                out,
+                resume,
+                workers,
+                episode_steps,
+                action_noise,
+            };
+            run_collect(&config)?;
+        }
         Command::Render {
             task,
             img_size,
-            steps,
+            seed,
             out,
         } => {
-            let mut model = task.load_model()?;
+            let mut env = task.make_env()?;
             let config = RenderConfig {
                 width: img_size,
                 height: img_size,
                 ..RenderConfig::default()
             };
-            let mut renderer = FrameRenderer::new(&mut model, &config)?;
-            let mut data = MjData::new(&model);
-            // Kinematics must be computed before the first frame.
-            data.forward();
-            for _ in 0..steps {
-                data.step();
-            }
-            let frame = renderer.render(&mut data)?;
+            let mut renderer = FrameRenderer::new(env.model_mut(), &config)?;
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+            env.reset(|| rng.random::<f64>())?;
+            let frame = renderer.render(env.data_mut())?;
             frame
                 .save_png(&out)
                 .with_context(|| format!("rendering {task}"))?;
             tracing::info!(task = %task, path = %out.display(), "wrote frame");
         }
+        Command::Grid {
+            img_size,
+            distractors,
+            steps,
+            seed,
+            out,
+        } => {
+            let grid = render_task_grid(img_size, &distractors, steps, seed)?;
+            grid.save_png(&out)?;
+            tracing::info!(path = %out.display(), "wrote the task grid (clean | distracted)");
+        }
     }
+    Ok(())
+}
+
+fn run_collect(config: &CollectConfig) -> anyhow::Result<()> {
+    // Fail fast on bad input before any worker starts.
+    Recorder::new(
+        config.task,
+        config.img_size,
+        &config.distractors,
+        config.seed,
+    )?;
+    let total = (config.episodes + config.labeled) as u64;
+    let progress = Arc::new(Progress::default());
+    let cancel = Arc::new(AtomicBool::new(false));
+    let bar = ProgressBar::new(total).with_style(
+        ProgressStyle::with_template("{spinner} {msg} [{bar:30}] {pos}/{len} episodes, eta {eta}")
+            .unwrap_or_else(|_| ProgressStyle::default_bar())
+            .progress_chars("=> "),
+    );
+    let started = Instant::now();
+    let result = std::thread::scope(|scope| {
+        let worker = scope.spawn(|| collect(config, &progress, &cancel));
+        while !worker.is_finished() {
+            let frames = progress.frames_done.load(Ordering::Relaxed);
+            bar.set_position(progress.episodes_done.load(Ordering::Relaxed));
+            bar.set_message(format!(
+                "{} {:.0} frames/s",
+                config.task,
+                frames as f64 / started.elapsed().as_secs_f64().max(1e-3)
+            ));
+            std::thread::sleep(Duration::from_millis(200));
+        }
+        worker.join()
+    });
+    bar.finish_and_clear();
+    let summary = match result {
+        Ok(summary) => summary?,
+        Err(_) => anyhow::bail!("a collection worker panicked"),
+    };
+    tracing::info!(
+        path = %config.out.display(),
+        episodes = summary.episodes,
+        labeled = summary.labeled,
+        solved = summary.solved,
+        resumed = summary.resumed,
+        seconds = started.elapsed().as_secs_f64(),
+        "dataset written"
+    );
     Ok(())
 }
