@@ -72,6 +72,9 @@ pub enum EnvError {
     )]
     Interrupted { path: PathBuf },
 
+    #[error("benchmark: {message}")]
+    Bench { message: String },
+
     #[error("could not write {path}: {source}")]
     Write {
         path: PathBuf,

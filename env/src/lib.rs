@@ -5,6 +5,7 @@
 //! paper's "moved back" free camera, and never depend on an ML library.
 
 pub mod assets;
+pub mod bench;
 pub mod collect;
 pub mod dataset;
 pub mod distractors;

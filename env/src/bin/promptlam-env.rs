@@ -66,6 +66,20 @@ enum Command {
         #[arg(long)]
         out: PathBuf,
     },
+    /// Benchmark against Python MetaWorld on the same task, in the same run.
+    Bench {
+        #[arg(long, default_value = "reach")]
+        task: Task,
+        #[arg(long, default_value_t = 5000)]
+        steps: usize,
+        #[arg(long, default_value_t = 300)]
+        frames: usize,
+        /// The project venv's interpreter (made by `make setup`).
+        #[arg(long, default_value = ".venv/bin/python")]
+        python: PathBuf,
+        #[arg(long, default_value = "benches/metaworld_bench.py")]
+        script: PathBuf,
+    },
     /// A PNG grid of all ten tasks: clean | distracted, for a person to look at.
     Grid {
         #[arg(long, default_value_t = 128)]
@@ -140,6 +154,37 @@ fn main() -> anyhow::Result<()> {
                 .save_png(&out)
                 .with_context(|| format!("rendering {task}"))?;
             tracing::info!(task = %task, path = %out.display(), "wrote frame");
+        }
+        Command::Bench {
+            task,
+            steps,
+            frames,
+            python,
+            script,
+        } => {
+            let rust = promptlam_env::bench::rust_rates(task, steps, frames)?;
+            let py = promptlam_env::bench::python_rates(&python, &script, task, steps, frames)?;
+            println!("| {task} | Rust | Python | Rust/Python |");
+            println!("|---|---|---|---|");
+            for (name, r, p) in [
+                (
+                    "env steps/s (physics only)",
+                    rust.env_steps_per_s,
+                    py.env_steps_per_s,
+                ),
+                (
+                    "step+render/s at 64 px",
+                    rust.render_64_fps,
+                    py.render_64_fps,
+                ),
+                (
+                    "step+render/s at 128 px",
+                    rust.render_128_fps,
+                    py.render_128_fps,
+                ),
+            ] {
+                println!("| {name} | {r:.0} | {p:.0} | {:.2}x |", r / p);
+            }
         }
         Command::Grid {
             img_size,

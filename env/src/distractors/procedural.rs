@@ -119,10 +119,8 @@ impl VideoSource for ProceduralSource {
             for px in 0..width {
                 let x = (px as f64 + 0.5) / width as f64;
                 let g = (y + 0.25 * (t * v.drift + x * 3.0).sin()).clamp(0.0, 1.0);
-                let mut rgb = [0.0; 3];
-                for c in 0..3 {
-                    rgb[c] = v.top[c] * (1.0 - g) + v.bottom[c] * g;
-                }
+                let mut rgb: [f64; 3] =
+                    std::array::from_fn(|c| v.top[c] * (1.0 - g) + v.bottom[c] * g);
                 for s in &v.shapes {
                     let cx = s.centre[0] + s.amplitude[0] * (s.speed[0] * t + s.phase[0]).sin();
                     let cy = s.centre[1] + s.amplitude[1] * (s.speed[1] * t + s.phase[1]).cos();
@@ -148,8 +146,8 @@ impl VideoSource for ProceduralSource {
                             }
                         }
                     };
-                    for c in 0..3 {
-                        rgb[c] = rgb[c] * (1.0 - coverage) + s.colour[c] * shade * coverage;
+                    for (value, colour) in rgb.iter_mut().zip(s.colour) {
+                        *value = *value * (1.0 - coverage) + colour * shade * coverage;
                     }
                 }
                 pixels.extend(rgb.map(|c| (c.clamp(0.0, 1.0) * 255.0).round() as u8));

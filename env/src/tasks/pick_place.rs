@@ -1,10 +1,149 @@
-//! PLACEHOLDER: replace this whole file with the pick-place-v3 port.
-
-use mujoco_rs::prelude::MjModel;
+//! pick-place-v3: grasp a puck from the table and carry it to a goal in
+//! the air.
 
 use crate::EnvError;
-use crate::sawyer::TaskLogic;
+use crate::reward::{Sigmoid, hamacher_product, tolerance};
+use crate::sawyer::{
+    ACTION_DIM, Evaluation, OBS_DIM, Sim, TaskConfig, TaskLogic, Vec3, dist, lookup,
+};
+use mujoco_rs::prelude::{MjModel, MjtObjBase};
 
-pub fn logic(_model: &MjModel) -> Result<Box<dyn TaskLogic>, EnvError> {
-    Err(EnvError::NotImplemented("pick-place"))
+/// Within this of the goal the reward saturates.
+const TARGET_RADIUS: f64 = 0.05;
+/// Within this of the goal the episode counts as solved.
+const SUCCESS_RADIUS: f64 = 0.07;
+/// Least x/y distance from the puck's start to the goal; closer draws are
+/// redrawn.
+const MIN_PUCK_TO_GOAL: f64 = 0.15;
+/// Caging: the pads should be this far (or less) from the puck centre in y...
+const PAD_SUCCESS_MARGIN: f64 = 0.05;
+/// ...but no closer than the puck's radius...
+const PUCK_RADIUS: f64 = 0.015;
+/// ...and the tool centre this close to it in x/z.
+const XZ_SUCCESS_MARGIN: f64 = 0.005;
+
+/// The task logic, boxed for [`crate::Task::make_env`].
+pub fn logic(model: &MjModel) -> Result<Box<dyn TaskLogic>, EnvError> {
+    Ok(Box::new(PickPlace::new(model)?))
+}
+
+pub struct PickPlace {
+    config: TaskConfig,
+    puck_body: usize,
+    puck_geom: usize,
+    goal_site: usize,
+}
+
+impl PickPlace {
+    pub fn new(sim_model: &MjModel) -> Result<Self, EnvError> {
+        let id = |kind, name| lookup(sim_model, kind, name);
+        Ok(Self {
+            config: TaskConfig {
+                hand_low: [-0.5, 0.40, 0.05],
+                hand_high: [0.5, 1.0, 0.5],
+                mocap_low: None,
+                mocap_high: None,
+                hand_init_pos: [0.0, 0.6, 0.2],
+                random_reset_low: vec![-0.1, 0.6, 0.02, -0.1, 0.8, 0.05],
+                random_reset_high: vec![0.1, 0.7, 0.02, 0.1, 0.9, 0.3],
+                goal_low: [-0.1, 0.8, 0.05],
+                goal_high: [0.1, 0.9, 0.3],
+            },
+            puck_body: id(MjtObjBase::mjOBJ_BODY, "obj")?,
+            puck_geom: id(MjtObjBase::mjOBJ_GEOM, "objGeom")?,
+            goal_site: id(MjtObjBase::mjOBJ_SITE, "goal")?,
+        })
+    }
+
+    /// Pick-place's own caging reward (it replaces the shared one): each pad
+    /// is scored by its signed y offset from the puck. MetaWorld means the
+    /// margin to come from the pad's reset position, but the "initial" pad
+    /// positions it stores are live views of the current ones, so the margin
+    /// follows the pad. High density; full effort at action 1.
+    fn caging_reward(sim: &Sim, action: &[f64; ACTION_DIM], puck: Vec3) -> f64 {
+        let (left, right) = (sim.left_pad(), sim.right_pad());
+        let pad_caging = |offset: f64, pad_y: f64| {
+            let margin = ((puck[1] - pad_y).abs() - PAD_SUCCESS_MARGIN).abs();
+            tolerance(
+                offset,
+                (PUCK_RADIUS, PAD_SUCCESS_MARGIN),
+                margin,
+                Sigmoid::LongTail,
+            )
+        };
+        let caging_y = hamacher_product(
+            pad_caging(left[1] - puck[1], left[1]),
+            pad_caging(puck[1] - right[1], right[1]),
+        );
+
+        let xz_dist = |a: Vec3, b: Vec3| ((a[0] - b[0]).powi(2) + (a[2] - b[2]).powi(2)).sqrt();
+        let caging_xz = tolerance(
+            xz_dist(sim.tcp_center(), puck),
+            (0.0, XZ_SUCCESS_MARGIN),
+            xz_dist(sim.obj_init_pos, sim.init_tcp) - XZ_SUCCESS_MARGIN,
+            Sigmoid::LongTail,
+        );
+
+        let gripper_closed = action[3].clamp(0.0, 1.0);
+        let caging = hamacher_product(caging_y, caging_xz);
+        let gripping = if caging > 0.97 { gripper_closed } else { 0.0 };
+        (hamacher_product(caging, gripping) + caging) / 2.0
+    }
+}
+
+impl TaskLogic for PickPlace {
+    fn config(&self) -> &TaskConfig {
+        &self.config
+    }
+
+    fn accepts(&self, v: &[f64]) -> bool {
+        ((v[0] - v[3]).powi(2) + (v[1] - v[4]).powi(2)).sqrt() >= MIN_PUCK_TO_GOAL
+    }
+
+    fn reset_model(&mut self, sim: &mut Sim, v: &[f64]) -> Result<(), EnvError> {
+        sim.reset_hand(50);
+        sim.target_pos = [v[3], v[4], v[5]];
+        sim.obj_init_pos = [v[0], v[1], v[2]];
+        sim.set_obj_xyz(sim.obj_init_pos);
+        sim.model_mut().site_pos_mut()[self.goal_site] = sim.target_pos;
+        Ok(())
+    }
+
+    fn object_pose(&self, sim: &Sim) -> (Vec<f64>, Vec<f64>) {
+        (
+            sim.body_xpos(self.puck_body).to_vec(),
+            sim.geom_quat_xyzw(self.puck_geom).to_vec(),
+        )
+    }
+
+    fn evaluate(
+        &mut self,
+        sim: &Sim,
+        obs: &[f64; OBS_DIM],
+        action: &[f64; ACTION_DIM],
+    ) -> Evaluation {
+        let puck: Vec3 = [obs[4], obs[5], obs[6]];
+        let gripper_opening = obs[3];
+        let puck_to_target = dist(puck, sim.target_pos);
+        let tcp_to_puck = dist(puck, sim.tcp_center());
+        let in_place = tolerance(
+            puck_to_target,
+            (0.0, TARGET_RADIUS),
+            dist(sim.obj_init_pos, sim.target_pos),
+            Sigmoid::LongTail,
+        );
+        let grasped = Self::caging_reward(sim, action, puck);
+        let mut reward = hamacher_product(grasped, in_place);
+        let lifted = puck[2] - 0.01 > sim.obj_init_pos[2];
+        if tcp_to_puck < 0.02 && gripper_opening > 0.0 && lifted {
+            reward += 1.0 + 5.0 * in_place;
+        }
+        if puck_to_target < TARGET_RADIUS {
+            reward = 10.0;
+        }
+        Evaluation {
+            reward,
+            success: puck_to_target <= SUCCESS_RADIUS,
+        }
+    }
 }
