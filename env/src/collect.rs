@@ -23,7 +23,7 @@ use rand_distr::{Distribution, Normal};
 use crate::dataset::{self, DatasetInfo, Episode, Split};
 use crate::distractors::{Distractor, DistractorSpec};
 use crate::experts::expert_for;
-use crate::render::{CameraPose, FrameRenderer, RenderConfig};
+use crate::render::{FrameRenderer, RenderConfig};
 use crate::sawyer::{ACTION_DIM, MAX_PATH_LENGTH};
 use crate::{EnvError, Task};
 
@@ -35,7 +35,8 @@ pub struct CollectConfig {
     pub episodes: usize,
     /// Additional action-labelled trajectories.
     pub labeled: usize,
-    pub img_size: u32,
+    /// Image size and visual settings (square images: width = height).
+    pub render: RenderConfig,
     pub distractors: DistractorSpec,
     pub seed: u64,
     pub out: PathBuf,
@@ -102,17 +103,19 @@ pub struct Recorder {
 impl Recorder {
     pub fn new(
         task: Task,
-        img_size: u32,
+        render: &RenderConfig,
         distractors: &DistractorSpec,
         seed: u64,
     ) -> Result<Self, EnvError> {
+        if render.width != render.height {
+            return Err(EnvError::NonSquareImage {
+                width: render.width,
+                height: render.height,
+            });
+        }
         let mut env = task.make_env()?;
-        let config = RenderConfig {
-            width: img_size,
-            height: img_size,
-            ..RenderConfig::default()
-        };
-        let renderer = FrameRenderer::new(env.model_mut(), &config)?;
+        let renderer = FrameRenderer::new(env.model_mut(), render)?;
+        let img_size = render.width;
         let distractor = distractors
             .open(seed)?
             .map(|source| Distractor::new(source, seed));
@@ -333,7 +336,7 @@ fn run_worker(
             Some(r) => r,
             None => recorder.insert(Recorder::new(
                 config.task,
-                config.img_size,
+                &config.render,
                 &config.distractors,
                 config.seed,
             )?),
@@ -366,8 +369,8 @@ fn merge(
     let info = DatasetInfo {
         task: config.task.name().into(),
         seed: config.seed,
-        img_size: config.img_size,
-        camera: format!("{:?}", CameraPose::MOVED_BACK),
+        img_size: config.render.width,
+        camera: format!("{:?}", config.render.camera),
         distractors: config.distractors.describe(),
         distractors_enabled: config.distractors != DistractorSpec::None,
         episode_steps: config.episode_steps.min(MAX_PATH_LENGTH) as u32,

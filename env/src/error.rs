@@ -27,6 +27,9 @@ pub enum EnvError {
         max_height: u32,
     },
 
+    #[error("datasets hold square images, got {width}x{height}")]
+    NonSquareImage { width: u32, height: u32 },
+
     #[error("image size must be positive, got {width}x{height}")]
     ZeroImageSize { width: u32, height: u32 },
 

@@ -6,7 +6,7 @@ use std::sync::atomic::AtomicU64;
 use crate::collect::{Recorder, episode_seed};
 use crate::dataset::Split;
 use crate::distractors::DistractorSpec;
-use crate::render::RgbFrame;
+use crate::render::{RenderConfig, RgbFrame};
 use crate::{EnvError, Task};
 
 /// Tasks per row of the grid.
@@ -14,17 +14,17 @@ const COLUMNS: usize = 5;
 
 /// Renders the grid: `COLUMNS` task pairs per row, each pair clean | distracted.
 pub fn render_task_grid(
-    img_size: u32,
+    render: &RenderConfig,
     distractors: &DistractorSpec,
     steps: usize,
     seed: u64,
 ) -> Result<RgbFrame, EnvError> {
-    let s = img_size as usize;
+    let s = render.width as usize;
     let rows = Task::ALL.len().div_ceil(COLUMNS);
     let (width, height) = (COLUMNS * 2 * s, rows * s);
     let mut pixels = vec![0u8; width * height * 3];
     for (i, task) in Task::ALL.into_iter().enumerate() {
-        let mut recorder = Recorder::new(task, img_size, distractors, seed)?;
+        let mut recorder = Recorder::new(task, render, distractors, seed)?;
         let ep = recorder.record(
             episode_seed(seed, Split::Unlabeled, i),
             steps,

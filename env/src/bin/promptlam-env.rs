@@ -33,8 +33,8 @@ enum Command {
         /// Additional action-labelled trajectories (a separate split).
         #[arg(long, default_value_t = 16)]
         labeled: usize,
-        #[arg(long, default_value_t = 128)]
-        img_size: u32,
+        #[command(flatten)]
+        render: RenderArgs,
         /// none, procedural, or davis:PATH (a DAVIS 2017 folder).
         #[arg(long, default_value = "procedural")]
         distractors: DistractorSpec,
@@ -59,8 +59,8 @@ enum Command {
     Render {
         #[arg(long, default_value = "reach")]
         task: Task,
-        #[arg(long, default_value_t = 128)]
-        img_size: u32,
+        #[command(flatten)]
+        render: RenderArgs,
         #[arg(long, default_value_t = 0)]
         seed: u64,
         #[arg(long)]
@@ -82,8 +82,8 @@ enum Command {
     },
     /// A PNG grid of all ten tasks: clean | distracted, for a person to look at.
     Grid {
-        #[arg(long, default_value_t = 128)]
-        img_size: u32,
+        #[command(flatten)]
+        render: RenderArgs,
         #[arg(long, default_value = "procedural")]
         distractors: DistractorSpec,
         /// Expert steps before the snapshot.
@@ -94,6 +94,36 @@ enum Command {
         #[arg(long)]
         out: PathBuf,
     },
+}
+
+/// Image size and visual settings, shared by the rendering commands.
+#[derive(clap::Args)]
+struct RenderArgs {
+    /// Square image size in pixels.
+    #[arg(long, default_value_t = 128)]
+    img_size: u32,
+    /// Shadow maps (MetaWorld's own setting; ~10x slower on a CPU).
+    #[arg(long)]
+    shadows: bool,
+    /// 4x multisampling (MetaWorld's own setting).
+    #[arg(long)]
+    multisample: bool,
+    /// Draw the table's retaining walls (the paper removes them).
+    #[arg(long)]
+    table_borders: bool,
+}
+
+impl RenderArgs {
+    fn config(&self) -> RenderConfig {
+        RenderConfig {
+            width: self.img_size,
+            height: self.img_size,
+            shadows: self.shadows,
+            multisample: self.multisample,
+            hide_table_borders: !self.table_borders,
+            ..RenderConfig::default()
+        }
+    }
 }
 
 fn main() -> anyhow::Result<()> {
@@ -108,7 +138,7 @@ fn main() -> anyhow::Result<()> {
             task,
             episodes,
             labeled,
-            img_size,
+            render,
             distractors,
             seed,
             out,
@@ -123,7 +153,7 @@ fn main() -> anyhow::Result<()> {
                 task,
                 episodes,
                 labeled,
-                img_size,
+                render: render.config(),
                 distractors,
                 seed,
                 out,
@@ -136,17 +166,12 @@ fn main() -> anyhow::Result<()> {
         }
         Command::Render {
             task,
-            img_size,
+            render,
             seed,
             out,
         } => {
             let mut env = task.make_env()?;
-            let config = RenderConfig {
-                width: img_size,
-                height: img_size,
-                ..RenderConfig::default()
-            };
-            let mut renderer = FrameRenderer::new(env.model_mut(), &config)?;
+            let mut renderer = FrameRenderer::new(env.model_mut(), &render.config())?;
             let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
             env.reset(|| rng.random::<f64>())?;
             let frame = renderer.render(env.data_mut())?;
@@ -187,13 +212,13 @@ fn main() -> anyhow::Result<()> {
             }
         }
         Command::Grid {
-            img_size,
+            render,
             distractors,
             steps,
             seed,
             out,
         } => {
-            let grid = render_task_grid(img_size, &distractors, steps, seed)?;
+            let grid = render_task_grid(&render.config(), &distractors, steps, seed)?;
             grid.save_png(&out)?;
             tracing::info!(path = %out.display(), "wrote the task grid (clean | distracted)");
         }
@@ -205,7 +230,7 @@ fn run_collect(config: &CollectConfig) -> anyhow::Result<()> {
     // Fail fast on bad input before any worker starts.
     Recorder::new(
         config.task,
-        config.img_size,
+        &config.render,
         &config.distractors,
         config.seed,
     )?;
