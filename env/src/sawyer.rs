@@ -201,6 +201,21 @@ impl Sim {
         matrix_to_quat_xyzw(&self.data.geom_xmat()[geom])
     }
 
+    /// Pose of a one-geom object: its body's position and its geom's
+    /// orientation (x, y, z, w), as most tasks report it.
+    pub fn body_geom_pose(&self, body: usize, geom: usize) -> (Vec<f64>, Vec<f64>) {
+        (
+            self.body_xpos(body).to_vec(),
+            self.geom_quat_xyzw(geom).to_vec(),
+        )
+    }
+
+    /// Moves the goal marker (a model site) to `target_pos`.
+    pub fn place_goal_site(&mut self, site: usize) {
+        let target = self.target_pos;
+        self.model_mut().site_pos_mut()[site] = target;
+    }
+
     /// Midpoint of the two fingertips.
     pub fn tcp_center(&self) -> Vec3 {
         let r = self.site_xpos(self.ids.right_end_effector);
@@ -406,6 +421,12 @@ pub fn lookup(model: &MjModel, kind: MjtObjBase, name: &str) -> Result<usize, En
             path: "(compiled model)".into(),
             message: format!("no {kind:?} named `{name}`"),
         })
+}
+
+/// Horizontal distance between the object (`v[0..2]`) and the goal
+/// (`v[3..5]`) of a reset vector; tasks redraw vectors that put them too close.
+pub fn object_goal_xy_distance(v: &[f64]) -> f64 {
+    ((v[0] - v[3]).powi(2) + (v[1] - v[4]).powi(2)).sqrt()
 }
 
 /// Euclidean distance.

@@ -116,7 +116,7 @@ impl TaskLogic for DoorOpen {
         sim.reset_hand(50);
         sim.obj_init_pos = door_pos;
         sim.target_pos = [0, 1, 2].map(|i| door_pos[i] + GOAL_OFFSET[i]);
-        sim.model_mut().site_pos_mut()[self.goal_site] = sim.target_pos;
+        sim.place_goal_site(self.goal_site);
         let dof = self.door_dof_adr;
         sim.set_joint_qpos(self.door_qpos_adr, &[0.0], dof..dof + 1);
         Ok(())

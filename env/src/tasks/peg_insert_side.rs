@@ -5,7 +5,7 @@ use crate::EnvError;
 use crate::reward::{Sigmoid, hamacher_product, rect_prism_tolerance, tolerance};
 use crate::sawyer::{
     ACTION_DIM, Caging, Density, Evaluation, OBS_DIM, Sim, TaskConfig, TaskLogic, Vec3, dist,
-    lookup, matrix_to_quat_xyzw,
+    lookup, matrix_to_quat_xyzw, object_goal_xy_distance,
 };
 use mujoco_rs::prelude::{MjModel, MjtObjBase};
 
@@ -101,7 +101,7 @@ impl TaskLogic for PegInsertSide {
     }
 
     fn accepts(&self, v: &[f64]) -> bool {
-        ((v[0] - v[3]).powi(2) + (v[1] - v[4]).powi(2)).sqrt() >= MIN_PEG_TO_BOX
+        object_goal_xy_distance(v) >= MIN_PEG_TO_BOX
     }
 
     fn reset_model(&mut self, sim: &mut Sim, v: &[f64]) -> Result<(), EnvError> {
@@ -115,7 +115,7 @@ impl TaskLogic for PegInsertSide {
         self.peg_head_init = sim.site_xpos(self.peg_head_site);
         sim.set_obj_xyz(sim.obj_init_pos);
         sim.target_pos = std::array::from_fn(|i| box_pos[i] + HOLE_OFFSET[i]);
-        sim.model_mut().site_pos_mut()[self.goal_site] = sim.target_pos;
+        sim.place_goal_site(self.goal_site);
         Ok(())
     }
 

@@ -5,6 +5,7 @@ use crate::EnvError;
 use crate::reward::{Sigmoid, hamacher_product, tolerance};
 use crate::sawyer::{
     ACTION_DIM, Evaluation, OBS_DIM, Sim, TaskConfig, TaskLogic, Vec3, dist, lookup,
+    object_goal_xy_distance,
 };
 use mujoco_rs::prelude::{MjModel, MjtObjBase};
 
@@ -97,7 +98,7 @@ impl TaskLogic for PickPlace {
     }
 
     fn accepts(&self, v: &[f64]) -> bool {
-        ((v[0] - v[3]).powi(2) + (v[1] - v[4]).powi(2)).sqrt() >= MIN_PUCK_TO_GOAL
+        object_goal_xy_distance(v) >= MIN_PUCK_TO_GOAL
     }
 
     fn reset_model(&mut self, sim: &mut Sim, v: &[f64]) -> Result<(), EnvError> {
@@ -105,15 +106,12 @@ impl TaskLogic for PickPlace {
         sim.target_pos = [v[3], v[4], v[5]];
         sim.obj_init_pos = [v[0], v[1], v[2]];
         sim.set_obj_xyz(sim.obj_init_pos);
-        sim.model_mut().site_pos_mut()[self.goal_site] = sim.target_pos;
+        sim.place_goal_site(self.goal_site);
         Ok(())
     }
 
     fn object_pose(&self, sim: &Sim) -> (Vec<f64>, Vec<f64>) {
-        (
-            sim.body_xpos(self.puck_body).to_vec(),
-            sim.geom_quat_xyzw(self.puck_geom).to_vec(),
-        )
+        sim.body_geom_pose(self.puck_body, self.puck_geom)
     }
 
     fn evaluate(

@@ -2,7 +2,10 @@
 
 use crate::EnvError;
 use crate::reward::{Sigmoid, tolerance};
-use crate::sawyer::{ACTION_DIM, Evaluation, OBS_DIM, Sim, TaskConfig, TaskLogic, dist, lookup};
+use crate::sawyer::{
+    ACTION_DIM, Evaluation, OBS_DIM, Sim, TaskConfig, TaskLogic, dist, lookup,
+    object_goal_xy_distance,
+};
 use mujoco_rs::prelude::{MjModel, MjtObjBase};
 
 const TARGET_RADIUS: f64 = 0.05;
@@ -47,7 +50,7 @@ impl TaskLogic for Reach {
     }
 
     fn accepts(&self, v: &[f64]) -> bool {
-        ((v[0] - v[3]).powi(2) + (v[1] - v[4]).powi(2)).sqrt() >= 0.15
+        object_goal_xy_distance(v) >= 0.15
     }
 
     fn reset_model(&mut self, sim: &mut Sim, v: &[f64]) -> Result<(), EnvError> {
@@ -55,15 +58,12 @@ impl TaskLogic for Reach {
         sim.target_pos = [v[3], v[4], v[5]];
         sim.obj_init_pos = [v[0], v[1], v[2]];
         sim.set_obj_xyz(sim.obj_init_pos);
-        sim.model_mut().site_pos_mut()[self.goal_site] = sim.target_pos;
+        sim.place_goal_site(self.goal_site);
         Ok(())
     }
 
     fn object_pose(&self, sim: &Sim) -> (Vec<f64>, Vec<f64>) {
-        (
-            sim.body_xpos(self.obj_body).to_vec(),
-            sim.geom_quat_xyzw(self.obj_geom).to_vec(),
-        )
+        sim.body_geom_pose(self.obj_body, self.obj_geom)
     }
 
     fn evaluate(

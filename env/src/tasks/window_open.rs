@@ -121,7 +121,7 @@ impl TaskLogic for Window {
         self.handle_init = sim.site_xpos(self.handle_site);
         self.handle_init[0] += self.motion.handle_init_offset_x;
         sim.data.qpos_mut()[self.slide_qpos] = self.motion.initial_slide;
-        sim.model_mut().site_pos_mut()[self.goal_site] = sim.target_pos;
+        sim.place_goal_site(self.goal_site);
         Ok(())
     }
 
