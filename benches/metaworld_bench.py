@@ -61,8 +61,11 @@ def main(task: str, steps: int, frames: int) -> None:
         renderer.update_scene(env.data, camera=cam)
         renderer.render()
         start = time.perf_counter()
+        env.reset()
         for _ in range(frames):
-            env.step(rng.uniform(-1, 1, size=4))
+            _, _, _, truncated, _ = env.step(rng.uniform(-1, 1, size=4))
+            if truncated:
+                env.reset()
             renderer.update_scene(env.data, camera=cam)
             renderer.render()
         out[f"render_{size}_fps"] = frames / (time.perf_counter() - start)
