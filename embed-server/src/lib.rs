@@ -3,9 +3,15 @@
 //! caller asks for.
 //!
 //! Layout follows text-embeddings-inference: `http` (routes, the JSON error
-//! envelope), and the shared server state they read.
+//! envelope), `queue` (admission, batching, the inference thread), `models`
+//! (one file per family) with `preprocess` (the HF image processors), and
+//! `pooling` (layer selection and reduction, shared by all families).
 
 pub mod http;
+pub mod models;
+pub mod pooling;
+pub mod preprocess;
+pub mod queue;
 pub mod state;
 
 pub use state::ServerState;

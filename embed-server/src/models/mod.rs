@@ -1,0 +1,1 @@
+//! Model families: image + prompt to hidden states.

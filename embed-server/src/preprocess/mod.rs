@@ -1,0 +1,1 @@
+//! Image preprocessing, matching the HF image processors.

@@ -1,0 +1,384 @@
+//! The request queue and the single inference thread.
+//!
+//! Items wait in one queue; the inference thread takes as many as fit the
+//! batch budget (items and padded cost), runs them, and answers each item on
+//! its own channel. While a batch runs, new items accumulate, so the next
+//! batch is ready the moment the model is free — no linger timer. Items
+//! whose caller has gone (dropped receiver) or whose deadline has passed are
+//! skipped before they cost anything.
+//!
+//! Admission is separate: a permit per queued item (`try_admit`), so a full
+//! server answers 429 at once instead of queueing without bound.
+
+use std::collections::VecDeque;
+use std::sync::{Arc, Condvar, Mutex};
+use std::time::Instant;
+
+use tokio::sync::{OwnedSemaphorePermit, Semaphore, oneshot};
+
+/// Why an item got no result from the model.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum QueueError {
+    #[error("the server is at capacity ({capacity} queued items); retry later")]
+    Full { capacity: usize },
+    #[error("the request's deadline passed while it waited")]
+    DeadlineExceeded,
+    #[error("the server is shutting down")]
+    ShuttingDown,
+}
+
+/// Budget of one batch.
+#[derive(Debug, Clone, Copy)]
+pub struct BatchLimits {
+    pub max_items: usize,
+    /// Sum over items of their cost (e.g. padded tokens).
+    pub max_cost: usize,
+}
+
+struct Entry<I, O> {
+    input: I,
+    cost: usize,
+    deadline: Instant,
+    respond: oneshot::Sender<Result<O, QueueError>>,
+    // Held until the item leaves the queue, so admission counts it.
+    _permit: OwnedSemaphorePermit,
+}
+
+struct Shared<I, O> {
+    pending: Mutex<State<I, O>>,
+    wake: Condvar,
+}
+
+struct State<I, O> {
+    entries: VecDeque<Entry<I, O>>,
+    closed: bool,
+}
+
+/// The producer side: admits and enqueues items.
+pub struct Queue<I, O> {
+    shared: Arc<Shared<I, O>>,
+    permits: Arc<Semaphore>,
+    capacity: usize,
+}
+
+impl<I, O> Clone for Queue<I, O> {
+    fn clone(&self) -> Self {
+        Self {
+            shared: self.shared.clone(),
+            permits: self.permits.clone(),
+            capacity: self.capacity,
+        }
+    }
+}
+
+/// Permits for `n` items, taken before any work is done for them.
+pub struct Admission(OwnedSemaphorePermit);
+
+/// Statistics of one batch, for metrics.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct BatchStats {
+    pub items: usize,
+    pub cost: usize,
+    pub seconds: f64,
+}
+
+impl<I: Send + 'static, O: Send + 'static> Queue<I, O> {
+    /// Starts the inference thread. `run` gets each batch's inputs and must
+    /// return one result per input, in order; `on_batch` sees each batch's
+    /// statistics.
+    pub fn start<F, S>(
+        capacity: usize,
+        limits: BatchLimits,
+        mut run: F,
+        mut on_batch: S,
+    ) -> std::io::Result<(Self, std::thread::JoinHandle<()>)>
+    where
+        F: FnMut(Vec<I>) -> Vec<O> + Send + 'static,
+        S: FnMut(BatchStats) + Send + 'static,
+    {
+        let shared = Arc::new(Shared {
+            pending: Mutex::new(State {
+                entries: VecDeque::new(),
+                closed: false,
+            }),
+            wake: Condvar::new(),
+        });
+        let worker_shared = shared.clone();
+        let handle = std::thread::Builder::new()
+            .name("inference".into())
+            .spawn(move || {
+                while let Some(batch) = next_batch(&worker_shared, limits) {
+                    let started = Instant::now();
+                    let cost = batch.iter().map(|e| e.cost).sum();
+                    let (inputs, replies): (Vec<I>, Vec<_>) =
+                        batch.into_iter().map(|e| (e.input, e.respond)).unzip();
+                    let items = inputs.len();
+                    let outputs = run(inputs);
+                    for (reply, output) in replies.into_iter().zip(outputs) {
+                        // A caller that left just drops its answer.
+                        let _ = reply.send(Ok(output));
+                    }
+                    on_batch(BatchStats {
+                        items,
+                        cost,
+                        seconds: started.elapsed().as_secs_f64(),
+                    });
+                }
+            })?;
+        Ok((
+            Self {
+                shared,
+                permits: Arc::new(Semaphore::new(capacity)),
+                capacity,
+            },
+            handle,
+        ))
+    }
+
+    /// Reserves room for `n` items or says the server is full.
+    pub fn try_admit(&self, n: usize) -> Result<Admission, QueueError> {
+        let full = QueueError::Full {
+            capacity: self.capacity,
+        };
+        let n = u32::try_from(n).map_err(|_| full.clone())?;
+        self.permits
+            .clone()
+            .try_acquire_many_owned(n)
+            .map(Admission)
+            .map_err(|_| full)
+    }
+
+    /// Items admitted and not yet taken by the inference thread.
+    pub fn len(&self) -> usize {
+        self.shared
+            .pending
+            .lock()
+            .map(|s| s.entries.len())
+            .unwrap_or(0)
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// Enqueues admitted items; each answer arrives on its receiver.
+    pub fn push(
+        &self,
+        mut admission: Admission,
+        items: Vec<(I, usize)>,
+        deadline: Instant,
+    ) -> Vec<oneshot::Receiver<Result<O, QueueError>>> {
+        let mut receivers = Vec::with_capacity(items.len());
+        let mut state = match self.shared.pending.lock() {
+            Ok(s) => s,
+            Err(poisoned) => poisoned.into_inner(),
+        };
+        for (input, cost) in items {
+            let (tx, rx) = oneshot::channel();
+            let permit = admission.0.split(1);
+            match permit {
+                Some(permit) if !state.closed => state.entries.push_back(Entry {
+                    input,
+                    cost,
+                    deadline,
+                    respond: tx,
+                    _permit: permit,
+                }),
+                _ => {
+                    let _ = tx.send(Err(QueueError::ShuttingDown));
+                }
+            }
+            receivers.push(rx);
+        }
+        drop(state);
+        self.shared.wake.notify_one();
+        receivers
+    }
+
+    /// Stops accepting; the inference thread finishes what is queued, then exits.
+    pub fn close(&self) {
+        if let Ok(mut s) = self.shared.pending.lock() {
+            s.closed = true;
+        }
+        self.shared.wake.notify_all();
+    }
+}
+
+/// Waits for work and takes the next batch; `None` once closed and drained.
+fn next_batch<I, O>(shared: &Shared<I, O>, limits: BatchLimits) -> Option<Vec<Entry<I, O>>> {
+    let mut state = match shared.pending.lock() {
+        Ok(s) => s,
+        Err(poisoned) => poisoned.into_inner(),
+    };
+    loop {
+        let now = Instant::now();
+        let mut batch = Vec::new();
+        let mut cost = 0;
+        while let Some(front) = state.entries.front() {
+            if front.respond.is_closed() {
+                state.entries.pop_front();
+                continue;
+            }
+            if front.deadline <= now {
+                if let Some(e) = state.entries.pop_front() {
+                    let _ = e.respond.send(Err(QueueError::DeadlineExceeded));
+                }
+                continue;
+            }
+            let fits = batch.is_empty()
+                || (batch.len() < limits.max_items && cost + front.cost <= limits.max_cost);
+            if !fits {
+                break;
+            }
+            if let Some(e) = state.entries.pop_front() {
+                cost += e.cost;
+                batch.push(e);
+            }
+        }
+        if !batch.is_empty() {
+            return Some(batch);
+        }
+        if state.closed {
+            return None;
+        }
+        state = match shared.wake.wait(state) {
+            Ok(s) => s,
+            Err(poisoned) => poisoned.into_inner(),
+        };
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use std::sync::mpsc;
+    use std::time::Duration;
+
+    use super::*;
+
+    fn limits(max_items: usize) -> BatchLimits {
+        BatchLimits {
+            max_items,
+            max_cost: usize::MAX,
+        }
+    }
+
+    #[tokio::test]
+    async fn answers_in_order_and_batches_while_busy() {
+        let (stats_tx, stats_rx) = mpsc::channel();
+        let (q, _h) = Queue::start(
+            100,
+            limits(8),
+            |xs: Vec<u32>| {
+                std::thread::sleep(Duration::from_millis(30));
+                xs.into_iter().map(|x| x * 2).collect()
+            },
+            move |s| stats_tx.send(s.items).unwrap(),
+        )
+        .unwrap();
+        let deadline = Instant::now() + Duration::from_secs(10);
+        let first = q.push(q.try_admit(1).unwrap(), vec![(1, 1)], deadline);
+        tokio::time::sleep(Duration::from_millis(5)).await;
+        // While the first batch runs, these pile up and form one batch.
+        let rest = q.push(
+            q.try_admit(5).unwrap(),
+            (2..7).map(|x| (x, 1)).collect(),
+            deadline,
+        );
+        assert_eq!(first.into_iter().next().unwrap().await.unwrap(), Ok(2));
+        let mut got = Vec::new();
+        for rx in rest {
+            got.push(rx.await.unwrap().unwrap());
+        }
+        assert_eq!(got, vec![4, 6, 8, 10, 12]);
+        assert_eq!(stats_rx.recv().unwrap(), 1);
+        assert_eq!(stats_rx.recv().unwrap(), 5);
+    }
+
+    #[tokio::test]
+    async fn full_queue_refuses_and_frees_permits_when_done() {
+        let (q, _h) = Queue::start(2, limits(8), |xs: Vec<u32>| xs, |_| {}).unwrap();
+        let admitted = q.try_admit(2).unwrap();
+        assert_eq!(q.try_admit(1).err(), Some(QueueError::Full { capacity: 2 }));
+        let rx = q.push(
+            admitted,
+            vec![(1, 1), (2, 1)],
+            Instant::now() + Duration::from_secs(5),
+        );
+        for r in rx {
+            r.await.unwrap().unwrap();
+        }
+        assert!(
+            q.try_admit(2).is_ok(),
+            "permits return once items leave the queue"
+        );
+    }
+
+    #[tokio::test]
+    async fn expired_and_abandoned_items_never_reach_the_model() {
+        let (seen_tx, seen_rx) = mpsc::channel();
+        let (q, _h) = Queue::start(
+            10,
+            limits(8),
+            move |xs: Vec<u32>| {
+                seen_tx.send(xs.clone()).unwrap();
+                std::thread::sleep(Duration::from_millis(50));
+                xs
+            },
+            |_| {},
+        )
+        .unwrap();
+        let far = Instant::now() + Duration::from_secs(10);
+        let blocker = q.push(q.try_admit(1).unwrap(), vec![(0, 1)], far);
+        tokio::time::sleep(Duration::from_millis(10)).await;
+        let expired = q.push(
+            q.try_admit(1).unwrap(),
+            vec![(1, 1)],
+            Instant::now() + Duration::from_millis(1),
+        );
+        let abandoned = q.push(q.try_admit(1).unwrap(), vec![(2, 1)], far);
+        drop(abandoned);
+        let kept = q.push(q.try_admit(1).unwrap(), vec![(3, 1)], far);
+        for rx in blocker {
+            rx.await.unwrap().unwrap();
+        }
+        assert_eq!(
+            expired.into_iter().next().unwrap().await.unwrap(),
+            Err(QueueError::DeadlineExceeded)
+        );
+        assert_eq!(kept.into_iter().next().unwrap().await.unwrap(), Ok(3));
+        assert_eq!(seen_rx.recv().unwrap(), vec![0]);
+        assert_eq!(
+            seen_rx.recv().unwrap(),
+            vec![3],
+            "items 1 and 2 were skipped"
+        );
+    }
+
+    #[tokio::test]
+    async fn cost_budget_splits_batches_and_close_drains() {
+        let (stats_tx, stats_rx) = mpsc::channel();
+        let (q, handle) = Queue::start(
+            10,
+            BatchLimits {
+                max_items: 10,
+                max_cost: 10,
+            },
+            |xs: Vec<u32>| xs,
+            move |s| stats_tx.send((s.items, s.cost)).unwrap(),
+        )
+        .unwrap();
+        let rx = q.push(
+            q.try_admit(3).unwrap(),
+            vec![(1, 6), (2, 6), (3, 3)],
+            Instant::now() + Duration::from_secs(5),
+        );
+        q.close();
+        for r in rx {
+            r.await.unwrap().unwrap();
+        }
+        handle.join().unwrap();
+        let batches: Vec<_> = stats_rx.try_iter().collect();
+        assert_eq!(batches.iter().map(|b| b.0).sum::<usize>(), 3);
+        assert!(batches.iter().all(|b| b.1 <= 10 || b.0 == 1), "{batches:?}");
+    }
+}
