@@ -8,6 +8,7 @@
 //! `pooling` (layer selection and reduction, shared by all families).
 
 pub mod http;
+pub mod images;
 pub mod models;
 pub mod pooling;
 pub mod preprocess;
