@@ -18,6 +18,25 @@ pub enum TrainerError {
     #[error("invalid device `{0}`; expected cpu, cuda, cuda:N or auto")]
     InvalidDevice(String),
 
+    #[error("dataset {path}: {message}")]
+    Data {
+        path: std::path::PathBuf,
+        message: String,
+    },
+
+    #[error("config: {0}")]
+    Config(String),
+
+    #[error("could not write {path}: {source}")]
+    Io {
+        path: std::path::PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+
+    #[error(transparent)]
+    Net(#[from] crate::nets::NetError),
+
     #[error(transparent)]
     Torch(#[from] tch::TchError),
 }

@@ -1,9 +1,15 @@
 //! The promptlam trainer: latent action models, latent behaviour cloning and
 //! action decoding on libtorch (tch), plus the device plumbing they share.
 
+pub mod config;
+pub mod data;
 pub mod device;
 pub mod doctor;
 pub mod error;
+pub mod io;
+pub mod nets;
+pub mod optim;
+pub mod stages;
 
 pub use device::DeviceChoice;
 pub use error::TrainerError;

@@ -1,0 +1,407 @@
+//! Run configuration: the paper's hyperparameter tables as TOML.
+//!
+//! Keys are exactly the paper's names (its appendix tables follow the
+//! configuration files of the reference code), grouped by stage:
+//! `[general]`, `[lam]`, `[bc]`, `[decoder]`. Defaults are the paper's
+//! values; one preset per table (`lapo-resnet`, `lapo-trans`, `lapo-vlm`).
+//! `--set section.key=value` overrides a key (the value is parsed as a TOML
+//! literal), and the resolved configuration is saved with every run.
+
+use std::path::Path;
+use std::str::FromStr;
+
+use serde::{Deserialize, Serialize};
+
+use crate::TrainerError;
+
+const PAPER_CHANNELS: [i64; 7] = [16, 16, 32, 32, 128, 128, 256];
+
+/// Settings every stage shares.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct General {
+    pub frame_stack: usize,
+    pub probe_learning_rate: f64,
+    /// Evaluate the policy in the env without distractors.
+    pub disable_distractors: bool,
+    pub seed: u64,
+    pub eval_seed: u64,
+    pub eval_episodes: usize,
+}
+
+impl Default for General {
+    fn default() -> Self {
+        Self {
+            frame_stack: 4,
+            probe_learning_rate: 3e-4,
+            disable_distractors: true,
+            seed: 0,
+            eval_seed: 0,
+            eval_episodes: 50,
+        }
+    }
+}
+
+/// Which network family the latent action model uses.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum LamArchitecture {
+    /// ResNet IDM and FDM (LAPO).
+    Resnet,
+    /// ViT IDM and FDM (LAPO-Trans).
+    Trans,
+}
+
+/// What the forward dynamics model predicts.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum FdmTarget {
+    /// The next frame, as observed (LAPO).
+    Next,
+    /// The clean twin of the next frame (LAPO-Twin).
+    Twin,
+    /// A precomputed embedding of the next frame stored in the dataset
+    /// under `embeddings/KEY` (LAPO+VLM).
+    Embedding(String),
+}
+
+impl FromStr for FdmTarget {
+    type Err = TrainerError;
+
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        match s {
+            "next" => Ok(Self::Next),
+            "twin" => Ok(Self::Twin),
+            other => match other.strip_prefix("embedding:") {
+                Some(key) if !key.is_empty() => Ok(Self::Embedding(key.to_string())),
+                _ => Err(TrainerError::Config(format!(
+                    "lam.target `{other}`: expected next, twin or embedding:KEY"
+                ))),
+            },
+        }
+    }
+}
+
+impl std::fmt::Display for FdmTarget {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Self::Next => f.write_str("next"),
+            Self::Twin => f.write_str("twin"),
+            Self::Embedding(key) => write!(f, "embedding:{key}"),
+        }
+    }
+}
+
+impl Serialize for FdmTarget {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        s.collect_str(self)
+    }
+}
+
+impl<'de> Deserialize<'de> for FdmTarget {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        String::deserialize(d)?
+            .parse()
+            .map_err(serde::de::Error::custom)
+    }
+}
+
+/// Latent action learning (IDM + FDM + probe).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Lam {
+    pub architecture: LamArchitecture,
+    pub target: FdmTarget,
+    pub latent_action_dim: i64,
+    // ResNet backbones.
+    pub idm_encoder_scale: i64,
+    pub idm_encoder_num_res_blocks: i64,
+    pub idm_encoder_channels: Vec<i64>,
+    pub fdm_encoder_scale: i64,
+    pub fdm_encoder_num_res_blocks: i64,
+    pub fdm_encoder_channels: Vec<i64>,
+    // Transformer backbones (LAPO-Trans) and the latent-space FDM (LAPO+VLM).
+    pub patch_size: i64,
+    pub fdm_use_cross_attn: bool,
+    pub idm_hidden_dim: i64,
+    pub idm_num_layers: i64,
+    pub idm_num_heads: i64,
+    pub fdm_hidden_dim: i64,
+    pub fdm_num_layers: i64,
+    pub fdm_num_heads: i64,
+    pub fdm_expand: i64,
+    pub normalize_qk: bool,
+    pub pre_norm: bool,
+    // Optimisation.
+    pub num_epochs: usize,
+    pub batch_size: usize,
+    pub learning_rate: f64,
+    pub weight_decay: f64,
+    pub warmup_epochs: usize,
+    /// Gradient-norm clipping; none in the paper.
+    pub grad_norm: Option<f64>,
+}
+
+impl Default for Lam {
+    fn default() -> Self {
+        Self {
+            architecture: LamArchitecture::Resnet,
+            target: FdmTarget::Next,
+            latent_action_dim: 128,
+            idm_encoder_scale: 5,
+            idm_encoder_num_res_blocks: 1,
+            idm_encoder_channels: PAPER_CHANNELS.to_vec(),
+            fdm_encoder_scale: 1,
+            fdm_encoder_num_res_blocks: 1,
+            fdm_encoder_channels: PAPER_CHANNELS.to_vec(),
+            patch_size: 32,
+            fdm_use_cross_attn: false,
+            idm_hidden_dim: 896,
+            idm_num_layers: 4,
+            idm_num_heads: 16,
+            fdm_hidden_dim: 256,
+            fdm_num_layers: 4,
+            fdm_num_heads: 8,
+            fdm_expand: 4,
+            normalize_qk: false,
+            pre_norm: true,
+            num_epochs: 10,
+            batch_size: 64,
+            learning_rate: 1e-4,
+            weight_decay: 0.0,
+            warmup_epochs: 1,
+            grad_norm: None,
+        }
+    }
+}
+
+/// Latent behaviour cloning.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Bc {
+    pub num_epochs: usize,
+    pub batch_size: usize,
+    pub learning_rate: f64,
+    pub weight_decay: f64,
+    pub warmup_epochs: usize,
+    pub encoder_scale: i64,
+    pub encoder_num_res_blocks: i64,
+    pub encoder_channels: Vec<i64>,
+}
+
+impl Default for Bc {
+    fn default() -> Self {
+        Self {
+            num_epochs: 10,
+            batch_size: 64,
+            learning_rate: 1e-4,
+            weight_decay: 0.0,
+            warmup_epochs: 0,
+            encoder_scale: 5,
+            encoder_num_res_blocks: 1,
+            encoder_channels: PAPER_CHANNELS.to_vec(),
+        }
+    }
+}
+
+/// Decoding latent actions into true actions.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Decoder {
+    pub total_updates: usize,
+    pub batch_size: usize,
+    pub learning_rate: f64,
+    pub hidden_dim: i64,
+    pub num_labeled_trajectories: Vec<usize>,
+}
+
+impl Default for Decoder {
+    fn default() -> Self {
+        Self {
+            total_updates: 100_000,
+            batch_size: 64,
+            learning_rate: 1e-3,
+            hidden_dim: 128,
+            num_labeled_trajectories: vec![16, 8, 2, 4],
+        }
+    }
+}
+
+/// A whole run's configuration.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Config {
+    pub general: General,
+    pub lam: Lam,
+    pub bc: Bc,
+    pub decoder: Decoder,
+}
+
+/// The paper's three tables.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Preset {
+    LapoResnet,
+    LapoTrans,
+    LapoVlm,
+}
+
+impl FromStr for Preset {
+    type Err = TrainerError;
+
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        match s {
+            "lapo-resnet" => Ok(Self::LapoResnet),
+            "lapo-trans" => Ok(Self::LapoTrans),
+            "lapo-vlm" => Ok(Self::LapoVlm),
+            other => Err(TrainerError::Config(format!(
+                "unknown preset `{other}`; expected lapo-resnet, lapo-trans or lapo-vlm"
+            ))),
+        }
+    }
+}
+
+impl Config {
+    /// The configuration of one of the paper's tables.
+    pub fn preset(preset: Preset) -> Self {
+        let mut config = Config::default();
+        match preset {
+            Preset::LapoResnet => {}
+            Preset::LapoTrans => config.lam.architecture = LamArchitecture::Trans,
+            Preset::LapoVlm => {
+                // The VLM target's key is the user's: `--set lam.target=embedding:KEY`.
+                config.lam.target = FdmTarget::Embedding("vlm".into());
+                config.lam.fdm_hidden_dim = 1024;
+                config.lam.fdm_num_layers = 4;
+                config.lam.fdm_expand = 4;
+                config.lam.num_epochs = 200;
+            }
+        }
+        config
+    }
+
+    /// Parses a TOML file; unknown keys are errors that name the key.
+    pub fn from_toml(text: &str) -> Result<Self, TrainerError> {
+        toml::from_str(text).map_err(|e| TrainerError::Config(e.to_string()))
+    }
+
+    pub fn load(path: &Path) -> Result<Self, TrainerError> {
+        let text = std::fs::read_to_string(path)
+            .map_err(|e| TrainerError::Config(format!("could not read {}: {e}", path.display())))?;
+        Self::from_toml(&text).map_err(|e| TrainerError::Config(format!("{}: {e}", path.display())))
+    }
+
+    pub fn to_toml(&self) -> Result<String, TrainerError> {
+        toml::to_string_pretty(self).map_err(|e| TrainerError::Config(e.to_string()))
+    }
+
+    /// Applies one `section.key=value` override.
+    pub fn set(&mut self, assignment: &str) -> Result<(), TrainerError> {
+        let bad = |why: String| TrainerError::Config(format!("--set {assignment}: {why}"));
+        let (path, raw) = assignment
+            .split_once('=')
+            .ok_or_else(|| bad("expected section.key=value".into()))?;
+        let (section, key) = path.trim().split_once('.').ok_or_else(|| {
+            bad("expected section.key (sections: general, lam, bc, decoder)".into())
+        })?;
+        let value = parse_value(raw.trim());
+        let mut tree = toml::Value::try_from(&*self).map_err(|e| bad(e.to_string()))?;
+        let table = tree
+            .get_mut(section)
+            .and_then(toml::Value::as_table_mut)
+            .ok_or_else(|| {
+                bad(format!(
+                    "no section `{section}` (sections: general, lam, bc, decoder)"
+                ))
+            })?;
+        if !table.contains_key(key) && key != "grad_norm" {
+            let known: Vec<&str> = table.keys().map(String::as_str).collect();
+            return Err(bad(format!(
+                "no key `{key}` in [{section}]; keys: {}",
+                known.join(", ")
+            )));
+        }
+        table.insert(key.to_string(), value);
+        *self = tree
+            .try_into()
+            .map_err(|e: toml::de::Error| bad(e.message().to_string()))?;
+        Ok(())
+    }
+
+    /// Writes the resolved configuration atomically.
+    pub fn save(&self, path: &Path) -> Result<(), TrainerError> {
+        crate::io::write_atomic(path, self.to_toml()?.as_bytes())
+    }
+}
+
+/// A TOML literal (`3e-4`, `true`, `[1, 2]`) or else a plain string.
+fn parse_value(raw: &str) -> toml::Value {
+    format!("v = {raw}")
+        .parse::<toml::Table>()
+        .ok()
+        .and_then(|mut t| t.remove("v"))
+        .unwrap_or_else(|| toml::Value::String(raw.to_string()))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn defaults_are_the_papers_lapo_resnet_table() {
+        let c = Config::preset(Preset::LapoResnet);
+        assert_eq!(c.general.frame_stack, 4);
+        assert_eq!(c.general.probe_learning_rate, 3e-4);
+        assert_eq!(c.lam.latent_action_dim, 128);
+        assert_eq!(c.lam.idm_encoder_scale, 5);
+        assert_eq!(c.lam.fdm_encoder_scale, 1);
+        assert_eq!(
+            c.lam.idm_encoder_channels,
+            vec![16, 16, 32, 32, 128, 128, 256]
+        );
+        assert_eq!(
+            (c.lam.num_epochs, c.lam.batch_size, c.lam.warmup_epochs),
+            (10, 64, 1)
+        );
+        assert_eq!(c.bc.warmup_epochs, 0);
+        assert_eq!(c.decoder.total_updates, 100_000);
+        assert_eq!(c.decoder.num_labeled_trajectories, vec![16, 8, 2, 4]);
+        let vlm = Config::preset(Preset::LapoVlm);
+        assert_eq!((vlm.lam.fdm_hidden_dim, vlm.lam.num_epochs), (1024, 200));
+        assert_eq!(Config::preset(Preset::LapoTrans).lam.idm_hidden_dim, 896);
+    }
+
+    #[test]
+    fn toml_round_trips_and_overrides_apply() {
+        let mut c = Config::preset(Preset::LapoResnet);
+        c.set("lam.learning_rate=3e-4").unwrap();
+        c.set("lam.target=twin").unwrap();
+        c.set("lam.idm_encoder_channels=[4, 8]").unwrap();
+        c.set("general.frame_stack = 2").unwrap();
+        c.set("lam.grad_norm=1.0").unwrap();
+        assert_eq!(c.lam.learning_rate, 3e-4);
+        assert_eq!(c.lam.target, FdmTarget::Twin);
+        assert_eq!(c.lam.idm_encoder_channels, vec![4, 8]);
+        assert_eq!(c.general.frame_stack, 2);
+        assert_eq!(c.lam.grad_norm, Some(1.0));
+        assert_eq!(Config::from_toml(&c.to_toml().unwrap()).unwrap(), c);
+    }
+
+    #[test]
+    fn bad_keys_and_values_are_named() {
+        let mut c = Config::default();
+        let err = c.set("lam.learning_rat=1").unwrap_err().to_string();
+        assert!(
+            err.contains("learning_rat") && err.contains("learning_rate"),
+            "{err}"
+        );
+        let err = c.set("lam.batch_size=big").unwrap_err().to_string();
+        assert!(err.contains("batch_size"), "{err}");
+        let err = c.set("optim.lr=1").unwrap_err().to_string();
+        assert!(err.contains("optim"), "{err}");
+        let err = Config::from_toml("[lam]\nlatent_dim = 3\n")
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("latent_dim"), "{err}");
+        let err = c.set("lam.target=pixels").unwrap_err().to_string();
+        assert!(err.contains("embedding:KEY"), "{err}");
+    }
+}

@@ -1,0 +1,337 @@
+//! Trajectory data for training: loading a split of a dataset file, and
+//! batches of transitions built on a prefetch thread.
+//!
+//! Frames stay uint8 (HWC, as stored) until a batch becomes a tensor; the
+//! conversion to float CHW happens on the training device. A frame stack at
+//! an episode's start repeats frame 0, as in LAPO/LAOM.
+
+use std::path::Path;
+use std::sync::Arc;
+use std::sync::mpsc::{Receiver, sync_channel};
+
+use promptlam_env::dataset::{self, Split};
+use rand::SeedableRng;
+use rand::seq::SliceRandom;
+use rand_chacha::ChaCha8Rng;
+use tch::{Device, Kind, Tensor};
+
+use crate::TrainerError;
+
+/// Dataset group holding per-frame embeddings: `traj_N/embeddings/KEY`.
+pub const EMBEDDINGS_GROUP: &str = "embeddings";
+
+/// All trajectories of one split, concatenated.
+#[derive(Debug, Clone)]
+pub struct Trajectories {
+    pub img_size: usize,
+    pub action_dim: usize,
+    /// Observations (distracted, if the dataset has distractors): [N, H, W, 3].
+    pub frames: Vec<u8>,
+    /// Their clean twins, same layout.
+    pub clean: Vec<u8>,
+    /// True actions [M, action_dim], M = number of transitions.
+    pub actions: Vec<f32>,
+    /// Optional per-frame targets [N, embedding_dim].
+    pub embeddings: Option<(usize, Vec<f32>)>,
+    /// Per episode: index of its first frame in `frames`, and its number of
+    /// transitions (it has one more frame than transitions).
+    pub episodes: Vec<(usize, usize)>,
+}
+
+fn data_err(path: &Path, message: impl std::fmt::Display) -> TrainerError {
+    TrainerError::Data {
+        path: path.to_path_buf(),
+        message: message.to_string(),
+    }
+}
+
+impl Trajectories {
+    /// Loads `split` of the dataset at `path` (at most `limit` trajectories,
+    /// in file order), with the embeddings stored under `embedding_key`.
+    pub fn load(
+        path: &Path,
+        split: Split,
+        limit: Option<usize>,
+        embedding_key: Option<&str>,
+    ) -> Result<Self, TrainerError> {
+        let file = hdf5::File::open(path).map_err(|e| {
+            data_err(
+                path,
+                format!("{e}; is it a dataset written by `promptlam-env collect`?"),
+            )
+        })?;
+        let info = dataset::read_info(path, &file).map_err(|e| data_err(path, e))?;
+        let names = dataset::episode_names(path, &file, split).map_err(|e| data_err(path, e))?;
+        let names: Vec<String> = names
+            .into_iter()
+            .take(limit.unwrap_or(usize::MAX))
+            .collect();
+        if names.is_empty() {
+            return Err(data_err(
+                path,
+                format!("no trajectories in split `{}`", split.name()),
+            ));
+        }
+        let mut out = Trajectories {
+            img_size: info.img_size as usize,
+            action_dim: promptlam_env::sawyer::ACTION_DIM,
+            frames: Vec::new(),
+            clean: Vec::new(),
+            actions: Vec::new(),
+            embeddings: None,
+            episodes: Vec::new(),
+        };
+        for name in &names {
+            let group = file
+                .group(&format!("{}/{name}", split.name()))
+                .map_err(|e| data_err(path, e))?;
+            let ep = dataset::read_episode(&group)
+                .map_err(|e| data_err(path, format!("{name}: {e}")))?;
+            let first_frame = out.episodes.iter().map(|(_, len)| len + 1).sum();
+            out.episodes.push((first_frame, ep.len()));
+            out.frames.extend_from_slice(&ep.obs);
+            out.clean.extend_from_slice(&ep.obs_clean);
+            out.actions.extend_from_slice(&ep.actions);
+            if let Some(key) = embedding_key {
+                let ds = group
+                    .dataset(&format!("{EMBEDDINGS_GROUP}/{key}"))
+                    .map_err(|_| data_err(path, format!("{name} has no embeddings `{key}`; compute them first (e.g. `trainer embed`)")))?;
+                let shape = ds.shape();
+                if shape.len() != 2 || shape[0] != ep.len() + 1 {
+                    return Err(data_err(
+                        path,
+                        format!(
+                            "{name}/{EMBEDDINGS_GROUP}/{key}: shape {shape:?}, expected [{}, D]",
+                            ep.len() + 1
+                        ),
+                    ));
+                }
+                let values: Vec<f32> = ds.read_raw().map_err(|e| data_err(path, e))?;
+                match &mut out.embeddings {
+                    None => out.embeddings = Some((shape[1], values)),
+                    Some((dim, all)) if *dim == shape[1] => all.extend(values),
+                    Some((dim, _)) => {
+                        return Err(data_err(
+                            path,
+                            format!("{name}: embedding dim {} differs from {dim}", shape[1]),
+                        ));
+                    }
+                }
+            }
+        }
+        Ok(out)
+    }
+
+    pub fn num_transitions(&self) -> usize {
+        self.episodes.iter().map(|(_, len)| len).sum()
+    }
+
+    fn frame_len(&self) -> usize {
+        self.img_size * self.img_size * 3
+    }
+
+    /// (episode, step) of every transition, in order.
+    pub fn transitions(&self) -> Vec<(u32, u32)> {
+        self.episodes
+            .iter()
+            .enumerate()
+            .flat_map(|(e, (_, len))| (0..*len).map(move |t| (e as u32, t as u32)))
+            .collect()
+    }
+}
+
+/// One batch of transitions, still uint8 for frames.
+#[derive(Debug, Clone)]
+pub struct Batch {
+    pub size: usize,
+    pub frame_stack: usize,
+    pub img_size: usize,
+    /// o_{t-k+1..t} and o_{t+1}: [B, k+1, H, W, 3].
+    pub frames: Vec<u8>,
+    /// Clean twin of o_{t+1}: [B, H, W, 3].
+    pub clean_next: Vec<u8>,
+    /// Embedding of o_t and o_{t+1}, if loaded: [B, 2, D].
+    pub embeddings: Option<(usize, Vec<f32>)>,
+    /// a_t: [B, action_dim].
+    pub actions: Vec<f32>,
+    pub action_dim: usize,
+}
+
+impl Trajectories {
+    /// Builds the batch for the given transitions.
+    pub fn batch(&self, transitions: &[(u32, u32)], frame_stack: usize) -> Batch {
+        let fl = self.frame_len();
+        let mut frames = Vec::with_capacity(transitions.len() * (frame_stack + 1) * fl);
+        let mut clean_next = Vec::with_capacity(transitions.len() * fl);
+        let mut actions = Vec::with_capacity(transitions.len() * self.action_dim);
+        let mut embeddings = self
+            .embeddings
+            .as_ref()
+            .map(|(d, _)| (*d, Vec::with_capacity(transitions.len() * 2 * d)));
+        for &(e, t) in transitions {
+            let (first, _) = self.episodes[e as usize];
+            let t = t as usize;
+            // Stack t-k+1..t, clamped at the episode's first frame, then t+1.
+            for s in (0..frame_stack).rev() {
+                let f = first + t.saturating_sub(s);
+                frames.extend_from_slice(&self.frames[f * fl..(f + 1) * fl]);
+            }
+            let next = first + t + 1;
+            frames.extend_from_slice(&self.frames[next * fl..(next + 1) * fl]);
+            clean_next.extend_from_slice(&self.clean[next * fl..(next + 1) * fl]);
+            let transition = first - e as usize + t;
+            actions.extend_from_slice(
+                &self.actions[transition * self.action_dim..(transition + 1) * self.action_dim],
+            );
+            if let (Some((d, out)), Some((_, all))) = (&mut embeddings, &self.embeddings) {
+                let d = *d;
+                out.extend_from_slice(&all[(next - 1) * d..(next + 1) * d]);
+            }
+        }
+        Batch {
+            size: transitions.len(),
+            frame_stack,
+            img_size: self.img_size,
+            frames,
+            clean_next,
+            embeddings,
+            actions,
+            action_dim: self.action_dim,
+        }
+    }
+}
+
+/// Uint8 HWC frames to float CHW in [0, 1] on `device`: [B, n, H, W, 3] →
+/// [B, 3n, H, W].
+pub fn frames_to_tensor(
+    frames: &[u8],
+    batch: usize,
+    n: usize,
+    img: usize,
+    device: Device,
+) -> Tensor {
+    Tensor::from_slice(frames)
+        .to_device(device)
+        .view([batch as i64, n as i64, img as i64, img as i64, 3])
+        .permute([0, 1, 4, 2, 3])
+        .reshape([batch as i64, 3 * n as i64, img as i64, img as i64])
+        .to_kind(Kind::Float)
+        / 255.0
+}
+
+/// Batches of one pass (epoch) over all transitions in a seeded random order,
+/// built on a background thread `depth` batches ahead of the consumer.
+pub struct Prefetcher {
+    receiver: Receiver<Batch>,
+    pub batches_per_epoch: usize,
+}
+
+impl Prefetcher {
+    /// Starts producing the batches of epoch `epoch` (and later ones, until
+    /// `epochs` in total); the last partial batch of an epoch is dropped.
+    pub fn start(
+        data: Arc<Trajectories>,
+        frame_stack: usize,
+        batch_size: usize,
+        seed: u64,
+        first_epoch: usize,
+        epochs: usize,
+        depth: usize,
+    ) -> Self {
+        let n = data.num_transitions();
+        let batches_per_epoch = (n / batch_size.max(1)).max(usize::from(n > 0));
+        let (sender, receiver) = sync_channel(depth.max(1));
+        std::thread::spawn(move || {
+            let all = data.transitions();
+            let size = batch_size.min(all.len()).max(1);
+            for epoch in first_epoch..epochs {
+                let mut order = all.clone();
+                order.shuffle(&mut ChaCha8Rng::seed_from_u64(
+                    seed ^ (epoch as u64).wrapping_mul(0x9E37_79B9),
+                ));
+                for chunk in order.chunks_exact(size) {
+                    if sender.send(data.batch(chunk, frame_stack)).is_err() {
+                        return;
+                    }
+                }
+            }
+        });
+        Self {
+            receiver,
+            batches_per_epoch,
+        }
+    }
+
+    /// The next batch, or `None` when all epochs are done.
+    pub fn next_batch(&self) -> Option<Batch> {
+        self.receiver.recv().ok()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Two episodes of 3 transitions, 2x2 frames whose every byte is the
+    /// frame's global index; actions = transition index.
+    fn toy() -> Trajectories {
+        let fl = 2 * 2 * 3;
+        let frames: Vec<u8> = (0..8u8).flat_map(|f| std::iter::repeat_n(f, fl)).collect();
+        Trajectories {
+            img_size: 2,
+            action_dim: 4,
+            clean: frames.iter().map(|v| v + 100).collect(),
+            frames,
+            actions: (0..6).flat_map(|i| [i as f32; 4]).collect(),
+            embeddings: Some((1, (0..8).map(|i| i as f32).collect())),
+            episodes: vec![(0, 3), (4, 3)],
+        }
+    }
+
+    #[test]
+    fn stacks_repeat_the_first_frame_and_targets_are_the_next() {
+        let data = toy();
+        assert_eq!(data.num_transitions(), 6);
+        let b = data.batch(&[(0, 0), (1, 2)], 3);
+        let fl = 12;
+        let frame_ids: Vec<u8> = b.frames.chunks(fl).map(|f| f[0]).collect();
+        // Episode 0, t=0: [0,0,0] then next 1; episode 1 (frames 4..8), t=2: [4,5,6] then 7.
+        assert_eq!(frame_ids, vec![0, 0, 0, 1, 4, 5, 6, 7]);
+        assert_eq!(
+            b.clean_next.chunks(fl).map(|f| f[0]).collect::<Vec<_>>(),
+            vec![101, 107]
+        );
+        assert_eq!(
+            b.actions.chunks(4).map(|a| a[0]).collect::<Vec<_>>(),
+            vec![0.0, 5.0]
+        );
+        assert_eq!(b.embeddings.unwrap().1, vec![0.0, 1.0, 6.0, 7.0]);
+    }
+
+    #[test]
+    fn frames_become_float_chw_in_unit_range() {
+        let data = toy();
+        let b = data.batch(&[(0, 1)], 2);
+        let t = frames_to_tensor(&b.frames, 1, 3, 2, Device::Cpu);
+        assert_eq!(t.size(), vec![1, 9, 2, 2]);
+        let max = t.max().double_value(&[]);
+        assert!((max - 2.0 / 255.0).abs() < 1e-6, "{max}");
+    }
+
+    #[test]
+    fn prefetcher_covers_each_transition_once_per_epoch() {
+        let data = Arc::new(toy());
+        let p = Prefetcher::start(data, 1, 2, 7, 0, 2, 2);
+        assert_eq!(p.batches_per_epoch, 3);
+        let mut seen = Vec::new();
+        while let Some(b) = p.next_batch() {
+            seen.extend(b.actions.chunks(4).map(|a| a[0] as u32));
+        }
+        assert_eq!(seen.len(), 12);
+        let (first, second) = seen.split_at(6);
+        let mut sorted = first.to_vec();
+        sorted.sort_unstable();
+        assert_eq!(sorted, vec![0, 1, 2, 3, 4, 5]);
+        assert_ne!(first, second, "epochs are shuffled differently");
+    }
+}

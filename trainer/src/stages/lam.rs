@@ -1,0 +1,498 @@
+//! Stage 1: the latent action model.
+//!
+//! The IDM infers `z` from (o_{t-k+1..t}, o_{t+1}); the FDM predicts the
+//! target of o_{t+1} from (o_t, z) — the current frame only, as in the
+//! paper: the frame itself (LAPO), its
+//! clean twin (LAPO-Twin) or its embedding (LAPO+VLM, where the FDM works in
+//! embedding space from the embedding of o_t). A linear probe is trained on
+//! the stop-gradient `z` with its own optimiser; its MSE against the true
+//! actions measures how much of the action the latents carry.
+
+use std::sync::Arc;
+
+use tch::{Device, Kind, Tensor, nn};
+
+use super::{RunDir, StageProgress};
+use crate::TrainerError;
+use crate::config::{Config, FdmTarget, LamArchitecture};
+use crate::data::{Batch, Prefetcher, Trajectories, frames_to_tensor};
+use crate::nets::{
+    ActionProbe, FrameSize, Idm, IdmConfig, LatentFdm, LatentFdmConfig, PixelFdm, PixelFdmConfig,
+    TransConfig, VitFdm, VitIdm,
+};
+use crate::optim::{AdamW, learning_rate};
+
+/// The IDM and FDM of one architecture and target.
+pub struct LatentActionModel {
+    idm: Inverse,
+    fdm: Forward,
+    target: FdmTarget,
+    frame_stack: usize,
+}
+
+enum Inverse {
+    Resnet(Box<Idm>),
+    Vit(Box<VitIdm>),
+}
+
+enum Forward {
+    Pixel(Box<PixelFdm>),
+    Vit(Box<VitFdm>),
+    Latent(Box<LatentFdm>),
+}
+
+impl LatentActionModel {
+    /// Builds the nets under `p` for frames of `img_size` (and, for
+    /// embedding targets, embeddings of `embedding_dim`).
+    pub fn new(
+        p: &nn::Path,
+        config: &Config,
+        img_size: usize,
+        embedding_dim: Option<usize>,
+    ) -> Result<Self, TrainerError> {
+        let lam = &config.lam;
+        let frame = FrameSize::square(img_size as i64);
+        let frame_stack = config.general.frame_stack as i64;
+        let trans = TransConfig {
+            frame_stack,
+            latent_action_dim: lam.latent_action_dim,
+            patch_size: lam.patch_size,
+            fdm_use_cross_attn: lam.fdm_use_cross_attn,
+            idm_hidden_dim: lam.idm_hidden_dim,
+            idm_num_layers: lam.idm_num_layers,
+            idm_num_heads: lam.idm_num_heads,
+            fdm_hidden_dim: lam.fdm_hidden_dim,
+            fdm_num_layers: lam.fdm_num_layers,
+            fdm_num_heads: lam.fdm_num_heads,
+            normalize_qk: lam.normalize_qk,
+            pre_norm: lam.pre_norm,
+        };
+        let idm = match lam.architecture {
+            LamArchitecture::Resnet => Inverse::Resnet(Box::new(Idm::new(
+                &(p / "idm"),
+                &IdmConfig {
+                    frame_stack,
+                    latent_action_dim: lam.latent_action_dim,
+                    idm_encoder_scale: lam.idm_encoder_scale,
+                    idm_encoder_num_res_blocks: lam.idm_encoder_num_res_blocks,
+                    idm_encoder_channels: lam.idm_encoder_channels.clone(),
+                },
+                frame,
+            )?)),
+            LamArchitecture::Trans => {
+                Inverse::Vit(Box::new(VitIdm::new(&(p / "idm"), &trans, frame)?))
+            }
+        };
+        let fdm = match (&lam.target, lam.architecture) {
+            (FdmTarget::Embedding(key), _) => {
+                let dim = embedding_dim.ok_or_else(|| {
+                    TrainerError::Config(format!(
+                        "lam.target embedding:{key} needs embeddings in the dataset"
+                    ))
+                })? as i64;
+                let cfg = LatentFdmConfig {
+                    latent_action_dim: lam.latent_action_dim,
+                    fdm_hidden_dim: lam.fdm_hidden_dim,
+                    fdm_num_layers: lam.fdm_num_layers,
+                    fdm_expand: lam.fdm_expand,
+                };
+                Forward::Latent(Box::new(LatentFdm::new(&(p / "fdm"), &cfg, dim, dim)?))
+            }
+            (_, LamArchitecture::Resnet) => {
+                let cfg = PixelFdmConfig {
+                    latent_action_dim: lam.latent_action_dim,
+                    fdm_encoder_scale: lam.fdm_encoder_scale,
+                    fdm_encoder_num_res_blocks: lam.fdm_encoder_num_res_blocks,
+                    fdm_encoder_channels: lam.fdm_encoder_channels.clone(),
+                };
+                Forward::Pixel(Box::new(PixelFdm::new(&(p / "fdm"), &cfg, frame, 1)?))
+            }
+            (_, LamArchitecture::Trans) => {
+                Forward::Vit(Box::new(VitFdm::new(&(p / "fdm"), &trans, frame, 1)?))
+            }
+        };
+        Ok(Self {
+            idm,
+            fdm,
+            target: lam.target.clone(),
+            frame_stack: config.general.frame_stack,
+        })
+    }
+
+    /// z for a batch: the IDM on (stack, next).
+    pub fn latent_actions(&self, tensors: &BatchTensors) -> Result<Tensor, TrainerError> {
+        Ok(match &self.idm {
+            Inverse::Resnet(idm) => idm.forward(&tensors.stack, &tensors.next)?,
+            Inverse::Vit(idm) => idm.forward(&tensors.stack, &tensors.next)?,
+        })
+    }
+
+    /// The FDM loss of a batch given its z.
+    pub fn fdm_loss(&self, tensors: &BatchTensors, z: &Tensor) -> Result<Tensor, TrainerError> {
+        let (prediction, target) = match &self.fdm {
+            Forward::Latent(fdm) => {
+                let (now, next) = tensors.embeddings.as_ref().ok_or_else(|| {
+                    TrainerError::Config("embedding target without embeddings".into())
+                })?;
+                (fdm.forward(now, z)?, next.shallow_clone())
+            }
+            Forward::Pixel(fdm) => (
+                fdm.forward(&tensors.current, z)?,
+                self.pixel_target(tensors),
+            ),
+            Forward::Vit(fdm) => (
+                fdm.forward(&tensors.current, z)?,
+                self.pixel_target(tensors),
+            ),
+        };
+        Ok(prediction.mse_loss(&target, tch::Reduction::Mean))
+    }
+
+    /// The next frame (or its clean twin) scaled to [-1, 1]: pixel FDMs end in tanh.
+    fn pixel_target(&self, tensors: &BatchTensors) -> Tensor {
+        let frame = match self.target {
+            FdmTarget::Twin => &tensors.clean_next,
+            _ => &tensors.next,
+        };
+        frame * 2.0 - 1.0
+    }
+
+    pub fn frame_stack(&self) -> usize {
+        self.frame_stack
+    }
+}
+
+/// A batch on the device.
+pub struct BatchTensors {
+    /// [B, 3k, H, W] in [0, 1].
+    pub stack: Tensor,
+    /// o_t alone: [B, 3, H, W].
+    pub current: Tensor,
+    /// [B, 3, H, W] in [0, 1].
+    pub next: Tensor,
+    pub clean_next: Tensor,
+    /// Embeddings of o_t and o_{t+1}: ([B, D], [B, D]).
+    pub embeddings: Option<(Tensor, Tensor)>,
+    /// [B, action_dim].
+    pub actions: Tensor,
+}
+
+impl BatchTensors {
+    pub fn new(batch: &Batch, device: Device) -> Self {
+        let (b, k, s) = (batch.size, batch.frame_stack, batch.img_size);
+        let all = frames_to_tensor(&batch.frames, b, k + 1, s, device);
+        let stack = all.narrow(1, 0, 3 * k as i64);
+        let current = all.narrow(1, 3 * (k as i64 - 1), 3);
+        let next = all.narrow(1, 3 * k as i64, 3);
+        let clean_next = frames_to_tensor(&batch.clean_next, b, 1, s, device);
+        let embeddings = batch.embeddings.as_ref().map(|(d, values)| {
+            let e = Tensor::from_slice(values)
+                .to_device(device)
+                .view([b as i64, 2, *d as i64]);
+            (e.select(1, 0), e.select(1, 1))
+        });
+        let actions = Tensor::from_slice(&batch.actions)
+            .to_device(device)
+            .view([b as i64, batch.action_dim as i64]);
+        Self {
+            stack,
+            current,
+            next,
+            clean_next,
+            embeddings,
+            actions,
+        }
+    }
+}
+
+/// What `train-lam` reports.
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
+pub struct LamSummary {
+    pub steps: usize,
+    pub final_fdm_loss: f64,
+    /// The action probe's MSE over the whole dataset after training.
+    pub final_probe_mse: f64,
+}
+
+const CHECKPOINT: &str = "lam";
+
+/// Trains the LAM on the unlabelled split of `dataset`, into `run`.
+pub fn train(
+    config: &Config,
+    data: Arc<Trajectories>,
+    run: &RunDir,
+    device: Device,
+    progress: &dyn StageProgress,
+) -> Result<LamSummary, TrainerError> {
+    let lam = &config.lam;
+    tch::manual_seed(config.general.seed as i64);
+    let mut vs = nn::VarStore::new(device);
+    let model = LatentActionModel::new(
+        &vs.root(),
+        config,
+        data.img_size,
+        data.embeddings.as_ref().map(|(d, _)| *d),
+    )?;
+    let mut probe_vs = nn::VarStore::new(device);
+    let probe = ActionProbe::new(
+        &probe_vs.root(),
+        lam.latent_action_dim,
+        data.action_dim as i64,
+    )?;
+    let mut opt = AdamW::new(&vs, lam.weight_decay);
+    let mut probe_opt = AdamW::new(&probe_vs, 0.0);
+
+    let per_epoch = (data.num_transitions() / lam.batch_size.max(1)).max(1);
+    let total = per_epoch * lam.num_epochs;
+    let warmup = per_epoch * lam.warmup_epochs;
+    let mut step = run.resume_step(
+        CHECKPOINT,
+        &mut [(&mut vs, &mut opt), (&mut probe_vs, &mut probe_opt)],
+    )?;
+    let prefetch = Prefetcher::start(
+        data.clone(),
+        model.frame_stack(),
+        lam.batch_size,
+        config.general.seed,
+        step / per_epoch,
+        lam.num_epochs,
+        4,
+    );
+    for _ in 0..step % per_epoch {
+        prefetch.next_batch();
+    }
+    progress.start("train-lam", total, step);
+    let mut last_loss = f64::NAN;
+    while let Some(batch) = prefetch.next_batch() {
+        let t = BatchTensors::new(&batch, device);
+        let z = model.latent_actions(&t)?;
+        let loss = model.fdm_loss(&t, &z)?;
+        opt.zero_grad();
+        loss.backward();
+        if let Some(max) = lam.grad_norm {
+            opt.clip_grad_norm(max);
+        }
+        let lr = learning_rate(lam.learning_rate, step, warmup, total);
+        opt.step(lr);
+
+        let probe_loss = probe
+            .forward(&z.detach())?
+            .mse_loss(&t.actions, tch::Reduction::Mean);
+        probe_opt.zero_grad();
+        probe_loss.backward();
+        probe_opt.step(config.general.probe_learning_rate);
+
+        step += 1;
+        last_loss = loss.double_value(&[]);
+        let probe_mse = probe_loss.double_value(&[]);
+        progress.step(step, last_loss, probe_mse);
+        run.log_metrics(
+            "lam",
+            step,
+            &[
+                ("fdm_loss", last_loss),
+                ("probe_mse", probe_mse),
+                ("lr", lr),
+            ],
+        )?;
+        if run.checkpoint_due(step) || step == total {
+            run.save_checkpoint(CHECKPOINT, step, &[(&vs, &opt), (&probe_vs, &probe_opt)])?;
+        }
+        if run.should_stop(step) {
+            break;
+        }
+    }
+    progress.finish();
+    let final_probe_mse = evaluate_probe(&model, &probe, &data, lam.batch_size, device)?;
+    let summary = LamSummary {
+        steps: step,
+        final_fdm_loss: last_loss,
+        final_probe_mse,
+    };
+    run.write_json("lam_summary.json", &summary)?;
+    Ok(summary)
+}
+
+/// Mean probe MSE over every transition, without gradients.
+pub fn evaluate_probe(
+    model: &LatentActionModel,
+    probe: &ActionProbe,
+    data: &Trajectories,
+    batch_size: usize,
+    device: Device,
+) -> Result<f64, TrainerError> {
+    let all = data.transitions();
+    let mut total = 0.0;
+    tch::no_grad(|| -> Result<(), TrainerError> {
+        for chunk in all.chunks(batch_size.max(1)) {
+            let t = BatchTensors::new(&data.batch(chunk, model.frame_stack()), device);
+            let z = model.latent_actions(&t)?;
+            let err = probe.forward(&z)?.mse_loss(&t.actions, tch::Reduction::Sum);
+            total += err.to_kind(Kind::Double).double_value(&[]);
+        }
+        Ok(())
+    })?;
+    Ok(total / (all.len() * data.action_dim).max(1) as f64)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::Preset;
+    use crate::stages::Quiet;
+
+    /// A tiny dataset: 3 episodes of 12 transitions, 16 px frames whose
+    /// content moves with the action (so z can carry it).
+    pub(crate) fn tiny_data() -> Trajectories {
+        let (eps, len, s) = (3usize, 12usize, 16usize);
+        let fl = s * s * 3;
+        let mut frames = Vec::new();
+        let mut actions = Vec::new();
+        let mut episodes = Vec::new();
+        for e in 0..eps {
+            episodes.push((e * (len + 1), len));
+            let mut x = 8i64;
+            for t in 0..=len {
+                let mut f = vec![0u8; fl];
+                for y in 0..s {
+                    f[(y * s + x.clamp(0, s as i64 - 1) as usize) * 3] = 255;
+                }
+                frames.extend(f);
+                if t < len {
+                    let a = if (t + e) % 2 == 0 { 1.0 } else { -1.0 };
+                    actions.extend([a, 0.0, 0.0, 0.0]);
+                    x += a as i64;
+                }
+            }
+        }
+        Trajectories {
+            img_size: s,
+            action_dim: 4,
+            clean: frames.clone(),
+            frames,
+            actions,
+            embeddings: None,
+            episodes,
+        }
+    }
+
+    pub(crate) fn tiny_config() -> Config {
+        let mut c = Config::preset(Preset::LapoResnet);
+        c.general.frame_stack = 2;
+        c.lam.latent_action_dim = 8;
+        c.lam.idm_encoder_scale = 1;
+        c.lam.fdm_encoder_scale = 1;
+        c.lam.idm_encoder_channels = vec![4, 4, 4, 4];
+        c.lam.fdm_encoder_channels = vec![4, 4, 4, 4];
+        c.lam.batch_size = 8;
+        c.lam.num_epochs = 2;
+        c
+    }
+
+    fn weights(dir: &std::path::Path) -> Vec<(String, Tensor)> {
+        let latest = std::fs::read_to_string(dir.join("checkpoints/lam.latest")).unwrap();
+        let mut w = Tensor::load_multi(
+            dir.join("checkpoints")
+                .join(latest.trim())
+                .join("weights0.ot"),
+        )
+        .unwrap();
+        w.sort_by(|a, b| a.0.cmp(&b.0));
+        w
+    }
+
+    #[test]
+    fn resume_gives_the_same_weights_as_an_uninterrupted_run() {
+        let base = std::env::temp_dir().join(format!("lam-resume-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&base);
+        let config = tiny_config();
+        let data = Arc::new(tiny_data());
+
+        let full = base.join("full");
+        let run = RunDir::open(&full, &config, false, 2, None).unwrap();
+        let summary = train(&config, data.clone(), &run, Device::Cpu, &Quiet).unwrap();
+        assert_eq!(
+            summary.steps, 8,
+            "36 transitions / batch 8 = 4 steps per epoch, 2 epochs"
+        );
+
+        let split = base.join("split");
+        let first = RunDir::open(&split, &config, false, 2, Some(3)).unwrap();
+        assert_eq!(
+            train(&config, data.clone(), &first, Device::Cpu, &Quiet)
+                .unwrap()
+                .steps,
+            3
+        );
+        assert!(
+            RunDir::open(&split, &config, false, 2, None).is_err(),
+            "reuse needs --resume"
+        );
+        let second = RunDir::open(&split, &config, true, 2, None).unwrap();
+        assert_eq!(
+            train(&config, data, &second, Device::Cpu, &Quiet)
+                .unwrap()
+                .steps,
+            8
+        );
+
+        let (a, b) = (weights(&full), weights(&split));
+        assert_eq!(a.len(), b.len());
+        for ((name, x), (_, y)) in a.iter().zip(&b) {
+            let diff = (x - y).abs().max().double_value(&[]);
+            assert!(diff < 1e-6, "{name} differs by {diff}");
+        }
+        std::fs::remove_dir_all(&base).unwrap();
+    }
+
+    fn probe_mse(z: &Tensor, actions: &Tensor) -> f64 {
+        let vs = nn::VarStore::new(Device::Cpu);
+        let probe = ActionProbe::new(&vs.root(), z.size()[1], 4).unwrap();
+        let mut opt = AdamW::new(&vs, 0.0);
+        let mut last = 0.0;
+        for _ in 0..600 {
+            let loss = probe
+                .forward(z)
+                .unwrap()
+                .mse_loss(actions, tch::Reduction::Mean);
+            opt.zero_grad();
+            loss.backward();
+            opt.step(1e-2);
+            last = loss.double_value(&[]);
+        }
+        last
+    }
+
+    #[test]
+    fn probe_finds_actions_that_z_encodes_and_not_noise() {
+        tch::manual_seed(1);
+        let actions = Tensor::rand([512, 4], (Kind::Float, Device::Cpu)) * 2.0 - 1.0;
+        let mixing = Tensor::randn([4, 16], (Kind::Float, Device::Cpu));
+        let encoded = actions.matmul(&mixing);
+        let noise = Tensor::randn([512, 16], (Kind::Float, Device::Cpu));
+        let (good, bad) = (probe_mse(&encoded, &actions), probe_mse(&noise, &actions));
+        assert!(good < 1e-3, "linear z: probe MSE {good}");
+        // Uniform [-1, 1] actions have variance 1/3; noise explains almost none.
+        assert!(bad > 0.25, "noise z: probe MSE {bad}");
+    }
+
+    #[test]
+    fn latent_fdm_trains_on_embedding_targets() {
+        let mut data = tiny_data();
+        let frames = data.frames.len() / (16 * 16 * 3);
+        data.embeddings = Some((
+            6,
+            (0..frames * 6).map(|i| ((i % 13) as f32) / 13.0).collect(),
+        ));
+        let mut config = tiny_config();
+        config.lam.target = FdmTarget::Embedding("test".into());
+        config.lam.fdm_hidden_dim = 16;
+        config.lam.fdm_num_layers = 2;
+        let dir = std::env::temp_dir().join(format!("lam-emb-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let run = RunDir::open(&dir, &config, false, 100, None).unwrap();
+        let summary = train(&config, Arc::new(data), &run, Device::Cpu, &Quiet).unwrap();
+        assert!(summary.final_fdm_loss.is_finite() && summary.final_probe_mse.is_finite());
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+}
