@@ -9,6 +9,7 @@ pub mod error;
 pub mod io;
 pub mod nets;
 pub mod optim;
+pub mod progress;
 pub mod stages;
 
 pub use device::DeviceChoice;
