@@ -36,7 +36,7 @@ impl StageProgress for Bar {
 
     fn step(&self, step: usize, loss: f64, probe_mse: f64) {
         self.0.set_position(step as u64);
-        if step % 10 == 0 {
+        if step.is_multiple_of(10) {
             self.0
                 .set_message(format!("loss {loss:.4} probe {probe_mse:.4}"));
         }
