@@ -21,9 +21,10 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
 
 use crate::dataset::{self, DatasetInfo, Episode, Split};
-use crate::distractors::{Distractor, DistractorSpec};
+use crate::distractors::DistractorSpec;
 use crate::experts::expert_for;
-use crate::render::{FrameRenderer, RenderConfig};
+use crate::observed::{Frames, ObservedEnv};
+use crate::render::RenderConfig;
 use crate::sawyer::{ACTION_DIM, MAX_PATH_LENGTH};
 use crate::{EnvError, Task};
 
@@ -90,14 +91,10 @@ impl EpisodeRngs {
     }
 }
 
-/// One worker's env, renderer, expert and distractor.
+/// One worker's observed env and expert.
 pub struct Recorder {
-    task: Task,
-    env: crate::sawyer::SawyerEnv,
-    renderer: FrameRenderer,
+    env: ObservedEnv,
     expert: Box<dyn crate::experts::Expert>,
-    distractor: Option<Distractor>,
-    img_size: u32,
 }
 
 impl Recorder {
@@ -107,42 +104,10 @@ impl Recorder {
         distractors: &DistractorSpec,
         seed: u64,
     ) -> Result<Self, EnvError> {
-        if render.width != render.height {
-            return Err(EnvError::NonSquareImage {
-                width: render.width,
-                height: render.height,
-            });
-        }
-        let mut env = task.make_env()?;
-        let renderer = FrameRenderer::new(env.model_mut(), render)?;
-        let img_size = render.width;
-        let distractor = distractors
-            .open(seed)?
-            .map(|source| Distractor::new(source, seed));
         Ok(Self {
-            task,
-            env,
-            renderer,
+            env: ObservedEnv::new(task, render, distractors, seed)?,
             expert: expert_for(task)?,
-            distractor,
-            img_size,
         })
-    }
-
-    /// Renders the current state: (distracted, clean). Without distractors
-    /// both are the clean frame.
-    fn frames(&mut self) -> Result<(Vec<u8>, Vec<u8>), EnvError> {
-        match &mut self.distractor {
-            None => {
-                let clean = self.renderer.render(self.env.data_mut())?;
-                Ok((clean.pixels.clone(), clean.pixels))
-            }
-            Some(distractor) => {
-                let (clean, mask) = self.renderer.render_with_background(self.env.data_mut())?;
-                let distracted = distractor.composite(&clean, &mask)?;
-                Ok((distracted.pixels, clean.pixels))
-            }
-        }
     }
 
     /// Runs the expert for `steps` steps (or to the horizon) and records it.
@@ -157,15 +122,14 @@ impl Recorder {
         let noise = Normal::new(0.0, action_noise.max(0.0))
             .map_err(|e| EnvError::InvalidAction(e.to_string()))?;
         let steps = steps.min(MAX_PATH_LENGTH);
-        let mut obs = self.env.reset(|| rngs.reset.random::<f64>())?;
-        if let Some(d) = &mut self.distractor {
-            d.reseed(rngs.distractor);
-            d.reset();
-        }
-        let frame_len = (self.img_size * self.img_size * 3) as usize;
+        let mut obs = self
+            .env
+            .reset(|| rngs.reset.random::<f64>(), rngs.distractor)?;
+        let img_size = self.env.img_size();
+        let frame_len = (img_size * img_size * 3) as usize;
         let mut ep = Episode {
             episode_seed,
-            img_size: self.img_size,
+            img_size,
             obs: Vec::with_capacity((steps + 1) * frame_len),
             obs_clean: Vec::with_capacity((steps + 1) * frame_len),
             states: Vec::with_capacity((steps + 1) * obs.len()),
@@ -173,13 +137,12 @@ impl Recorder {
             rewards: Vec::with_capacity(steps),
             success: Vec::with_capacity(steps),
         };
-        let push_obs =
-            |ep: &mut Episode, state: &[f64], (distracted, clean): (Vec<u8>, Vec<u8>)| {
-                ep.obs.extend(distracted);
-                ep.obs_clean.extend(clean);
-                ep.states.extend(state.iter().map(|v| *v as f32));
-            };
-        let first = self.frames()?;
+        let push_obs = |ep: &mut Episode, state: &[f64], frames: Frames| {
+            ep.obs.extend(frames.distracted);
+            ep.obs_clean.extend(frames.clean);
+            ep.states.extend(state.iter().map(|v| *v as f32));
+        };
+        let first = self.env.frames()?;
         push_obs(&mut ep, &obs, first);
         frames.fetch_add(1, Ordering::Relaxed);
         for _ in 0..steps {
@@ -191,14 +154,11 @@ impl Recorder {
             }
             let action = action.map(|a| a.clamp(-1.0, 1.0));
             let step = self.env.step(&action)?;
-            if let Some(d) = &mut self.distractor {
-                d.advance();
-            }
             obs = step.obs;
             ep.actions.extend(action.iter().map(|a| *a as f32));
             ep.rewards.push(step.reward as f32);
             ep.success.push(u8::from(step.success));
-            let rendered = self.frames()?;
+            let rendered = self.env.frames()?;
             push_obs(&mut ep, &obs, rendered);
             frames.fetch_add(1, Ordering::Relaxed);
             if step.truncated {
@@ -209,7 +169,7 @@ impl Recorder {
     }
 
     pub fn task(&self) -> Task {
-        self.task
+        self.env.task()
     }
 }
 

@@ -12,6 +12,7 @@ pub mod distractors;
 pub mod error;
 pub mod experts;
 pub mod grid;
+pub mod observed;
 pub mod render;
 pub mod reward;
 pub mod sawyer;

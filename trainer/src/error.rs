@@ -24,6 +24,9 @@ pub enum TrainerError {
         message: String,
     },
 
+    #[error("env: {0}")]
+    Env(String),
+
     #[error("config: {0}")]
     Config(String),
 

@@ -6,10 +6,11 @@ use std::sync::Arc;
 use anyhow::Context;
 use clap::{Parser, Subcommand};
 use promptlam_env::dataset::Split;
+use promptlam_env::distractors::DistractorSpec;
 use promptlam_trainer::config::{Config, FdmTarget, Preset};
 use promptlam_trainer::data::Trajectories;
 use promptlam_trainer::progress::Bar;
-use promptlam_trainer::stages::{RunDir, lam};
+use promptlam_trainer::stages::{RunDir, bc, decoder, eval, lam};
 use promptlam_trainer::{DeviceChoice, doctor};
 
 #[derive(Parser)]
@@ -77,6 +78,28 @@ enum Command {
         #[command(flatten)]
         run: RunArgs,
     },
+    /// Stage 2: latent behaviour cloning on the frozen IDM's latent actions.
+    TrainBc {
+        #[command(flatten)]
+        run: RunArgs,
+    },
+    /// Stage 3: decoders from latent to true actions, one per
+    /// decoder.num_labeled_trajectories entry.
+    TrainDecoder {
+        #[command(flatten)]
+        run: RunArgs,
+    },
+    /// Success rates of actor + each decoder in the env.
+    Eval {
+        #[command(flatten)]
+        run: RunArgs,
+    },
+    /// All stages in order (each resumes or skips what is done): LAM, BC,
+    /// decoders, evaluation.
+    Pipeline {
+        #[command(flatten)]
+        run: RunArgs,
+    },
     /// Print a preset's configuration as TOML (a starting point for --config).
     ShowConfig {
         #[arg(long, default_value = "lapo-resnet")]
@@ -95,6 +118,126 @@ enum Command {
     },
 }
 
+/// A run's resolved config, device and folder, shared by the stages.
+struct Stages<'a> {
+    args: &'a RunArgs,
+    config: Config,
+    device: tch::Device,
+    run: RunDir,
+}
+
+impl<'a> Stages<'a> {
+    fn open(args: &'a RunArgs) -> anyhow::Result<Self> {
+        let config = args.resolve_config()?;
+        let device = args.device.resolve()?;
+        let run = RunDir::open(
+            &args.run_dir,
+            &config,
+            args.resume,
+            args.checkpoint_every,
+            args.max_steps,
+        )?;
+        Ok(Self {
+            args,
+            config,
+            device,
+            run,
+        })
+    }
+
+    fn load(&self, split: Split, limit: Option<usize>) -> anyhow::Result<Arc<Trajectories>> {
+        let embedding_key = match &self.config.lam.target {
+            FdmTarget::Embedding(key) if split == Split::Unlabeled => Some(key.as_str()),
+            _ => None,
+        };
+        let data = Trajectories::load(&self.args.dataset, split, limit, embedding_key)?;
+        tracing::info!(
+            split = split.name(),
+            trajectories = data.episodes.len(),
+            transitions = data.num_transitions(),
+            img_size = data.img_size,
+            device = ?self.device,
+            "loaded dataset"
+        );
+        Ok(Arc::new(data))
+    }
+
+    fn context(&self, stage: &str) -> String {
+        format!("{stage} in {}", self.args.run_dir.display())
+    }
+
+    fn lam(&self) -> anyhow::Result<()> {
+        let data = self.load(Split::Unlabeled, self.args.limit_trajectories)?;
+        let summary = lam::train(&self.config, data, &self.run, self.device, &Bar::new())
+            .with_context(|| self.context("train-lam"))?;
+        println!("{}", serde_json::to_string_pretty(&summary)?);
+        Ok(())
+    }
+
+    fn bc(&self) -> anyhow::Result<()> {
+        let data = self.load(Split::Unlabeled, self.args.limit_trajectories)?;
+        let summary = bc::train(&self.config, data, &self.run, self.device, &Bar::new())
+            .with_context(|| self.context("train-bc"))?;
+        println!("{}", serde_json::to_string_pretty(&summary)?);
+        Ok(())
+    }
+
+    fn decoders(&self) -> anyhow::Result<()> {
+        let counts = &self.config.decoder.num_labeled_trajectories;
+        let most = counts.iter().copied().max().unwrap_or(0);
+        let labeled = self.load(Split::Labeled, Some(most))?;
+        if labeled.episodes.len() < most {
+            anyhow::bail!(
+                "decoder.num_labeled_trajectories asks for {most} labelled trajectories but {} has {}; collect more with --labeled or lower the counts",
+                self.args.dataset.display(),
+                labeled.episodes.len()
+            );
+        }
+        for &n in counts {
+            let summary = decoder::train(
+                &self.config,
+                labeled.clone(),
+                n,
+                &self.run,
+                self.device,
+                &Bar::new(),
+            )
+            .with_context(|| self.context("train-decoder"))?;
+            println!("{}", serde_json::to_string_pretty(&summary)?);
+        }
+        Ok(())
+    }
+
+    fn eval(&self) -> anyhow::Result<()> {
+        let file = hdf5::File::open(&self.args.dataset)
+            .with_context(|| format!("opening {}", self.args.dataset.display()))?;
+        let info = promptlam_env::dataset::read_info(&self.args.dataset, &file)?;
+        let task: promptlam_env::Task = info.task.parse()?;
+        let distractors = if self.config.general.disable_distractors {
+            DistractorSpec::None
+        } else {
+            info.distractors.parse()?
+        };
+        let setup = eval::EvalSetup {
+            task,
+            img_size: info.img_size,
+            distractors,
+            max_steps: promptlam_env::sawyer::MAX_PATH_LENGTH,
+        };
+        let mut results = Vec::new();
+        for &n in &self.config.decoder.num_labeled_trajectories {
+            let result =
+                eval::evaluate(&self.config, &setup, n, &self.run, self.device, &Bar::new())
+                    .with_context(|| self.context("eval"))?;
+            tracing::info!(labeled = n, success_rate = result.success_rate, "evaluated");
+            results.push(result);
+        }
+        self.run.write_json("eval.json", &results)?;
+        println!("{}", serde_json::to_string_pretty(&results)?);
+        Ok(())
+    }
+}
+
 fn main() -> anyhow::Result<()> {
     tracing_subscriber::fmt()
         .with_env_filter(
@@ -103,36 +246,16 @@ fn main() -> anyhow::Result<()> {
         .with_writer(std::io::stderr)
         .init();
     match Cli::parse().command {
-        Command::TrainLam { run } => {
-            let config = run.resolve_config()?;
-            let device = run.device.resolve()?;
-            let embedding_key = match &config.lam.target {
-                FdmTarget::Embedding(key) => Some(key.as_str()),
-                _ => None,
-            };
-            let data = Trajectories::load(
-                &run.dataset,
-                Split::Unlabeled,
-                run.limit_trajectories,
-                embedding_key,
-            )?;
-            tracing::info!(
-                trajectories = data.episodes.len(),
-                transitions = data.num_transitions(),
-                img_size = data.img_size,
-                ?device,
-                "loaded dataset"
-            );
-            let run_dir = RunDir::open(
-                &run.run_dir,
-                &config,
-                run.resume,
-                run.checkpoint_every,
-                run.max_steps,
-            )?;
-            let summary = lam::train(&config, Arc::new(data), &run_dir, device, &Bar::new())
-                .with_context(|| format!("training the LAM in {}", run.run_dir.display()))?;
-            println!("{}", serde_json::to_string_pretty(&summary)?);
+        Command::TrainLam { run } => Stages::open(&run)?.lam()?,
+        Command::TrainBc { run } => Stages::open(&run)?.bc()?,
+        Command::TrainDecoder { run } => Stages::open(&run)?.decoders()?,
+        Command::Eval { run } => Stages::open(&run)?.eval()?,
+        Command::Pipeline { run } => {
+            let stages = Stages::open(&run)?;
+            stages.lam()?;
+            stages.bc()?;
+            stages.decoders()?;
+            stages.eval()?;
         }
         Command::ShowConfig { preset } => print!("{}", Config::preset(preset).to_toml()?),
         Command::Doctor {

@@ -24,15 +24,72 @@ use crate::optim::{AdamW, learning_rate};
 
 /// The IDM and FDM of one architecture and target.
 pub struct LatentActionModel {
-    idm: Inverse,
+    idm: InverseModel,
     fdm: Forward,
     target: FdmTarget,
     frame_stack: usize,
 }
 
+/// The IDM alone: what the later stages use to label transitions with z.
+pub struct InverseModel(Inverse);
+
 enum Inverse {
     Resnet(Box<Idm>),
     Vit(Box<VitIdm>),
+}
+
+/// The LAPO-Trans keys of `config`.
+fn trans_config(config: &Config) -> TransConfig {
+    let lam = &config.lam;
+    TransConfig {
+        frame_stack: config.general.frame_stack as i64,
+        latent_action_dim: lam.latent_action_dim,
+        patch_size: lam.patch_size,
+        fdm_use_cross_attn: lam.fdm_use_cross_attn,
+        idm_hidden_dim: lam.idm_hidden_dim,
+        idm_num_layers: lam.idm_num_layers,
+        idm_num_heads: lam.idm_num_heads,
+        fdm_hidden_dim: lam.fdm_hidden_dim,
+        fdm_num_layers: lam.fdm_num_layers,
+        fdm_num_heads: lam.fdm_num_heads,
+        normalize_qk: lam.normalize_qk,
+        pre_norm: lam.pre_norm,
+    }
+}
+
+impl InverseModel {
+    /// Builds the IDM under `p / "idm"` (the same names as in the LAM's
+    /// checkpoint, so its weights load into it).
+    pub fn new(p: &nn::Path, config: &Config, img_size: usize) -> Result<Self, TrainerError> {
+        let lam = &config.lam;
+        let frame = FrameSize::square(img_size as i64);
+        Ok(Self(match lam.architecture {
+            LamArchitecture::Resnet => Inverse::Resnet(Box::new(Idm::new(
+                &(p / "idm"),
+                &IdmConfig {
+                    frame_stack: config.general.frame_stack as i64,
+                    latent_action_dim: lam.latent_action_dim,
+                    idm_encoder_scale: lam.idm_encoder_scale,
+                    idm_encoder_num_res_blocks: lam.idm_encoder_num_res_blocks,
+                    idm_encoder_channels: lam.idm_encoder_channels.clone(),
+                },
+                frame,
+            )?)),
+            LamArchitecture::Trans => Inverse::Vit(Box::new(VitIdm::new(
+                &(p / "idm"),
+                &trans_config(config),
+                frame,
+            )?)),
+        }))
+    }
+
+    /// z for a batch: the IDM on (stack, next).
+    pub fn latent_actions(&self, tensors: &BatchTensors) -> Result<Tensor, TrainerError> {
+        Ok(match &self.0 {
+            Inverse::Resnet(idm) => idm.forward(&tensors.stack, &tensors.next)?,
+            Inverse::Vit(idm) => idm.forward(&tensors.stack, &tensors.next)?,
+        })
+    }
 }
 
 enum Forward {
@@ -52,37 +109,8 @@ impl LatentActionModel {
     ) -> Result<Self, TrainerError> {
         let lam = &config.lam;
         let frame = FrameSize::square(img_size as i64);
-        let frame_stack = config.general.frame_stack as i64;
-        let trans = TransConfig {
-            frame_stack,
-            latent_action_dim: lam.latent_action_dim,
-            patch_size: lam.patch_size,
-            fdm_use_cross_attn: lam.fdm_use_cross_attn,
-            idm_hidden_dim: lam.idm_hidden_dim,
-            idm_num_layers: lam.idm_num_layers,
-            idm_num_heads: lam.idm_num_heads,
-            fdm_hidden_dim: lam.fdm_hidden_dim,
-            fdm_num_layers: lam.fdm_num_layers,
-            fdm_num_heads: lam.fdm_num_heads,
-            normalize_qk: lam.normalize_qk,
-            pre_norm: lam.pre_norm,
-        };
-        let idm = match lam.architecture {
-            LamArchitecture::Resnet => Inverse::Resnet(Box::new(Idm::new(
-                &(p / "idm"),
-                &IdmConfig {
-                    frame_stack,
-                    latent_action_dim: lam.latent_action_dim,
-                    idm_encoder_scale: lam.idm_encoder_scale,
-                    idm_encoder_num_res_blocks: lam.idm_encoder_num_res_blocks,
-                    idm_encoder_channels: lam.idm_encoder_channels.clone(),
-                },
-                frame,
-            )?)),
-            LamArchitecture::Trans => {
-                Inverse::Vit(Box::new(VitIdm::new(&(p / "idm"), &trans, frame)?))
-            }
-        };
+        let trans = trans_config(config);
+        let idm = InverseModel::new(p, config, img_size)?;
         let fdm = match (&lam.target, lam.architecture) {
             (FdmTarget::Embedding(key), _) => {
                 let dim = embedding_dim.ok_or_else(|| {
@@ -121,10 +149,7 @@ impl LatentActionModel {
 
     /// z for a batch: the IDM on (stack, next).
     pub fn latent_actions(&self, tensors: &BatchTensors) -> Result<Tensor, TrainerError> {
-        Ok(match &self.idm {
-            Inverse::Resnet(idm) => idm.forward(&tensors.stack, &tensors.next)?,
-            Inverse::Vit(idm) => idm.forward(&tensors.stack, &tensors.next)?,
-        })
+        self.idm.latent_actions(tensors)
     }
 
     /// The FDM loss of a batch given its z.
@@ -214,7 +239,7 @@ pub struct LamSummary {
     pub final_probe_mse: f64,
 }
 
-const CHECKPOINT: &str = "lam";
+pub const CHECKPOINT: &str = "lam";
 
 /// Trains the LAM on the unlabelled split of `dataset`, into `run`.
 pub fn train(
@@ -424,9 +449,16 @@ mod tests {
                 .steps,
             3
         );
+        let again = RunDir::open(&split, &config, false, 2, None).unwrap();
+        let err = train(&config, data.clone(), &again, Device::Cpu, &Quiet)
+            .err()
+            .unwrap();
+        assert!(err.to_string().contains("--resume"), "{err}");
+        let mut other = config.clone();
+        other.lam.learning_rate = 1.0;
         assert!(
-            RunDir::open(&split, &config, false, 2, None).is_err(),
-            "reuse needs --resume"
+            RunDir::open(&split, &other, true, 2, None).is_err(),
+            "a different config is refused"
         );
         let second = RunDir::open(&split, &config, true, 2, None).unwrap();
         assert_eq!(

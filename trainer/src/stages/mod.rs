@@ -5,6 +5,9 @@
 //! renamed into place, then `NAME.latest` (written atomically) points at it;
 //! `--resume` loads the latest one. A killed run loses at most one interval.
 
+pub mod bc;
+pub mod decoder;
+pub mod eval;
 pub mod lam;
 
 use std::io::Write;
@@ -52,8 +55,8 @@ fn io_err(path: &Path) -> impl Fn(std::io::Error) -> TrainerError + '_ {
 }
 
 impl RunDir {
-    /// Opens `root` for a run of `config`. A folder that already holds a
-    /// run is only reused with `resume`, and then only with the same config.
+    /// Opens `root` for a run of `config`: a new folder, or one holding a
+    /// run with the same config (for its later stages, or to resume).
     pub fn open(
         root: &Path,
         config: &Config,
@@ -63,16 +66,10 @@ impl RunDir {
     ) -> Result<Self, TrainerError> {
         let config_path = root.join("config.toml");
         if config_path.exists() {
-            if !resume {
-                return Err(TrainerError::Config(format!(
-                    "{} already holds a run: pass --resume to continue it, or choose another --run-dir",
-                    root.display()
-                )));
-            }
             let saved = Config::load(&config_path)?;
             if &saved != config {
                 return Err(TrainerError::Config(format!(
-                    "--resume with a different config than {}; use the same --preset/--config/--set",
+                    "{} holds a run with a different config; use the same --preset/--config/--set, or another --run-dir",
                     config_path.display()
                 )));
             }
@@ -129,8 +126,9 @@ impl RunDir {
         Ok(())
     }
 
-    /// With `--resume` and a checkpoint: loads it and returns its step;
-    /// otherwise 0.
+    /// Loads the stage's latest checkpoint and returns its step (0 when it
+    /// has none). A checkpoint without `--resume` is an error, so finished
+    /// work is never silently overwritten.
     pub fn resume_step(
         &self,
         name: &str,
@@ -138,11 +136,17 @@ impl RunDir {
     ) -> Result<usize, TrainerError> {
         let dir = self.root.join("checkpoints");
         let latest = dir.join(format!("{name}.latest"));
-        if !self.resume || !latest.exists() {
+        if !latest.exists() {
             return Ok(0);
         }
         let folder = std::fs::read_to_string(&latest).map_err(io_err(&latest))?;
         let folder = folder.trim();
+        if !self.resume {
+            return Err(TrainerError::Config(format!(
+                "stage `{name}` already has a checkpoint in {} ({folder}): pass --resume to continue it, or choose another --run-dir",
+                self.root.display()
+            )));
+        }
         let step: usize = folder
             .rsplit('-')
             .next()
@@ -159,6 +163,26 @@ impl RunDir {
         }
         tracing::info!(stage = name, step, "resumed from checkpoint");
         Ok(step)
+    }
+
+    /// Loads part `index` of stage `name`'s latest weights into `vs` (e.g.
+    /// the trained LAM for the later stages).
+    pub fn load_weights(
+        &self,
+        name: &str,
+        index: usize,
+        vs: &mut nn::VarStore,
+    ) -> Result<(), TrainerError> {
+        let dir = self.root.join("checkpoints");
+        let latest = dir.join(format!("{name}.latest"));
+        let folder = std::fs::read_to_string(&latest).map_err(|_| {
+            TrainerError::Config(format!(
+                "{} has no `{name}` checkpoint: run that stage first (or `trainer pipeline`)",
+                self.root.display()
+            ))
+        })?;
+        vs.load(dir.join(folder.trim()).join(format!("weights{index}.ot")))?;
+        Ok(())
     }
 
     /// Appends one JSON line to `metrics.jsonl`.
