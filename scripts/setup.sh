@@ -22,7 +22,7 @@ CUDA_RUNTIME="nvidia-cuda-runtime==13.0.96.*"
 CUDA_CUPTI="nvidia-cuda-cupti==13.0.85.*"
 MUJOCO_VERSION="3.17.0"
 METAWORLD_VERSION="3.1.1"
-APT_PACKAGES=(libegl1 libegl-mesa0 libgl1-mesa-dri libhdf5-dev pkg-config unzip curl)
+APT_PACKAGES=(libegl1 libegl-mesa0 libgl1-mesa-dri libhdf5-dev pkg-config fonts-dejavu-core unzip curl)
 
 log() { printf '[setup] %s\n' "$*"; }
 

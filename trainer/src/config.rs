@@ -27,6 +27,9 @@ pub struct General {
     pub seed: u64,
     pub eval_seed: u64,
     pub eval_episodes: usize,
+    /// Steps per evaluation episode (not in the paper's tables: there it is
+    /// always the env's 500-step horizon, the default).
+    pub eval_max_steps: usize,
 }
 
 impl Default for General {
@@ -38,6 +41,7 @@ impl Default for General {
             seed: 0,
             eval_seed: 0,
             eval_episodes: 50,
+            eval_max_steps: 500,
         }
     }
 }

@@ -100,6 +100,15 @@ enum Command {
         #[command(flatten)]
         run: RunArgs,
     },
+    /// IQM and 95% stratified-bootstrap CIs over tasks x seeds, as tables
+    /// (report.md, report.json) and PNG plots.
+    Report {
+        /// Run folders, or folders holding run folders.
+        #[arg(long = "runs", required = true, num_args = 1..)]
+        runs: Vec<PathBuf>,
+        #[arg(long)]
+        out: PathBuf,
+    },
     /// Print a preset's configuration as TOML (a starting point for --config).
     ShowConfig {
         #[arg(long, default_value = "lapo-resnet")]
@@ -222,7 +231,7 @@ impl<'a> Stages<'a> {
             task,
             img_size: info.img_size,
             distractors,
-            max_steps: promptlam_env::sawyer::MAX_PATH_LENGTH,
+            max_steps: self.config.general.eval_max_steps,
         };
         let mut results = Vec::new();
         for &n in &self.config.decoder.num_labeled_trajectories {
@@ -256,6 +265,12 @@ fn main() -> anyhow::Result<()> {
             stages.bc()?;
             stages.decoders()?;
             stages.eval()?;
+        }
+        Command::Report { runs, out } => {
+            let results = promptlam_trainer::report::collect_runs(&runs)?;
+            let summary = promptlam_trainer::report::write_report(&results, &out)?;
+            tracing::info!(runs = results.len(), out = %out.display(), "report written");
+            println!("{}", serde_json::to_string_pretty(&summary)?);
         }
         Command::ShowConfig { preset } => print!("{}", Config::preset(preset).to_toml()?),
         Command::Doctor {

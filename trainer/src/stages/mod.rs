@@ -208,7 +208,9 @@ impl RunDir {
             );
         }
         if let Some(file) = guard.as_mut() {
-            writeln!(file, "{line}").map_err(io_err(&path))?;
+            // One write per line, so a kill never leaves half a line joined to the next.
+            file.write_all(format!("{line}\n").as_bytes())
+                .map_err(io_err(&path))?;
         }
         Ok(())
     }
