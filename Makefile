@@ -6,7 +6,7 @@
 
 CARGO ?= cargo
 
-.PHONY: setup build build-release test demo fmt clippy
+.PHONY: setup build build-release test demo fmt clippy science
 
 setup:
 	@bash scripts/setup.sh
@@ -29,3 +29,7 @@ test: setup fmt clippy build
 
 demo: build-release
 	@bash scripts/demo.sh
+
+# The paper's Fig. 4a trend at small scale (not part of CI; ~30-60 min on 2 cores).
+science: build-release
+	@bash scripts/science_check.sh

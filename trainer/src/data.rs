@@ -23,6 +23,9 @@ pub const EMBEDDINGS_GROUP: &str = "embeddings";
 /// All trajectories of one split, concatenated.
 #[derive(Debug, Clone)]
 pub struct Trajectories {
+    /// From the dataset's attributes (none for in-memory test data).
+    pub task: Option<String>,
+    pub distractors_enabled: Option<bool>,
     pub img_size: usize,
     pub action_dim: usize,
     /// Observations (distracted, if the dataset has distractors): [N, H, W, 3].
@@ -73,6 +76,8 @@ impl Trajectories {
             ));
         }
         let mut out = Trajectories {
+            task: Some(info.task.clone()),
+            distractors_enabled: Some(info.distractors_enabled),
             img_size: info.img_size as usize,
             action_dim: promptlam_env::sawyer::ACTION_DIM,
             frames: Vec::new(),
@@ -278,6 +283,8 @@ mod tests {
         let fl = 2 * 2 * 3;
         let frames: Vec<u8> = (0..8u8).flat_map(|f| std::iter::repeat_n(f, fl)).collect();
         Trajectories {
+            task: None,
+            distractors_enabled: None,
             img_size: 2,
             action_dim: 4,
             clean: frames.iter().map(|v| v + 100).collect(),

@@ -237,13 +237,17 @@ fn invalid(path: &Path, message: impl Into<String>) -> ReportError {
 }
 
 fn read_run(dir: &Path) -> Result<RunResult, ReportError> {
-    let (method, seed) = read_config(&dir.join("config.toml"))?;
+    let (mut method, seed) = read_config(&dir.join("config.toml"))?;
     let summary_path = dir.join("lam_summary.json");
     let eval_path = dir.join("eval.json");
     let mut task = None;
     let lam = if summary_path.is_file() {
         let summary = read_summary(&summary_path)?;
         task = summary.task;
+        if summary.distractors_enabled == Some(false) {
+            // Trained on a dataset without distractors: its own row.
+            method.push_str(" (no distractors)");
+        }
         let metrics_path = dir.join("metrics.jsonl");
         if !metrics_path.is_file() {
             return Err(ReportError::Missing {
@@ -324,6 +328,8 @@ fn read_config(path: &Path) -> Result<(String, u64), ReportError> {
 /// What the report reads from `lam_summary.json`.
 struct SummaryFile {
     task: Option<String>,
+    /// Whether the training data had distractors (absent: unknown).
+    distractors_enabled: Option<bool>,
     steps: Option<u64>,
     final_probe_mse: Option<f64>,
     final_fdm_loss: Option<f64>,
@@ -375,6 +381,7 @@ fn read_summary(path: &Path) -> Result<SummaryFile, ReportError> {
     };
     Ok(SummaryFile {
         task,
+        distractors_enabled: object.get("distractors_enabled").and_then(Value::as_bool),
         steps,
         final_probe_mse: number(object, "final_probe_mse", true, path)?,
         final_fdm_loss: number(object, "final_fdm_loss", false, path)?,

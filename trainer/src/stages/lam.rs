@@ -233,6 +233,9 @@ impl BatchTensors {
 /// What `train-lam` reports.
 #[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
 pub struct LamSummary {
+    /// The dataset's task and whether its frames had distractors.
+    pub task: Option<String>,
+    pub distractors_enabled: Option<bool>,
     pub steps: usize,
     pub final_fdm_loss: f64,
     /// The action probe's MSE over the whole dataset after training.
@@ -330,6 +333,8 @@ pub fn train(
     progress.finish();
     let final_probe_mse = evaluate_probe(&model, &probe, &data, lam.batch_size, device)?;
     let summary = LamSummary {
+        task: data.task.clone(),
+        distractors_enabled: data.distractors_enabled,
         steps: step,
         final_fdm_loss: last_loss,
         final_probe_mse,
@@ -391,6 +396,8 @@ mod tests {
             }
         }
         Trajectories {
+            task: None,
+            distractors_enabled: None,
             img_size: s,
             action_dim: 4,
             clean: frames.clone(),
