@@ -1,1 +1,368 @@
 //! Model families: image + prompt to hidden states.
+//!
+//! Every family implements [`EmbedModel`]. Hidden states come back as the
+//! whole `hidden_states` tuple that transformers returns with
+//! `output_hidden_states=True`: entry 0 is the embeddings output (for CLIP
+//! after `pre_layrnorm`, the input of the first encoder layer), entry `i` the
+//! output of encoder layer `i`, and the last entry is the last layer's output
+//! BEFORE the final LayerNorm (`post_layernorm`, `final_layer_norm`,
+//! `layernorm`), which transformers applies only to `last_hidden_state`.
+//!
+//! [`load`] reads `config.json` in a model folder and picks the family by its
+//! `model_type`.
+
+pub mod clip;
+pub mod dinov2;
+mod layers;
+pub mod siglip;
+mod tokenizer;
+
+use std::collections::{BTreeSet, HashMap};
+use std::path::{Path, PathBuf};
+
+use candle_core::{DType, Device, Tensor};
+use candle_nn::VarBuilder;
+use image::DynamicImage;
+use serde::Serialize;
+
+pub use layers::Activation;
+pub use tokenizer::{TextBatch, TextPadding};
+
+use crate::preprocess::{ImageProcessor, PreprocessError, ProcessorKind};
+
+/// The `model_type`s [`load`] accepts.
+pub const SUPPORTED_MODEL_TYPES: &[&str] = &[
+    "clip",
+    "clip_vision_model",
+    "siglip",
+    "siglip_vision_model",
+    "dinov2",
+];
+
+#[derive(Debug, thiserror::Error)]
+pub enum ModelError {
+    #[error("reading {path}: {source}")]
+    Io {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("parsing {path}: {source}")]
+    Json {
+        path: PathBuf,
+        #[source]
+        source: serde_json::Error,
+    },
+    #[error("{path} has no string `model_type`")]
+    MissingModelType { path: PathBuf },
+    #[error("unsupported model_type `{found}`; supported: {}", SUPPORTED_MODEL_TYPES.join(", "))]
+    UnknownModelType { found: String },
+    #[error("invalid config {path}: {message}")]
+    Config { path: PathBuf, message: String },
+    #[error("no weights in {dir}: expected model.safetensors or model.safetensors.index.json")]
+    NoWeights { dir: PathBuf },
+    #[error("tokenizer in {dir}: {message}")]
+    Tokenizer { dir: PathBuf, message: String },
+    #[error("model `{model_type}` has no text tower")]
+    NoTextTower { model_type: String },
+    #[error("invalid input: {0}")]
+    InvalidInput(String),
+    #[error(transparent)]
+    Preprocess(#[from] PreprocessError),
+    #[error(transparent)]
+    Candle(#[from] candle_core::Error),
+}
+
+pub type Result<T> = std::result::Result<T, ModelError>;
+
+/// `(height, width)` in pixels.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+pub struct ImageSize {
+    pub height: usize,
+    pub width: usize,
+}
+
+/// What a text tower takes and gives.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize)]
+pub struct TextTowerInfo {
+    pub hidden_size: usize,
+    /// Length of the text tower's `hidden_states` (layers + 1).
+    pub num_hidden_states: usize,
+    /// Prompts are truncated to this many tokens (`max_position_embeddings`).
+    pub max_length: usize,
+    pub padding: TextPadding,
+}
+
+/// What a loaded model is, for `/info` and for request validation.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize)]
+pub struct ModelInfo {
+    /// `model_type` from `config.json`, as written there.
+    pub model_type: String,
+    /// Width of the vision tower's hidden states.
+    pub hidden_size: usize,
+    /// Length of the vision tower's `hidden_states` (layers + 1): valid
+    /// `layer` values are `-num_hidden_states..num_hidden_states`.
+    pub num_hidden_states: usize,
+    /// Size of the pixel values [`EmbedModel::preprocess`] produces.
+    pub image_size: ImageSize,
+    /// Tokens per image in the vision hidden states.
+    pub num_image_tokens: usize,
+    pub has_text_tower: bool,
+    /// Present exactly when `has_text_tower`.
+    pub text: Option<TextTowerInfo>,
+    /// Whether the model can produce a greedy answer (`source: generated`).
+    pub can_generate: bool,
+}
+
+/// One loaded model of any family. Shared between the preprocessing pool and
+/// the inference thread.
+pub trait EmbedModel: Send + Sync {
+    fn info(&self) -> &ModelInfo;
+
+    /// The family's HF image processor: `[3, H, W]` `f32` on the CPU, with
+    /// `(H, W)` = `info().image_size`.
+    fn preprocess(&self, image: &DynamicImage) -> Result<Tensor>;
+
+    /// Every entry of the vision tower's `hidden_states` for `pixel_values`
+    /// `[B, 3, H, W]` (any device and float dtype): `num_hidden_states`
+    /// tensors `[B, T, D]` on the model's device, in the model's dtype.
+    fn vision_hidden_states(&self, pixel_values: &Tensor) -> Result<Vec<Tensor>>;
+
+    /// Tokenise prompts for the text tower, truncated and padded as the family
+    /// is used in transformers (see [`TextPadding`]). Tensors are on the CPU.
+    fn tokenize(&self, prompts: &[&str]) -> Result<TextBatch> {
+        let _ = prompts;
+        Err(no_text_tower(self.info()))
+    }
+
+    /// Every entry of the text tower's `hidden_states` for `input_ids` and
+    /// `attention_mask` `[B, L]` (integer; mask 1 = token, 0 = padding):
+    /// tensors `[B, L, D]` on the model's device, in the model's dtype.
+    fn text_hidden_states(
+        &self,
+        input_ids: &Tensor,
+        attention_mask: &Tensor,
+    ) -> Result<Vec<Tensor>> {
+        let _ = (input_ids, attention_mask);
+        Err(no_text_tower(self.info()))
+    }
+}
+
+pub(crate) fn no_text_tower(info: &ModelInfo) -> ModelError {
+    ModelError::NoTextTower {
+        model_type: info.model_type.clone(),
+    }
+}
+
+/// Load the model in `dir` (`config.json`, `model.safetensors` or a sharded
+/// `model.safetensors.index.json`, `preprocessor_config.json`, and for text
+/// towers `tokenizer.json` + `tokenizer_config.json`).
+pub fn load(dir: &Path, device: &Device, dtype: DType) -> Result<Box<dyn EmbedModel>> {
+    let config_path = dir.join("config.json");
+    let config = read_json(&config_path)?;
+    let model_type = config
+        .get("model_type")
+        .and_then(|v| v.as_str())
+        .ok_or_else(|| ModelError::MissingModelType {
+            path: config_path.clone(),
+        })?;
+    Ok(match model_type {
+        "clip" | "clip_vision_model" => Box::new(clip::Clip::load(dir, &config, device, dtype)?),
+        "siglip" | "siglip_vision_model" => {
+            Box::new(siglip::Siglip::load(dir, &config, device, dtype)?)
+        }
+        "dinov2" => Box::new(dinov2::Dinov2::load(dir, &config, device, dtype)?),
+        other => {
+            return Err(ModelError::UnknownModelType {
+                found: other.to_string(),
+            });
+        }
+    })
+}
+
+pub(crate) fn read_json(path: &Path) -> Result<serde_json::Value> {
+    let text = std::fs::read_to_string(path).map_err(|source| ModelError::Io {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    serde_json::from_str(&text).map_err(|source| ModelError::Json {
+        path: path.to_path_buf(),
+        source,
+    })
+}
+
+/// Deserialise one (sub-)config, filling HF's defaults for absent keys.
+pub(crate) fn parse_config<T: serde::de::DeserializeOwned>(
+    value: serde_json::Value,
+    path: &Path,
+) -> Result<T> {
+    serde_json::from_value(value).map_err(|source| ModelError::Json {
+        path: path.to_path_buf(),
+        source,
+    })
+}
+
+/// The safetensors files of a checkpoint: `model.safetensors`, or every
+/// shard named in `model.safetensors.index.json`.
+fn weight_files(dir: &Path) -> Result<Vec<PathBuf>> {
+    let single = dir.join("model.safetensors");
+    if single.is_file() {
+        return Ok(vec![single]);
+    }
+    let index_path = dir.join("model.safetensors.index.json");
+    if !index_path.is_file() {
+        return Err(ModelError::NoWeights {
+            dir: dir.to_path_buf(),
+        });
+    }
+    let index = read_json(&index_path)?;
+    let map = index
+        .get("weight_map")
+        .and_then(|m| m.as_object())
+        .ok_or_else(|| ModelError::Config {
+            path: index_path.clone(),
+            message: "no `weight_map` object".into(),
+        })?;
+    let mut files = BTreeSet::new();
+    for (name, file) in map {
+        let file = file.as_str().ok_or_else(|| ModelError::Config {
+            path: index_path.clone(),
+            message: format!("weight_map entry `{name}` is not a file name"),
+        })?;
+        files.insert(dir.join(file));
+    }
+    Ok(files.into_iter().collect())
+}
+
+/// All tensors of a checkpoint, read into memory, behind a `VarBuilder` that
+/// converts each to `dtype` on `device` when a layer asks for it.
+pub(crate) fn load_weights(
+    dir: &Path,
+    device: &Device,
+    dtype: DType,
+) -> Result<VarBuilder<'static>> {
+    let mut tensors = HashMap::new();
+    for file in weight_files(dir)? {
+        let part = candle_core::safetensors::load(&file, &Device::Cpu).map_err(|e| {
+            ModelError::Config {
+                path: file.clone(),
+                message: e.to_string(),
+            }
+        })?;
+        tensors.extend(part);
+    }
+    Ok(VarBuilder::from_tensors(tensors, dtype, device))
+}
+
+/// `preprocessor_config.json` of `dir`, which must produce one fixed size.
+pub(crate) fn load_processor(
+    dir: &Path,
+    kind: ProcessorKind,
+) -> Result<(ImageProcessor, ImageSize)> {
+    let path = dir.join("preprocessor_config.json");
+    let processor = ImageProcessor::from_file(&path, kind)?;
+    let (height, width) = processor.output_size().ok_or_else(|| ModelError::Config {
+        path,
+        message: "the processor's output size depends on the image (shortest-edge resize, no center crop)".into(),
+    })?;
+    let size = ImageSize {
+        height: height as usize,
+        width: width as usize,
+    };
+    Ok((processor, size))
+}
+
+/// Move pixel values to the model and check their shape.
+pub(crate) fn prepare_pixels(
+    pixel_values: &Tensor,
+    size: ImageSize,
+    device: &Device,
+    dtype: DType,
+) -> Result<Tensor> {
+    match pixel_values.dims() {
+        &[b, 3, h, w] if b > 0 && h == size.height && w == size.width => {
+            Ok(pixel_values.to_device(device)?.to_dtype(dtype)?)
+        }
+        dims => Err(ModelError::InvalidInput(format!(
+            "pixel_values must be [B>0, 3, {}, {}], got {dims:?}",
+            size.height, size.width
+        ))),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn temp_dir(name: &str) -> PathBuf {
+        let dir =
+            std::env::temp_dir().join(format!("embed-server-models-{name}-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        dir
+    }
+
+    #[test]
+    fn unknown_model_type_names_the_supported_ones() {
+        let dir = temp_dir("unknown");
+        std::fs::write(dir.join("config.json"), r#"{"model_type": "llama"}"#).unwrap();
+        let err = load(&dir, &Device::Cpu, DType::F32)
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(err.contains("`llama`"), "{err}");
+        for t in SUPPORTED_MODEL_TYPES {
+            assert!(err.contains(t), "{err}");
+        }
+        std::fs::write(dir.join("config.json"), r#"{"hidden_size": 3}"#).unwrap();
+        let err = load(&dir, &Device::Cpu, DType::F32).err().unwrap();
+        assert!(matches!(err, ModelError::MissingModelType { .. }), "{err}");
+        std::fs::remove_dir_all(&dir).unwrap();
+        let err = load(&dir, &Device::Cpu, DType::F32).err().unwrap();
+        assert!(matches!(err, ModelError::Io { .. }), "{err}");
+    }
+
+    #[test]
+    fn missing_weights_are_a_clear_error() {
+        let dir = temp_dir("noweights");
+        assert!(matches!(
+            weight_files(&dir),
+            Err(ModelError::NoWeights { .. })
+        ));
+        std::fs::write(
+            dir.join("model.safetensors.index.json"),
+            r#"{"weight_map": {"a": "model-00002-of-00002.safetensors", "b": "model-00001-of-00002.safetensors", "c": "model-00001-of-00002.safetensors"}}"#,
+        )
+        .unwrap();
+        let files = weight_files(&dir).unwrap();
+        assert_eq!(
+            files,
+            vec![
+                dir.join("model-00001-of-00002.safetensors"),
+                dir.join("model-00002-of-00002.safetensors")
+            ]
+        );
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn pixel_shapes_are_checked() {
+        let size = ImageSize {
+            height: 4,
+            width: 6,
+        };
+        let ok = Tensor::zeros((2, 3, 4, 6), DType::F32, &Device::Cpu).unwrap();
+        assert!(prepare_pixels(&ok, size, &Device::Cpu, DType::F32).is_ok());
+        for dims in [
+            vec![3, 4, 6],
+            vec![2, 3, 6, 4],
+            vec![2, 1, 4, 6],
+            vec![0, 3, 4, 6],
+        ] {
+            let t = Tensor::zeros(dims.as_slice(), DType::F32, &Device::Cpu).unwrap();
+            assert!(matches!(
+                prepare_pixels(&t, size, &Device::Cpu, DType::F32),
+                Err(ModelError::InvalidInput(_))
+            ));
+        }
+    }
+}

@@ -1,0 +1,441 @@
+//! DINOv2 (`model_type` `dinov2`), as `transformers.models.dinov2`.
+//!
+//! Patch conv + class token + position embeddings (hidden state 0), then
+//! pre-norm layers whose attention and MLP branches are each scaled by a
+//! learned layer scale before the residual. The final `layernorm` acts on
+//! `last_hidden_state` only and is not part of the hidden states.
+//!
+//! The position embeddings are trained on the `image_size` grid (518 / 14 =
+//! 37x37 for the hub checkpoints) while the image processor crops to 224
+//! (16x16): as transformers does, they are resized with PyTorch's bicubic
+//! `interpolate(size=(h, w), mode="bicubic", align_corners=False)` in `f32`
+//! unless the grids match and the image is square. Inputs always have the
+//! processor's size, so this is done once, at load.
+//!
+//! Tensor names are those of the hub checkpoints (and of transformers 5's
+//! `save_pretrained`): `attention.attention.{query,key,value}`,
+//! `attention.output.dense`, `layer_scale{1,2}.lambda1`, `mlp.fc{1,2}` or, for
+//! the SwiGLU variant, `mlp.weights_in` / `mlp.weights_out`.
+
+use std::path::Path;
+
+use candle_core::{D, DType, Device, Module, Tensor};
+use candle_nn::{LayerNorm, Linear, VarBuilder};
+use image::DynamicImage;
+use serde::Deserialize;
+
+use super::layers::{Activation, Attention, PatchEmbed};
+use super::{
+    EmbedModel, ModelError, ModelInfo, Result, load_processor, load_weights, parse_config,
+    prepare_pixels,
+};
+use crate::preprocess::{ImageProcessor, ProcessorKind};
+
+/// An `int` or an `[h, w]` pair, as transformers allows for sizes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(untagged)]
+pub enum IntOrPair {
+    Int(usize),
+    Pair([usize; 2]),
+}
+
+impl IntOrPair {
+    /// `(height, width)`.
+    pub fn pair(self) -> (usize, usize) {
+        match self {
+            Self::Int(n) => (n, n),
+            Self::Pair([h, w]) => (h, w),
+        }
+    }
+}
+
+/// `Dinov2Config`, with transformers' defaults.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(default)]
+pub struct Dinov2Config {
+    pub hidden_size: usize,
+    pub num_hidden_layers: usize,
+    pub num_attention_heads: usize,
+    pub head_dim: Option<usize>,
+    pub mlp_ratio: f64,
+    pub hidden_act: Activation,
+    pub layer_norm_eps: f64,
+    pub image_size: IntOrPair,
+    pub patch_size: IntOrPair,
+    pub num_channels: usize,
+    pub qkv_bias: bool,
+    pub use_swiglu_ffn: bool,
+}
+
+impl Default for Dinov2Config {
+    fn default() -> Self {
+        Self {
+            hidden_size: 768,
+            num_hidden_layers: 12,
+            num_attention_heads: 12,
+            head_dim: None,
+            mlp_ratio: 4.0,
+            hidden_act: Activation::Gelu,
+            layer_norm_eps: 1e-6,
+            image_size: IntOrPair::Int(224),
+            patch_size: IntOrPair::Int(14),
+            num_channels: 3,
+            qkv_bias: true,
+            use_swiglu_ffn: false,
+        }
+    }
+}
+
+impl Dinov2Config {
+    /// `int(hidden_size * mlp_ratio)`, the MLP width.
+    fn mlp_hidden(&self) -> usize {
+        (self.hidden_size as f64 * self.mlp_ratio) as usize
+    }
+
+    /// SwiGLU keeps two thirds of the MLP width, rounded up to a multiple of 8.
+    fn swiglu_hidden(&self) -> usize {
+        ((self.mlp_hidden() as f64 * 2.0 / 3.0) as usize).div_ceil(8) * 8
+    }
+}
+
+enum Mlp {
+    Gelu {
+        fc1: Linear,
+        fc2: Linear,
+        act: Activation,
+    },
+    SwiGlu {
+        weights_in: Linear,
+        weights_out: Linear,
+        hidden: usize,
+    },
+}
+
+impl Mlp {
+    fn load(vb: VarBuilder, c: &Dinov2Config) -> candle_core::Result<Self> {
+        let d = c.hidden_size;
+        Ok(if c.use_swiglu_ffn {
+            let hidden = c.swiglu_hidden();
+            Self::SwiGlu {
+                weights_in: candle_nn::linear(d, 2 * hidden, vb.pp("weights_in"))?,
+                weights_out: candle_nn::linear(hidden, d, vb.pp("weights_out"))?,
+                hidden,
+            }
+        } else {
+            let hidden = c.mlp_hidden();
+            Self::Gelu {
+                fc1: candle_nn::linear(d, hidden, vb.pp("fc1"))?,
+                fc2: candle_nn::linear(hidden, d, vb.pp("fc2"))?,
+                act: c.hidden_act,
+            }
+        })
+    }
+
+    fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        match self {
+            Self::Gelu { fc1, fc2, act } => fc2.forward(&act.forward(&fc1.forward(x)?)?),
+            Self::SwiGlu {
+                weights_in,
+                weights_out,
+                hidden,
+            } => {
+                let h = weights_in.forward(x)?;
+                let gate = h.narrow(D::Minus1, 0, *hidden)?;
+                let up = h.narrow(D::Minus1, *hidden, *hidden)?;
+                weights_out.forward(&(gate.silu()? * up)?)
+            }
+        }
+    }
+}
+
+struct Layer {
+    norm1: LayerNorm,
+    attention: Attention,
+    lambda1: Tensor,
+    norm2: LayerNorm,
+    mlp: Mlp,
+    lambda2: Tensor,
+}
+
+impl Layer {
+    fn load(vb: VarBuilder, c: &Dinov2Config) -> candle_core::Result<Self> {
+        let d = c.hidden_size;
+        let heads = c.num_attention_heads;
+        let head_dim = match c.head_dim {
+            Some(h) => h,
+            None if heads > 0 && d.is_multiple_of(heads) => d / heads,
+            None => candle_core::bail!(
+                "hidden_size {d} is not a multiple of num_attention_heads {heads}"
+            ),
+        };
+        let inner = heads * head_dim;
+        let attn = vb.pp("attention.attention");
+        let proj = |name: &str| candle_nn::linear_b(d, inner, c.qkv_bias, attn.pp(name));
+        let attention = Attention::new(
+            proj("query")?,
+            proj("key")?,
+            proj("value")?,
+            candle_nn::linear(inner, d, vb.pp("attention.output.dense"))?,
+            heads,
+            head_dim,
+        );
+        Ok(Self {
+            norm1: candle_nn::layer_norm(d, c.layer_norm_eps, vb.pp("norm1"))?,
+            attention,
+            lambda1: vb.get(d, "layer_scale1.lambda1")?,
+            norm2: candle_nn::layer_norm(d, c.layer_norm_eps, vb.pp("norm2"))?,
+            mlp: Mlp::load(vb.pp("mlp"), c)?,
+            lambda2: vb.get(d, "layer_scale2.lambda1")?,
+        })
+    }
+
+    fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        let h = self.attention.forward(&self.norm1.forward(x)?, None)?;
+        let x = (h.broadcast_mul(&self.lambda1)? + x)?;
+        let h = self.mlp.forward(&self.norm2.forward(&x)?)?;
+        h.broadcast_mul(&self.lambda2)? + x
+    }
+}
+
+/// PyTorch's bicubic resampling weights along one axis, as a dense
+/// `[out_size, in_size]` matrix: `upsample_bicubic2d` with
+/// `align_corners=False` and no scale factor (cubic convolution with
+/// A = -0.75, source index `scale * (i + 0.5) - 0.5` with `scale = in / out`,
+/// taps clamped to the border), all in `f32` as PyTorch's CPU kernel does.
+fn bicubic_matrix(in_size: usize, out_size: usize) -> Vec<f32> {
+    const A: f32 = -0.75;
+    let conv1 = |x: f32| ((A + 2.0) * x - (A + 3.0)) * x * x + 1.0;
+    let conv2 = |x: f32| ((A * x - 5.0 * A) * x + 8.0 * A) * x - 4.0 * A;
+    let scale = in_size as f32 / out_size as f32;
+    let last = in_size as i64 - 1;
+    let mut m = vec![0f32; out_size * in_size];
+    for o in 0..out_size {
+        let real = scale * (o as f32 + 0.5) - 0.5;
+        let index = (real.floor() as i64).min(last);
+        let t = (real - index as f32).clamp(0.0, 1.0);
+        let weights = [conv2(t + 1.0), conv1(t), conv1(1.0 - t), conv2(2.0 - t)];
+        for (j, w) in weights.into_iter().enumerate() {
+            let i = (index - 1 + j as i64).clamp(0, last) as usize;
+            m[o * in_size + i] += w;
+        }
+    }
+    m
+}
+
+/// transformers' `Dinov2Embeddings.interpolate_pos_encoding` for an image of
+/// `pixels` `(height, width)` cut into a `grid` of patches: `[1, 1 + gh·gw, D]`.
+fn interpolate_positions(
+    position_embeddings: &Tensor,
+    grid: (usize, usize),
+    pixels: (usize, usize),
+) -> candle_core::Result<Tensor> {
+    let (_, n, d) = position_embeddings.dims3()?;
+    let num_positions = n - 1;
+    let (gh, gw) = grid;
+    if gh * gw == num_positions && pixels.0 == pixels.1 {
+        return Ok(position_embeddings.clone());
+    }
+    let side = (num_positions as f64).sqrt() as usize;
+    if side * side != num_positions {
+        candle_core::bail!("{num_positions} position embeddings do not form a square grid");
+    }
+    let dtype = position_embeddings.dtype();
+    let dev = position_embeddings.device();
+    let class_pos = position_embeddings.narrow(1, 0, 1)?;
+    let patch_pos = position_embeddings
+        .narrow(1, 1, num_positions)?
+        .to_dtype(DType::F32)?
+        .reshape((side, side, d))?;
+    let wx = Tensor::from_vec(bicubic_matrix(side, gw), (gw, side), dev)?;
+    let wy = Tensor::from_vec(bicubic_matrix(side, gh), (gh, side), dev)?;
+    // Along the width first (PyTorch's inner loop), then the height.
+    let rows = wx.broadcast_matmul(&patch_pos)?;
+    let resized = wy
+        .matmul(&rows.reshape((side, gw * d))?)?
+        .reshape((1, gh * gw, d))?
+        .to_dtype(dtype)?;
+    Tensor::cat(&[&class_pos, &resized], 1)
+}
+
+/// A loaded DINOv2 backbone.
+pub struct Dinov2 {
+    info: ModelInfo,
+    processor: ImageProcessor,
+    patch_embeddings: PatchEmbed,
+    cls_token: Tensor,
+    /// Already resized to the processor's output grid.
+    position_embeddings: Tensor,
+    layers: Vec<Layer>,
+    device: Device,
+    dtype: DType,
+}
+
+impl Dinov2 {
+    pub fn load(
+        dir: &Path,
+        config: &serde_json::Value,
+        device: &Device,
+        dtype: DType,
+    ) -> Result<Self> {
+        let config_path = dir.join("config.json");
+        let c: Dinov2Config = parse_config(config.clone(), &config_path)?;
+        let (img_h, img_w) = c.image_size.pair();
+        let (ph, pw) = c.patch_size.pair();
+        if ph == 0 || pw == 0 {
+            return Err(ModelError::Config {
+                path: config_path,
+                message: "patch_size must be positive".into(),
+            });
+        }
+        let (processor, image_size) = load_processor(dir, ProcessorKind::Bit)?;
+        let grid = (image_size.height / ph, image_size.width / pw);
+        if grid.0 == 0 || grid.1 == 0 {
+            return Err(ModelError::Config {
+                path: config_path,
+                message: format!(
+                    "{}x{} images hold no {ph}x{pw} patch",
+                    image_size.height, image_size.width
+                ),
+            });
+        }
+
+        let vb = load_weights(dir, device, dtype)?;
+        let d = c.hidden_size;
+        let emb = vb.pp("embeddings");
+        let num_positions = (img_h / ph) * (img_w / pw) + 1;
+        let position_embeddings = interpolate_positions(
+            &emb.get((1, num_positions, d), "position_embeddings")?,
+            grid,
+            (image_size.height, image_size.width),
+        )?;
+        let layers = (0..c.num_hidden_layers)
+            .map(|i| Layer::load(vb.pp("encoder.layer").pp(i), &c))
+            .collect::<candle_core::Result<Vec<_>>>()?;
+        let info = ModelInfo {
+            model_type: "dinov2".into(),
+            hidden_size: d,
+            num_hidden_states: c.num_hidden_layers + 1,
+            image_size,
+            num_image_tokens: grid.0 * grid.1 + 1,
+            has_text_tower: false,
+            text: None,
+            can_generate: false,
+        };
+        Ok(Self {
+            info,
+            processor,
+            patch_embeddings: PatchEmbed::load(
+                emb.pp("patch_embeddings.projection"),
+                c.num_channels,
+                d,
+                (ph, pw),
+                true,
+            )?,
+            cls_token: emb.get((1, 1, d), "cls_token")?,
+            position_embeddings,
+            layers,
+            device: device.clone(),
+            dtype,
+        })
+    }
+}
+
+impl EmbedModel for Dinov2 {
+    fn info(&self) -> &ModelInfo {
+        &self.info
+    }
+
+    fn preprocess(&self, image: &DynamicImage) -> Result<Tensor> {
+        Ok(self.processor.preprocess(image)?)
+    }
+
+    fn vision_hidden_states(&self, pixel_values: &Tensor) -> Result<Vec<Tensor>> {
+        let px = prepare_pixels(pixel_values, self.info.image_size, &self.device, self.dtype)?;
+        let patches = self.patch_embeddings.forward(&px)?;
+        let (b, _, d) = patches.dims3()?;
+        let cls = self.cls_token.broadcast_as((b, 1, d))?;
+        let x = Tensor::cat(&[&cls, &patches], 1)?.broadcast_add(&self.position_embeddings)?;
+        let mut states = Vec::with_capacity(self.layers.len() + 1);
+        states.push(x);
+        for layer in &self.layers {
+            let next = layer.forward(&states[states.len() - 1])?;
+            states.push(next);
+        }
+        Ok(states)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn bicubic_weights_match_torch() {
+        // F.interpolate(torch.eye(n).reshape(1, n, 1, n), size=(1, m),
+        // mode="bicubic", align_corners=False): the weights of n -> m.
+        let cases: [(usize, usize, &[f32]); 2] = [
+            (
+                5,
+                4,
+                &[
+                    0.895_507_8,
+                    0.114_746_09,
+                    -0.010_253_906,
+                    0.0,
+                    0.0, //
+                    -0.109_863_28,
+                    0.749_511_7,
+                    0.426_269_53,
+                    -0.065_917_97,
+                    0.0, //
+                    0.0,
+                    -0.065_917_97,
+                    0.426_269_53,
+                    0.749_511_7,
+                    -0.109_863_28, //
+                    0.0,
+                    0.0,
+                    -0.010_253_906,
+                    0.114_746_09,
+                    0.895_507_8,
+                ],
+            ),
+            (
+                2,
+                3,
+                &[
+                    1.086_805_8,
+                    -0.086_805_58,
+                    0.5,
+                    0.5,
+                    -0.086_805_34,
+                    1.086_805_5,
+                ],
+            ),
+        ];
+        for (n, m, want) in cases {
+            let got = bicubic_matrix(n, m);
+            for (g, w) in got.iter().zip(want) {
+                // Within a couple of f32 ulps: PyTorch's vectorised loop may
+                // round a product or sum differently.
+                assert!((g - w).abs() < 1e-6, "{n}->{m}: {got:?} vs {want:?}");
+            }
+        }
+    }
+
+    #[test]
+    fn config_defaults_and_mlp_widths() {
+        let c: Dinov2Config = serde_json::from_str(
+            r#"{"hidden_size": 32, "patch_size": [8, 8], "use_swiglu_ffn": true}"#,
+        )
+        .unwrap();
+        assert_eq!(c.patch_size.pair(), (8, 8));
+        assert_eq!(c.image_size, IntOrPair::Int(224));
+        assert_eq!(c.mlp_hidden(), 128);
+        assert_eq!(c.swiglu_hidden(), 88);
+        // dinov2-giant: hidden 1536, mlp_ratio 4 -> 4096.
+        let g: Dinov2Config =
+            serde_json::from_str(r#"{"hidden_size": 1536, "use_swiglu_ffn": true}"#).unwrap();
+        assert_eq!(g.swiglu_hidden(), 4096);
+    }
+}

@@ -1,0 +1,362 @@
+//! Building blocks shared by the families: activations, multi-head
+//! attention, the pre-norm encoder layer of CLIP and SigLIP, patch embeddings
+//! and attention masks.
+
+use candle_core::{DType, Module, Tensor};
+use candle_nn::{LayerNorm, Linear, VarBuilder};
+use serde::Deserialize;
+
+/// HF's `hidden_act` names (`ACT2FN`) for the activations these families use.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+pub enum Activation {
+    /// `gelu`: the exact, erf-based GELU.
+    #[serde(rename = "gelu")]
+    Gelu,
+    /// `gelu_pytorch_tanh` / `gelu_new` / `gelu_fast`: the tanh approximation.
+    #[serde(rename = "gelu_pytorch_tanh", alias = "gelu_new", alias = "gelu_fast")]
+    GeluTanh,
+    /// `quick_gelu`: `x * sigmoid(1.702 x)`.
+    #[serde(rename = "quick_gelu")]
+    QuickGelu,
+    #[serde(rename = "relu")]
+    Relu,
+    #[serde(rename = "silu", alias = "swish")]
+    Silu,
+}
+
+impl Activation {
+    pub fn forward(self, xs: &Tensor) -> candle_core::Result<Tensor> {
+        match self {
+            Self::Gelu => xs.gelu_erf(),
+            Self::GeluTanh => xs.gelu(),
+            Self::QuickGelu => xs * candle_nn::ops::sigmoid(&(xs * 1.702)?)?,
+            Self::Relu => xs.relu(),
+            Self::Silu => xs.silu(),
+        }
+    }
+}
+
+/// Multi-head self-attention as transformers' eager implementation computes
+/// it: `softmax(q kᵀ · scale + mask) v`, the softmax in `f32`.
+pub(crate) struct Attention {
+    q: Linear,
+    k: Linear,
+    v: Linear,
+    out: Linear,
+    num_heads: usize,
+    head_dim: usize,
+}
+
+impl Attention {
+    pub fn new(
+        q: Linear,
+        k: Linear,
+        v: Linear,
+        out: Linear,
+        num_heads: usize,
+        head_dim: usize,
+    ) -> Self {
+        Self {
+            q,
+            k,
+            v,
+            out,
+            num_heads,
+            head_dim,
+        }
+    }
+
+    /// `x` `[B, T, D]`; `mask` additive, broadcastable to `[B, heads, T, T]`.
+    pub fn forward(&self, x: &Tensor, mask: Option<&Tensor>) -> candle_core::Result<Tensor> {
+        let (b, t, _) = x.dims3()?;
+        let heads = |y: Tensor| {
+            y.reshape((b, t, self.num_heads, self.head_dim))?
+                .transpose(1, 2)?
+                .contiguous()
+        };
+        let q = heads(self.q.forward(x)?)?;
+        let k = heads(self.k.forward(x)?)?;
+        let v = heads(self.v.forward(x)?)?;
+        let scale = (self.head_dim as f64).powf(-0.5);
+        let scores = (q.matmul(&k.t()?)? * scale)?;
+        let dtype = scores.dtype();
+        let mut scores = scores.to_dtype(DType::F32)?;
+        if let Some(mask) = mask {
+            scores = scores.broadcast_add(mask)?;
+        }
+        let probs = candle_nn::ops::softmax_last_dim(&scores)?.to_dtype(dtype)?;
+        let ctx =
+            probs
+                .matmul(&v)?
+                .transpose(1, 2)?
+                .reshape((b, t, self.num_heads * self.head_dim))?;
+        self.out.forward(&ctx)
+    }
+}
+
+/// The sizes CLIP and SigLIP towers share.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct EncoderDims {
+    pub hidden_size: usize,
+    pub intermediate_size: usize,
+    pub num_attention_heads: usize,
+    pub layer_norm_eps: f64,
+    pub hidden_act: Activation,
+}
+
+/// CLIP's / SigLIP's encoder layer: pre-norm attention and MLP, each with a
+/// residual. Tensor names: `layer_norm1`, `self_attn.{q,k,v,out}_proj`,
+/// `layer_norm2`, `mlp.fc1`, `mlp.fc2`.
+pub(crate) struct EncoderLayer {
+    layer_norm1: LayerNorm,
+    self_attn: Attention,
+    layer_norm2: LayerNorm,
+    fc1: Linear,
+    fc2: Linear,
+    act: Activation,
+}
+
+impl EncoderLayer {
+    pub fn load(vb: VarBuilder, dims: EncoderDims) -> candle_core::Result<Self> {
+        let d = dims.hidden_size;
+        if dims.num_attention_heads == 0 || !d.is_multiple_of(dims.num_attention_heads) {
+            candle_core::bail!(
+                "hidden_size {d} is not a multiple of num_attention_heads {}",
+                dims.num_attention_heads
+            );
+        }
+        let attn = vb.pp("self_attn");
+        let self_attn = Attention::new(
+            candle_nn::linear(d, d, attn.pp("q_proj"))?,
+            candle_nn::linear(d, d, attn.pp("k_proj"))?,
+            candle_nn::linear(d, d, attn.pp("v_proj"))?,
+            candle_nn::linear(d, d, attn.pp("out_proj"))?,
+            dims.num_attention_heads,
+            d / dims.num_attention_heads,
+        );
+        Ok(Self {
+            layer_norm1: candle_nn::layer_norm(d, dims.layer_norm_eps, vb.pp("layer_norm1"))?,
+            self_attn,
+            layer_norm2: candle_nn::layer_norm(d, dims.layer_norm_eps, vb.pp("layer_norm2"))?,
+            fc1: candle_nn::linear(d, dims.intermediate_size, vb.pp("mlp.fc1"))?,
+            fc2: candle_nn::linear(dims.intermediate_size, d, vb.pp("mlp.fc2"))?,
+            act: dims.hidden_act,
+        })
+    }
+
+    pub fn forward(&self, x: &Tensor, mask: Option<&Tensor>) -> candle_core::Result<Tensor> {
+        let h = self
+            .self_attn
+            .forward(&self.layer_norm1.forward(x)?, mask)?;
+        let x = (x + h)?;
+        let h = self.layer_norm2.forward(&x)?;
+        let h = self
+            .fc2
+            .forward(&self.act.forward(&self.fc1.forward(&h)?)?)?;
+        x + h
+    }
+}
+
+/// `encoder.layers.{i}` for `i < n`.
+pub(crate) fn load_encoder(
+    vb: VarBuilder,
+    n: usize,
+    dims: EncoderDims,
+) -> candle_core::Result<Vec<EncoderLayer>> {
+    let vb = vb.pp("encoder.layers");
+    (0..n).map(|i| EncoderLayer::load(vb.pp(i), dims)).collect()
+}
+
+/// `[first, layer_1(first), layer_2(..), ...]`: transformers' hidden_states.
+pub(crate) fn run_encoder(
+    layers: &[EncoderLayer],
+    first: Tensor,
+    mask: Option<&Tensor>,
+) -> candle_core::Result<Vec<Tensor>> {
+    let mut states = Vec::with_capacity(layers.len() + 1);
+    states.push(first);
+    for layer in layers {
+        let next = layer.forward(&states[states.len() - 1], mask)?;
+        states.push(next);
+    }
+    Ok(states)
+}
+
+/// A `Conv2d` whose stride equals its kernel, as a matmul over flattened
+/// patches: `[B, C, H, W]` to `[B, (H/ph)·(W/pw), D]` in row-major patch
+/// order, like `conv(x).flatten(2).transpose(1, 2)`. Rows and columns beyond
+/// the last whole patch are dropped, as the convolution does.
+pub(crate) struct PatchEmbed {
+    proj: Linear,
+    channels: usize,
+    patch: (usize, usize),
+}
+
+impl PatchEmbed {
+    /// `weight` `[D, C, ph, pw]` (plus `bias` `[D]` when `bias`).
+    pub fn load(
+        vb: VarBuilder,
+        channels: usize,
+        hidden: usize,
+        patch: (usize, usize),
+        bias: bool,
+    ) -> candle_core::Result<Self> {
+        let (ph, pw) = patch;
+        let weight = vb
+            .get((hidden, channels, ph, pw), "weight")?
+            .reshape((hidden, channels * ph * pw))?;
+        let bias = if bias {
+            Some(vb.get(hidden, "bias")?)
+        } else {
+            None
+        };
+        Ok(Self {
+            proj: Linear::new(weight, bias),
+            channels,
+            patch,
+        })
+    }
+
+    pub fn forward(&self, pixels: &Tensor) -> candle_core::Result<Tensor> {
+        let (b, _, h, w) = pixels.dims4()?;
+        let (ph, pw) = self.patch;
+        let (gh, gw) = (h / ph, w / pw);
+        let x = pixels
+            .narrow(2, 0, gh * ph)?
+            .narrow(3, 0, gw * pw)?
+            .reshape((b, self.channels, gh, ph, gw, pw))?
+            .permute((0, 2, 4, 1, 3, 5))?
+            .contiguous()?
+            .reshape((b, gh * gw, self.channels * ph * pw))?;
+        self.proj.forward(&x)
+    }
+}
+
+/// transformers' `(1 - mask) * min` additive mask, `f32` `[B, 1, Lq, L]`:
+/// 0 where a query may attend a key, `f32::MIN` elsewhere. `keep` is the
+/// `[B, L]` 0/1 padding mask; `causal` also hides later keys.
+pub(crate) fn additive_mask(keep: &Tensor, causal: bool) -> candle_core::Result<Tensor> {
+    let (b, l) = keep.dims2()?;
+    let keep = keep.to_dtype(DType::F32)?.reshape((b, 1, 1, l))?;
+    let allowed = if causal {
+        let tri: Vec<f32> = (0..l)
+            .flat_map(|q| (0..l).map(move |k| if k <= q { 1.0 } else { 0.0 }))
+            .collect();
+        let tri = Tensor::from_vec(tri, (1, 1, l, l), keep.device())?;
+        keep.broadcast_mul(&tri)?
+    } else {
+        keep
+    };
+    let min = f64::from(f32::MIN);
+    allowed.affine(-min, min)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Device;
+
+    #[test]
+    fn activations_match_torch() {
+        // Values from torch 2.11: F.gelu, F.gelu(approximate="tanh"),
+        // x * sigmoid(1.702 x), relu, silu at x = -1.5, 0.3, 2.0.
+        let x = Tensor::new(&[-1.5f32, 0.3, 2.0], &Device::Cpu).unwrap();
+        let cases: [(&str, [f32; 3]); 5] = [
+            ("\"gelu\"", [-0.100_210_86, 0.185_373_44, 1.954_499_7]),
+            (
+                "\"gelu_pytorch_tanh\"",
+                [-0.100_428_43, 0.185_370_94, 1.954_597_7],
+            ),
+            ("\"quick_gelu\"", [-0.108_337_8, 0.187_484_15, 1.935_658_6]),
+            ("\"relu\"", [0.0, 0.3, 2.0]),
+            ("\"silu\"", [-0.273_638_28, 0.172_332_76, 1.761_594]),
+        ];
+        for (name, want) in cases {
+            let act: Activation = serde_json::from_str(name).unwrap();
+            let got = act.forward(&x).unwrap().to_vec1::<f32>().unwrap();
+            for (g, w) in got.iter().zip(want) {
+                assert!((g - w).abs() < 1e-5, "{name}: {got:?} vs {want:?}");
+            }
+        }
+        let alias: Activation = serde_json::from_str("\"gelu_new\"").unwrap();
+        assert_eq!(alias, Activation::GeluTanh);
+        assert!(serde_json::from_str::<Activation>("\"mish\"").is_err());
+    }
+
+    #[test]
+    fn masks_hide_padding_and_the_future() {
+        let keep = Tensor::new(&[[1u32, 1, 0]], &Device::Cpu).unwrap();
+        let min = f32::MIN;
+        let m = additive_mask(&keep, true)
+            .unwrap()
+            .squeeze(0)
+            .unwrap()
+            .squeeze(0)
+            .unwrap();
+        assert_eq!(
+            m.to_vec2::<f32>().unwrap(),
+            vec![
+                vec![0.0, min, min],
+                vec![0.0, 0.0, min],
+                vec![0.0, 0.0, min]
+            ]
+        );
+        let m = additive_mask(&keep, false).unwrap();
+        assert_eq!(m.dims(), &[1, 1, 1, 3]);
+        assert_eq!(
+            m.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+            vec![0.0, 0.0, min]
+        );
+    }
+
+    #[test]
+    fn patch_embed_is_a_strided_convolution() {
+        // 1 channel, 2x3 patches, a 5x7 image: 2x2 patches, last row/col dropped.
+        let dev = Device::Cpu;
+        let w: Vec<f32> = (0..12).map(|i| i as f32 * 0.1 - 0.5).collect();
+        let weight = Tensor::from_vec(w, (2, 1, 2, 3), &dev).unwrap();
+        let bias = Tensor::new(&[0.25f32, -1.0], &dev).unwrap();
+        let vb = VarBuilder::from_tensors(
+            [
+                ("weight".to_string(), weight.clone()),
+                ("bias".to_string(), bias.clone()),
+            ]
+            .into(),
+            DType::F32,
+            &dev,
+        );
+        let pe = PatchEmbed::load(vb, 1, 2, (2, 3), true).unwrap();
+        let px: Vec<f32> = (0..35).map(|i| ((i * 7) % 11) as f32).collect();
+        let px = Tensor::from_vec(px, (1, 1, 5, 7), &dev).unwrap();
+        let got = pe.forward(&px).unwrap();
+        let conv = px
+            .conv2d(&weight, 0, 1, 1, 1)
+            .unwrap()
+            .broadcast_add(&bias.reshape((1, 2, 1, 1)).unwrap())
+            .unwrap();
+        // Strided: pick every (2, 3)-th output of the stride-1 convolution.
+        let mut want = vec![];
+        for gy in 0..2 {
+            for gx in 0..2 {
+                for d in 0..2 {
+                    let v = conv
+                        .get(0)
+                        .unwrap()
+                        .get(d)
+                        .unwrap()
+                        .get(gy * 2)
+                        .unwrap()
+                        .get(gx * 3)
+                        .unwrap()
+                        .to_scalar::<f32>()
+                        .unwrap();
+                    want.push(v);
+                }
+            }
+        }
+        let got = got.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        for (g, w) in got.iter().zip(&want) {
+            assert!((g - w).abs() < 1e-5, "{got:?} vs {want:?}");
+        }
+    }
+}
