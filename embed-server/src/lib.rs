@@ -13,6 +13,7 @@ pub mod models;
 pub mod pooling;
 pub mod preprocess;
 pub mod queue;
+pub mod service;
 pub mod state;
 
 pub use state::ServerState;

@@ -5,6 +5,9 @@ use std::sync::atomic::{AtomicBool, Ordering};
 
 use serde::Serialize;
 
+use crate::models::ModelInfo;
+use crate::service::EmbeddingService;
+
 /// What `GET /info` reports about this process.
 #[derive(Debug, Clone, Serialize)]
 pub struct ServerInfo {
@@ -12,6 +15,15 @@ pub struct ServerInfo {
     pub version: &'static str,
     /// The tensor backend and what it can use on this machine.
     pub backend: BackendInfo,
+    /// The loaded model (absent when started without `--model`).
+    pub model: Option<LoadedModel>,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct LoadedModel {
+    pub name: String,
+    #[serde(flatten)]
+    pub info: ModelInfo,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -42,22 +54,38 @@ pub struct ServerState {
 struct Inner {
     info: ServerInfo,
     ready: AtomicBool,
+    service: Option<Arc<EmbeddingService>>,
 }
 
 impl ServerState {
-    /// A state that is not ready yet: readiness is set once the server can
-    /// answer real requests, and cleared when it starts draining.
+    /// A state without a model, not ready yet: readiness is set once the
+    /// server can answer real requests, and cleared when it starts draining.
     pub fn new() -> Self {
+        Self::with_service(None)
+    }
+
+    /// A state serving `service`'s model.
+    pub fn with_service(service: Option<Arc<EmbeddingService>>) -> Self {
+        let model = service.as_ref().map(|s| LoadedModel {
+            name: s.model_name().to_string(),
+            info: s.info().clone(),
+        });
         Self {
             inner: Arc::new(Inner {
                 info: ServerInfo {
                     name: env!("CARGO_PKG_NAME"),
                     version: env!("CARGO_PKG_VERSION"),
                     backend: BackendInfo::detect(),
+                    model,
                 },
                 ready: AtomicBool::new(false),
+                service,
             }),
         }
+    }
+
+    pub fn service(&self) -> Option<&Arc<EmbeddingService>> {
+        self.inner.service.as_ref()
     }
 
     pub fn info(&self) -> &ServerInfo {

@@ -4,8 +4,13 @@ use std::future::IntoFuture;
 use std::net::SocketAddr;
 use std::time::Duration;
 
+use std::sync::Arc;
+
 use anyhow::Context;
+use candle_core::{DType, Device, Tensor};
 use clap::Parser;
+use embed_server::queue::BatchLimits;
+use embed_server::service::{EmbeddingService, ServiceLimits};
 use embed_server::{ServerState, http};
 use tokio::net::TcpListener;
 
@@ -24,6 +29,70 @@ struct Args {
     /// Seconds in-flight requests get to finish after SIGTERM/SIGINT.
     #[arg(long, env = "EMBED_SERVER_DRAIN_SECS", default_value_t = 30)]
     drain_secs: u64,
+    /// A local model folder in the Hugging Face layout (config.json,
+    /// safetensors, preprocessor and tokenizer configs). Without it only the
+    /// health and info routes answer.
+    #[arg(long, env = "EMBED_SERVER_MODEL")]
+    model: Option<std::path::PathBuf>,
+    /// f32, f16 or bf16.
+    #[arg(long, env = "EMBED_SERVER_DTYPE", default_value = "f32")]
+    dtype: String,
+    /// Items per batch on the model.
+    #[arg(long, env = "EMBED_SERVER_MAX_BATCH_SIZE", default_value_t = 32)]
+    max_batch_size: usize,
+    /// Items queued or running at once; beyond it requests get 429.
+    #[arg(long, env = "EMBED_SERVER_MAX_QUEUED_ITEMS", default_value_t = 512)]
+    max_queued_items: usize,
+    /// Seconds a request may take before it gets 504.
+    #[arg(long, env = "EMBED_SERVER_REQUEST_TIMEOUT_SECS", default_value_t = 60)]
+    request_timeout_secs: u64,
+}
+
+/// Loads the model, warms it up at the largest batch, and starts the service.
+fn start_service(args: &Args) -> anyhow::Result<Option<Arc<EmbeddingService>>> {
+    let Some(dir) = &args.model else {
+        tracing::warn!("no --model given: serving health and info only");
+        return Ok(None);
+    };
+    let dtype = match args.dtype.as_str() {
+        "f32" => DType::F32,
+        "f16" => DType::F16,
+        "bf16" => DType::BF16,
+        other => anyhow::bail!("--dtype {other}: expected f32, f16 or bf16"),
+    };
+    let model = embed_server::models::load(dir, &Device::Cpu, dtype)
+        .with_context(|| format!("loading the model in {}", dir.display()))?;
+    let info = model.info().clone();
+    let warmup = Tensor::zeros(
+        (
+            args.max_batch_size.max(1),
+            3,
+            info.image_size.height,
+            info.image_size.width,
+        ),
+        DType::F32,
+        &Device::Cpu,
+    )?;
+    let started = std::time::Instant::now();
+    model
+        .vision_hidden_states(&warmup)
+        .context("warm-up forward at the largest batch")?;
+    tracing::info!(model_type = %info.model_type, hidden_size = info.hidden_size, layers = info.num_hidden_states, warmup_s = started.elapsed().as_secs_f64(), "model loaded");
+    let limits = ServiceLimits {
+        batch: BatchLimits {
+            max_items: args.max_batch_size.max(1),
+            max_cost: usize::MAX,
+        },
+        max_queued_items: args.max_queued_items.max(1),
+        request_timeout: Duration::from_secs(args.request_timeout_secs.max(1)),
+        ..ServiceLimits::default()
+    };
+    let name = dir.file_name().map_or_else(
+        || dir.display().to_string(),
+        |n| n.to_string_lossy().into_owned(),
+    );
+    let (service, _inference_thread) = EmbeddingService::start(model, name, limits)?;
+    Ok(Some(Arc::new(service)))
 }
 
 #[tokio::main]
@@ -40,7 +109,8 @@ async fn main() -> anyhow::Result<()> {
         format!("could not bind {addr}: is another server on that port? try --port")
     })?;
     let bound = listener.local_addr()?;
-    let state = ServerState::new();
+    let service = start_service(&args)?;
+    let state = ServerState::with_service(service.clone());
     state.set_ready(true);
     tracing::info!(addr = %bound, "listening on http://{bound}");
 
@@ -69,6 +139,9 @@ async fn main() -> anyhow::Result<()> {
     tokio::select! {
         joined = &mut server => joined.context("server task panicked")?.context("server failed")?,
         () = drain_deadline => tracing::warn!(?drain, "drain deadline passed; exiting with requests in flight"),
+    }
+    if let Some(service) = &service {
+        service.close();
     }
     tracing::info!("stopped");
     Ok(())

@@ -68,6 +68,14 @@ struct Envelope<'a> {
 
 impl IntoResponse for ApiError {
     fn into_response(self) -> Response {
-        (self.kind.status(), Json(Envelope { error: &self })).into_response()
+        let mut response = (self.kind.status(), Json(Envelope { error: &self })).into_response();
+        if self.kind == ErrorKind::Overloaded {
+            // Capacity frees as soon as the running batch finishes.
+            response.headers_mut().insert(
+                axum::http::header::RETRY_AFTER,
+                axum::http::HeaderValue::from_static("1"),
+            );
+        }
+        response
     }
 }
