@@ -21,15 +21,12 @@ use std::path::Path;
 
 use candle_core::{D, DType, Device, Module, Tensor};
 use candle_nn::{LayerNorm, Linear, VarBuilder};
-use image::DynamicImage;
 use serde::Deserialize;
 
 use super::layers::{Activation, Attention, PatchEmbed};
-use super::{
-    EmbedModel, ModelError, ModelInfo, Result, load_processor, load_weights, parse_config,
-    prepare_pixels,
-};
-use crate::preprocess::{ImageProcessor, ProcessorKind};
+use super::towers::{Model, Towers};
+use super::{ModelError, ModelInfo, Result, load_processor, load_weights, parse_config};
+use crate::preprocess::ProcessorKind;
 
 /// An `int` or an `[h, w]` pair, as transformers allows for sizes.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
@@ -258,16 +255,15 @@ fn interpolate_positions(
 }
 
 /// A loaded DINOv2 backbone.
-pub struct Dinov2 {
-    info: ModelInfo,
-    processor: ImageProcessor,
+pub type Dinov2 = Model<Backbone>;
+
+/// The DINOv2 encoder.
+pub struct Backbone {
     patch_embeddings: PatchEmbed,
     cls_token: Tensor,
     /// Already resized to the processor's output grid.
     position_embeddings: Tensor,
     layers: Vec<Layer>,
-    device: Device,
-    dtype: DType,
 }
 
 impl Dinov2 {
@@ -321,9 +317,7 @@ impl Dinov2 {
             text: None,
             can_generate: false,
         };
-        Ok(Self {
-            info,
-            processor,
+        let towers = Backbone {
             patch_embeddings: PatchEmbed::load(
                 emb.pp("patch_embeddings.projection"),
                 c.num_channels,
@@ -334,24 +328,20 @@ impl Dinov2 {
             cls_token: emb.get((1, 1, d), "cls_token")?,
             position_embeddings,
             layers,
+        };
+        Ok(Self {
+            info,
+            processor,
+            towers,
             device: device.clone(),
             dtype,
         })
     }
 }
 
-impl EmbedModel for Dinov2 {
-    fn info(&self) -> &ModelInfo {
-        &self.info
-    }
-
-    fn preprocess(&self, image: &DynamicImage) -> Result<Tensor> {
-        Ok(self.processor.preprocess(image)?)
-    }
-
-    fn vision_hidden_states(&self, pixel_values: &Tensor) -> Result<Vec<Tensor>> {
-        let px = prepare_pixels(pixel_values, self.info.image_size, &self.device, self.dtype)?;
-        let patches = self.patch_embeddings.forward(&px)?;
+impl Towers for Backbone {
+    fn vision(&self, px: &Tensor) -> candle_core::Result<Vec<Tensor>> {
+        let patches = self.patch_embeddings.forward(px)?;
         let (b, _, d) = patches.dims3()?;
         let cls = self.cls_token.broadcast_as((b, 1, d))?;
         let x = Tensor::cat(&[&cls, &patches], 1)?.broadcast_add(&self.position_embeddings)?;

@@ -16,6 +16,7 @@ pub mod dinov2;
 mod layers;
 pub mod siglip;
 mod tokenizer;
+mod towers;
 
 use std::collections::{BTreeSet, HashMap};
 use std::path::{Path, PathBuf};
