@@ -27,7 +27,7 @@ for d in procedural none; do
 done
 
 # Reduced widths so the three runs fit in well under an hour on 2 cores.
-common=(--device auto --set lam.idm_encoder_scale=2 --set lam.num_epochs=5 --checkpoint-every 200)
+common=(--device auto --set "lam.idm_encoder_scale=${IDM_SCALE:-1}" --set "lam.num_epochs=${EPOCHS:-3}" --checkpoint-every 100)
 train() { # NAME DATASET TARGET
   local run="$OUT/$1"
   if [[ -f "$run/lam_summary.json" ]]; then log "$1 done"; return; fi
