@@ -191,6 +191,10 @@ impl FrameRenderer {
         assign_visibility_groups(model, config.hide_table_borders);
         let mut opts = mujoco_rs::prelude::MjvOption::default();
         opts.geomgroup[HIDDEN_GROUP as usize] = 0;
+        // Creating EGL contexts from several threads at once is where GL
+        // drivers are least tested; contexts are made one at a time.
+        static CONTEXT_CREATION: std::sync::Mutex<()> = std::sync::Mutex::new(());
+        let _serialised = CONTEXT_CREATION.lock().unwrap_or_else(|p| p.into_inner());
         let renderer = MjRenderer::builder()
             .width(width)
             .height(height)

@@ -99,21 +99,29 @@ fn collect_writes_a_dataset_python_reads_and_resume_after_kill_matches() {
     // and get exactly the same dataset.
     let resumed = dir.join("resumed.h5");
     let parts = dir.join("resumed.h5.parts");
+    let log_path = dir.join("killed-collect.log");
     let mut child = Command::new(bin())
         .args(collect_args(&resumed))
-        .stderr(Stdio::null())
+        .stderr(Stdio::from(std::fs::File::create(&log_path).unwrap()))
         .spawn()
         .unwrap();
     let deadline = Instant::now() + Duration::from_secs(120);
-    while std::fs::read_dir(&parts)
-        .map(|d| {
-            d.flatten()
-                .filter(|e| e.path().extension().is_some_and(|x| x == "h5"))
-                .count()
-        })
-        .unwrap_or(0)
-        == 0
-    {
+    let parts_written = || {
+        std::fs::read_dir(&parts)
+            .map(|d| {
+                d.flatten()
+                    .filter(|e| e.path().extension().is_some_and(|x| x == "h5"))
+                    .count()
+            })
+            .unwrap_or(0)
+    };
+    while parts_written() == 0 {
+        if let Some(status) = child.try_wait().unwrap() {
+            panic!(
+                "the collection ended ({status}) before an episode was on disk:\n{}",
+                std::fs::read_to_string(&log_path).unwrap_or_default()
+            );
+        }
         assert!(Instant::now() < deadline, "no episode written in time");
         std::thread::sleep(Duration::from_millis(20));
     }
