@@ -8,6 +8,7 @@ mod drawer_close;
 mod drawer_open;
 mod peg_insert_side;
 mod pick_place;
+mod puck;
 mod push;
 mod reach;
 mod window_close;

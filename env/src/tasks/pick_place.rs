@@ -4,10 +4,12 @@
 use crate::EnvError;
 use crate::reward::{Sigmoid, hamacher_product, tolerance};
 use crate::sawyer::{
-    ACTION_DIM, Evaluation, OBS_DIM, Sim, TaskConfig, TaskLogic, Vec3, dist, lookup,
+    ACTION_DIM, Evaluation, OBS_DIM, Sim, TaskConfig, TaskLogic, Vec3, dist,
     object_goal_xy_distance,
 };
-use mujoco_rs::prelude::{MjModel, MjtObjBase};
+use mujoco_rs::prelude::MjModel;
+
+use super::puck::{self, PuckScene};
 
 /// Within this of the goal the reward saturates.
 const TARGET_RADIUS: f64 = 0.05;
@@ -30,29 +32,14 @@ pub fn logic(model: &MjModel) -> Result<Box<dyn TaskLogic>, EnvError> {
 
 pub struct PickPlace {
     config: TaskConfig,
-    puck_body: usize,
-    puck_geom: usize,
-    goal_site: usize,
+    scene: PuckScene,
 }
 
 impl PickPlace {
-    pub fn new(sim_model: &MjModel) -> Result<Self, EnvError> {
-        let id = |kind, name| lookup(sim_model, kind, name);
+    pub fn new(model: &MjModel) -> Result<Self, EnvError> {
         Ok(Self {
-            config: TaskConfig {
-                hand_low: [-0.5, 0.40, 0.05],
-                hand_high: [0.5, 1.0, 0.5],
-                mocap_low: None,
-                mocap_high: None,
-                hand_init_pos: [0.0, 0.6, 0.2],
-                random_reset_low: vec![-0.1, 0.6, 0.02, -0.1, 0.8, 0.05],
-                random_reset_high: vec![0.1, 0.7, 0.02, 0.1, 0.9, 0.3],
-                goal_low: [-0.1, 0.8, 0.05],
-                goal_high: [0.1, 0.9, 0.3],
-            },
-            puck_body: id(MjtObjBase::mjOBJ_BODY, "obj")?,
-            puck_geom: id(MjtObjBase::mjOBJ_GEOM, "objGeom")?,
-            goal_site: id(MjtObjBase::mjOBJ_SITE, "goal")?,
+            config: puck::config(puck::AIR_GOAL_Z),
+            scene: PuckScene::new(model)?,
         })
     }
 
@@ -103,15 +90,13 @@ impl TaskLogic for PickPlace {
 
     fn reset_model(&mut self, sim: &mut Sim, v: &[f64]) -> Result<(), EnvError> {
         sim.reset_hand(50);
-        sim.target_pos = [v[3], v[4], v[5]];
-        sim.obj_init_pos = [v[0], v[1], v[2]];
-        sim.set_obj_xyz(sim.obj_init_pos);
-        sim.place_goal_site(self.goal_site);
+        self.scene
+            .place(sim, [v[0], v[1], v[2]], [v[3], v[4], v[5]]);
         Ok(())
     }
 
     fn object_pose(&self, sim: &Sim) -> (Vec<f64>, Vec<f64>) {
-        sim.body_geom_pose(self.puck_body, self.puck_geom)
+        self.scene.pose(sim)
     }
 
     fn evaluate(

@@ -4,9 +4,11 @@ use crate::EnvError;
 use crate::reward::{Sigmoid, tolerance};
 use crate::sawyer::{
     ACTION_DIM, Caging, Density, Evaluation, OBS_DIM, Sim, TaskConfig, TaskLogic, Vec3, dist,
-    lookup, object_goal_xy_distance,
+    object_goal_xy_distance,
 };
-use mujoco_rs::prelude::{MjModel, MjtObjBase};
+use mujoco_rs::prelude::MjModel;
+
+use super::puck::{self, PuckScene};
 
 const TARGET_RADIUS: f64 = 0.05;
 /// Least x/y distance from the puck's start to the goal; closer draws are
@@ -29,29 +31,14 @@ pub fn logic(model: &MjModel) -> Result<Box<dyn TaskLogic>, EnvError> {
 
 pub struct Push {
     config: TaskConfig,
-    puck_body: usize,
-    puck_geom: usize,
-    goal_site: usize,
+    scene: PuckScene,
 }
 
 impl Push {
-    pub fn new(sim_model: &MjModel) -> Result<Self, EnvError> {
-        let id = |kind, name| lookup(sim_model, kind, name);
+    pub fn new(model: &MjModel) -> Result<Self, EnvError> {
         Ok(Self {
-            config: TaskConfig {
-                hand_low: [-0.5, 0.40, 0.05],
-                hand_high: [0.5, 1.0, 0.5],
-                mocap_low: None,
-                mocap_high: None,
-                hand_init_pos: [0.0, 0.6, 0.2],
-                random_reset_low: vec![-0.1, 0.6, 0.02, -0.1, 0.8, 0.01],
-                random_reset_high: vec![0.1, 0.7, 0.02, 0.1, 0.9, 0.02],
-                goal_low: [-0.1, 0.8, 0.01],
-                goal_high: [0.1, 0.9, 0.02],
-            },
-            puck_body: id(MjtObjBase::mjOBJ_BODY, "obj")?,
-            puck_geom: id(MjtObjBase::mjOBJ_GEOM, "objGeom")?,
-            goal_site: id(MjtObjBase::mjOBJ_SITE, "goal")?,
+            config: puck::config(puck::TABLE_GOAL_Z),
+            scene: PuckScene::new(model)?,
         })
     }
 }
@@ -68,16 +55,14 @@ impl TaskLogic for Push {
     fn reset_model(&mut self, sim: &mut Sim, v: &[f64]) -> Result<(), EnvError> {
         sim.reset_hand(50);
         // Both the puck and the goal sit at the height the puck rests at.
-        let table_height = sim.body_xpos(self.puck_body)[2];
-        sim.target_pos = [v[3], v[4], table_height];
-        sim.obj_init_pos = [v[0], v[1], table_height];
-        sim.set_obj_xyz(sim.obj_init_pos);
-        sim.place_goal_site(self.goal_site);
+        let table_height = sim.body_xpos(self.scene.body)[2];
+        self.scene
+            .place(sim, [v[0], v[1], table_height], [v[3], v[4], table_height]);
         Ok(())
     }
 
     fn object_pose(&self, sim: &Sim) -> (Vec<f64>, Vec<f64>) {
-        sim.body_geom_pose(self.puck_body, self.puck_geom)
+        self.scene.pose(sim)
     }
 
     fn evaluate(
