@@ -3,10 +3,7 @@
 
 use crate::EnvError;
 use crate::reward::{Sigmoid, hamacher_product, tolerance};
-use crate::sawyer::{
-    ACTION_DIM, Evaluation, OBS_DIM, Sim, TaskConfig, TaskLogic, Vec3, dist,
-    object_goal_xy_distance,
-};
+use crate::sawyer::{ACTION_DIM, Evaluation, OBS_DIM, Sim, TaskConfig, TaskLogic, Vec3, dist};
 use mujoco_rs::prelude::MjModel;
 
 use super::puck::{self, PuckScene};
@@ -15,9 +12,6 @@ use super::puck::{self, PuckScene};
 const TARGET_RADIUS: f64 = 0.05;
 /// Within this of the goal the episode counts as solved.
 const SUCCESS_RADIUS: f64 = 0.07;
-/// Least x/y distance from the puck's start to the goal; closer draws are
-/// redrawn.
-const MIN_PUCK_TO_GOAL: f64 = 0.15;
 /// Caging: the pads should be this far (or less) from the puck centre in y...
 const PAD_SUCCESS_MARGIN: f64 = 0.05;
 /// ...but no closer than the puck's radius...
@@ -85,13 +79,11 @@ impl TaskLogic for PickPlace {
     }
 
     fn accepts(&self, v: &[f64]) -> bool {
-        object_goal_xy_distance(v) >= MIN_PUCK_TO_GOAL
+        puck::accepts(v)
     }
 
     fn reset_model(&mut self, sim: &mut Sim, v: &[f64]) -> Result<(), EnvError> {
-        sim.reset_hand(50);
-        self.scene
-            .place(sim, [v[0], v[1], v[2]], [v[3], v[4], v[5]]);
+        self.scene.reset(sim, v);
         Ok(())
     }
 

@@ -5,11 +5,20 @@
 use mujoco_rs::prelude::{MjModel, MjtObjBase};
 
 use crate::EnvError;
-use crate::sawyer::{Sim, TaskConfig, Vec3, lookup};
+use crate::sawyer::{Sim, TaskConfig, Vec3, lookup, object_goal_xy_distance};
 
 /// Goal heights: in the air (reach, pick-place) or on the table (push).
 pub const AIR_GOAL_Z: (f64, f64) = (0.05, 0.3);
 pub const TABLE_GOAL_Z: (f64, f64) = (0.01, 0.02);
+
+/// Least x/y distance from the puck's start to the goal; closer draws are
+/// redrawn (MetaWorld's resampling loop).
+pub const MIN_PUCK_TO_GOAL: f64 = 0.15;
+
+/// Whether a reset vector (puck xyz, goal xyz) is far enough apart.
+pub fn accepts(v: &[f64]) -> bool {
+    object_goal_xy_distance(v) >= MIN_PUCK_TO_GOAL
+}
 
 /// The shared constants, with the goal's height range `goal_z`.
 pub fn config(goal_z: (f64, f64)) -> TaskConfig {
@@ -48,6 +57,13 @@ impl PuckScene {
         sim.obj_init_pos = puck;
         sim.set_obj_xyz(puck);
         sim.place_goal_site(self.goal_site);
+    }
+
+    /// The usual reset: hand to its start, then puck and goal from the reset
+    /// vector as drawn.
+    pub fn reset(&self, sim: &mut Sim, v: &[f64]) {
+        sim.reset_hand(50);
+        self.place(sim, [v[0], v[1], v[2]], [v[3], v[4], v[5]]);
     }
 
     pub fn pose(&self, sim: &Sim) -> (Vec<f64>, Vec<f64>) {

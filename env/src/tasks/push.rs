@@ -4,16 +4,12 @@ use crate::EnvError;
 use crate::reward::{Sigmoid, tolerance};
 use crate::sawyer::{
     ACTION_DIM, Caging, Density, Evaluation, OBS_DIM, Sim, TaskConfig, TaskLogic, Vec3, dist,
-    object_goal_xy_distance,
 };
 use mujoco_rs::prelude::MjModel;
 
 use super::puck::{self, PuckScene};
 
 const TARGET_RADIUS: f64 = 0.05;
-/// Least x/y distance from the puck's start to the goal; closer draws are
-/// redrawn.
-const MIN_PUCK_TO_GOAL: f64 = 0.15;
 
 const PUCK_CAGING: Caging = Caging {
     obj_radius: 0.015,
@@ -49,7 +45,7 @@ impl TaskLogic for Push {
     }
 
     fn accepts(&self, v: &[f64]) -> bool {
-        object_goal_xy_distance(v) >= MIN_PUCK_TO_GOAL
+        puck::accepts(v)
     }
 
     fn reset_model(&mut self, sim: &mut Sim, v: &[f64]) -> Result<(), EnvError> {

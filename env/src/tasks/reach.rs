@@ -2,9 +2,7 @@
 
 use crate::EnvError;
 use crate::reward::{Sigmoid, tolerance};
-use crate::sawyer::{
-    ACTION_DIM, Evaluation, OBS_DIM, Sim, TaskConfig, TaskLogic, dist, object_goal_xy_distance,
-};
+use crate::sawyer::{ACTION_DIM, Evaluation, OBS_DIM, Sim, TaskConfig, TaskLogic, dist};
 use mujoco_rs::prelude::MjModel;
 
 use super::puck::{self, PuckScene};
@@ -36,13 +34,11 @@ impl TaskLogic for Reach {
     }
 
     fn accepts(&self, v: &[f64]) -> bool {
-        object_goal_xy_distance(v) >= 0.15
+        puck::accepts(v)
     }
 
     fn reset_model(&mut self, sim: &mut Sim, v: &[f64]) -> Result<(), EnvError> {
-        sim.reset_hand(50);
-        self.scene
-            .place(sim, [v[0], v[1], v[2]], [v[3], v[4], v[5]]);
+        self.scene.reset(sim, v);
         Ok(())
     }
 
