@@ -27,9 +27,12 @@ for d in procedural none; do
 done
 
 # Reduced widths so the three runs fit in well under an hour on 2 cores.
-common=(--device auto --set "lam.idm_encoder_scale=${IDM_SCALE:-1}" --set "lam.num_epochs=${EPOCHS:-3}" --checkpoint-every 100)
+EPOCHS="${EPOCHS:-10}"
+IDM_SCALE="${IDM_SCALE:-1}"
+RUNS="$OUT/epochs-$EPOCHS-scale-$IDM_SCALE"
+common=(--device auto --set "lam.idm_encoder_scale=$IDM_SCALE" --set "lam.num_epochs=$EPOCHS" --checkpoint-every 100)
 train() { # NAME DATASET TARGET
-  local run="$OUT/$1"
+  local run="$RUNS/$1"
   if [[ -f "$run/lam_summary.json" ]]; then log "$1 done"; return; fi
   local resume=()
   [[ -d "$run/checkpoints" ]] && resume=(--resume)
@@ -40,11 +43,11 @@ train lapo-distracted "$OUT/$TASK-procedural.h5" next
 train lapo-clean "$OUT/$TASK-none.h5" next
 train lapo-twin-distracted "$OUT/$TASK-procedural.h5" twin
 
-"$BIN/trainer" report --runs "$OUT/lapo-distracted" "$OUT/lapo-clean" "$OUT/lapo-twin-distracted" --out "$DOCS" >/dev/null
-probe() { sed -n 's/.*"final_probe_mse": \([0-9.e+-]*\).*/\1/p' "$OUT/$1/lam_summary.json"; }
+"$BIN/trainer" report --runs "$RUNS/lapo-distracted" "$RUNS/lapo-clean" "$RUNS/lapo-twin-distracted" --out "$DOCS" >/dev/null
+probe() { sed -n 's/.*"final_probe_mse": \([0-9.e+-]*\).*/\1/p' "$RUNS/$1/lam_summary.json"; }
 d=$(probe lapo-distracted); c=$(probe lapo-clean); t=$(probe lapo-twin-distracted)
 {
-  echo "# Science check: $TASK, $EPISODES episodes x $STEPS steps, 64 px"
+  echo "# Science check: $TASK, $EPISODES episodes x $STEPS steps, 64 px, $EPOCHS epochs, IDM scale $IDM_SCALE"
   echo
   echo "| run | final probe MSE | ratio to LAPO without distractors |"
   echo "|---|---|---|"

@@ -5,10 +5,14 @@
 //! Layout follows text-embeddings-inference: `http` (routes, the JSON error
 //! envelope), `queue` (admission, batching, the inference thread), `models`
 //! (one file per family) with `preprocess` (the HF image processors), and
-//! `pooling` (layer selection and reduction, shared by all families).
+//! `pooling` (layer selection and reduction, shared by all families),
+//! `service` (validation, the preprocessing pool, one model behind the queue)
+//! and `metrics` (Prometheus series).
 
 pub mod http;
+pub mod hub;
 pub mod images;
+pub mod metrics;
 pub mod models;
 pub mod pooling;
 pub mod preprocess;

@@ -7,14 +7,27 @@
 
 use candle_core::{D, DType, Tensor};
 use serde::{Deserialize, Serialize};
+use utoipa::ToSchema;
 
-/// How positions are reduced to one vector.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+/// How positions are reduced to one vector: `mean` over them, or the `last`
+/// non-padding one.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default, ToSchema)]
 #[serde(rename_all = "lowercase")]
 pub enum Reduce {
     #[default]
     Mean,
     Last,
+}
+
+/// Which positions are pooled: those of the `prompt` forward pass (image and
+/// prompt tokens), or those of a greedy answer (`generated`, generative
+/// models only).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize, Serialize, ToSchema)]
+#[serde(rename_all = "lowercase")]
+pub enum Source {
+    #[default]
+    Prompt,
+    Generated,
 }
 
 #[derive(Debug, thiserror::Error, PartialEq)]

@@ -35,11 +35,25 @@ pub struct BatchLimits {
     pub max_cost: usize,
 }
 
+/// One item's answer, with where its time went.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Done<O> {
+    pub output: O,
+    /// From `push` until its batch started.
+    pub queued: std::time::Duration,
+    /// The whole batch's run time.
+    pub inference: std::time::Duration,
+}
+
+/// What each item's receiver gets.
+pub type Reply<O> = Result<Done<O>, QueueError>;
+
 struct Entry<I, O> {
     input: I,
     cost: usize,
+    enqueued: Instant,
     deadline: Instant,
-    respond: oneshot::Sender<Result<O, QueueError>>,
+    respond: oneshot::Sender<Reply<O>>,
     // Held until the item leaves the queue, so admission counts it.
     _permit: OwnedSemaphorePermit,
 }
@@ -110,18 +124,25 @@ impl<I: Send + 'static, O: Send + 'static> Queue<I, O> {
                 while let Some(batch) = next_batch(&worker_shared, limits) {
                     let started = Instant::now();
                     let cost = batch.iter().map(|e| e.cost).sum();
-                    let (inputs, replies): (Vec<I>, Vec<_>) =
-                        batch.into_iter().map(|e| (e.input, e.respond)).unzip();
+                    let (inputs, replies): (Vec<I>, Vec<_>) = batch
+                        .into_iter()
+                        .map(|e| (e.input, (e.respond, started - e.enqueued)))
+                        .unzip();
                     let items = inputs.len();
                     let outputs = run(inputs);
-                    for (reply, output) in replies.into_iter().zip(outputs) {
+                    let inference = started.elapsed();
+                    for ((reply, queued), output) in replies.into_iter().zip(outputs) {
                         // A caller that left just drops its answer.
-                        let _ = reply.send(Ok(output));
+                        let _ = reply.send(Ok(Done {
+                            output,
+                            queued,
+                            inference,
+                        }));
                     }
                     on_batch(BatchStats {
                         items,
                         cost,
-                        seconds: started.elapsed().as_secs_f64(),
+                        seconds: inference.as_secs_f64(),
                     });
                 }
             })?;
@@ -167,8 +188,9 @@ impl<I: Send + 'static, O: Send + 'static> Queue<I, O> {
         mut admission: Admission,
         items: Vec<(I, usize)>,
         deadline: Instant,
-    ) -> Vec<oneshot::Receiver<Result<O, QueueError>>> {
+    ) -> Vec<oneshot::Receiver<Reply<O>>> {
         let mut receivers = Vec::with_capacity(items.len());
+        let enqueued = Instant::now();
         let mut state = match self.shared.pending.lock() {
             Ok(s) => s,
             Err(poisoned) => poisoned.into_inner(),
@@ -180,6 +202,7 @@ impl<I: Send + 'static, O: Send + 'static> Queue<I, O> {
                 Some(permit) if !state.closed => state.entries.push_back(Entry {
                     input,
                     cost,
+                    enqueued,
                     deadline,
                     respond: tx,
                     _permit: permit,
@@ -284,10 +307,20 @@ mod tests {
             (2..7).map(|x| (x, 1)).collect(),
             deadline,
         );
-        assert_eq!(first.into_iter().next().unwrap().await.unwrap(), Ok(2));
+        assert_eq!(
+            first
+                .into_iter()
+                .next()
+                .unwrap()
+                .await
+                .unwrap()
+                .unwrap()
+                .output,
+            2
+        );
         let mut got = Vec::new();
         for rx in rest {
-            got.push(rx.await.unwrap().unwrap());
+            got.push(rx.await.unwrap().unwrap().output);
         }
         assert_eq!(got, vec![4, 6, 8, 10, 12]);
         assert_eq!(stats_rx.recv().unwrap(), 1);
@@ -345,7 +378,14 @@ mod tests {
             expired.into_iter().next().unwrap().await.unwrap(),
             Err(QueueError::DeadlineExceeded)
         );
-        assert_eq!(kept.into_iter().next().unwrap().await.unwrap(), Ok(3));
+        let kept = kept.into_iter().next().unwrap().await.unwrap().unwrap();
+        assert_eq!(kept.output, 3);
+        assert!(
+            kept.queued >= Duration::from_millis(20),
+            "it waited for the blocker's batch: {:?}",
+            kept.queued
+        );
+        assert!(kept.inference >= Duration::from_millis(50));
         assert_eq!(seen_rx.recv().unwrap(), vec![0]);
         assert_eq!(
             seen_rx.recv().unwrap(),

@@ -1,23 +1,43 @@
 //! The embedding service: one loaded model behind the batching queue.
 //!
-//! Requests are decoded and preprocessed on a bounded blocking pool (so
-//! image work never stalls the async runtime nor the model), then their
-//! items are queued; the inference thread stacks each batch's pixels, runs
-//! the vision tower once, and pools every item with its own options.
+//! Requests are validated against the model, then decoded and preprocessed
+//! on a bounded blocking pool (so image work never stalls the async runtime
+//! nor the model), then their items are queued; the inference thread groups
+//! each batch by tower, runs each group once, and pools every item with its
+//! own options.
 
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use candle_core::{DType, Device, Tensor};
-use image::DynamicImage;
+use candle_core::{DType, Tensor};
 use tokio::sync::Semaphore;
 
 use crate::images::{ImageLimits, decode_image};
-use crate::models::{EmbedModel, ModelInfo};
-use crate::pooling::{self, Reduce};
-use crate::queue::{BatchLimits, BatchStats, Queue, QueueError};
+use crate::metrics::Metrics;
+use crate::models::{BatchHiddenStates, EmbedModel, ModelError, ModelInfo, Prepared, Tower};
+use crate::pooling::{self, Reduce, Source, layer_index};
+use crate::queue::{BatchLimits, Done, Queue, QueueError, Reply};
 
-/// Per-item pooling options (validated against the model before queueing).
+/// One item of a request: an image, a prompt, or both (promptable models).
+#[derive(Debug, Clone, Default)]
+pub struct ItemInput {
+    /// Encoded image bytes (PNG, JPEG).
+    pub image: Option<Vec<u8>>,
+    pub prompt: Option<String>,
+}
+
+/// What a request asks for, shared by every item.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct EmbedOptions {
+    /// Index into the `hidden_states` tuple; negative counts from the end.
+    pub layer: i64,
+    pub source: Source,
+    pub reduce: Reduce,
+    pub normalize: bool,
+    pub max_new_tokens: Option<usize>,
+}
+
+/// Per-item pooling options, resolved against the item's tower.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct PoolOptions {
     /// Resolved (non-negative) index into the hidden-states tuple.
@@ -26,30 +46,77 @@ pub struct PoolOptions {
     pub normalize: bool,
 }
 
-/// One item ready for the model.
-pub struct Prepared {
-    pixel_values: Tensor,
-    options: PoolOptions,
-}
-
 /// One item's result.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Embedding {
     pub vector: Vec<f32>,
     /// Positions pooled over.
     pub n_tokens: usize,
+    pub tower: Tower,
 }
 
+/// Where a request's time went (the slowest item of each phase).
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct Timings {
+    pub preprocess: Duration,
+    pub queue: Duration,
+    pub inference: Duration,
+}
+
+/// A request's results, in item order.
+#[derive(Debug, Clone)]
+pub struct EmbedOutput {
+    pub embeddings: Vec<Embedding>,
+    /// Width of every vector.
+    pub hidden_size: usize,
+    pub timings: Timings,
+}
+
+/// Why a request failed. `param` names the request field at fault.
 #[derive(Debug, Clone, thiserror::Error, PartialEq)]
 pub enum ServiceError {
-    #[error("{0}")]
-    Image(String),
+    /// Malformed input (an undecodable image): 400.
+    #[error("{message}")]
+    Invalid {
+        param: Option<String>,
+        message: String,
+    },
+    /// Well-formed input this model cannot serve: 422.
+    #[error("{message}")]
+    Unprocessable {
+        param: Option<String>,
+        message: String,
+    },
     #[error("{0}")]
     Model(String),
     #[error(transparent)]
     Queue(#[from] QueueError),
     #[error("the request's deadline passed")]
     Timeout,
+}
+
+impl ServiceError {
+    fn unprocessable(param: impl Into<String>, message: impl Into<String>) -> Self {
+        Self::Unprocessable {
+            param: Some(param.into()),
+            message: message.into(),
+        }
+    }
+
+    /// Sorts a model's complaint about item `index` into 400 or 422.
+    fn from_item(index: usize, field: &str, e: ModelError) -> Self {
+        let param = Some(format!("items[{index}].{field}"));
+        let message = format!("items[{index}]: {e}");
+        match e {
+            ModelError::NotPromptable { .. }
+            | ModelError::NoTextTower { .. }
+            | ModelError::PromptTooLong { .. } => Self::Unprocessable { param, message },
+            ModelError::InvalidInput(_) | ModelError::Preprocess(_) => {
+                Self::Invalid { param, message }
+            }
+            _ => Self::Model(message),
+        }
+    }
 }
 
 /// Serving limits.
@@ -79,59 +146,44 @@ impl Default for ServiceLimits {
     }
 }
 
-/// Counters for `/metrics`.
-#[derive(Debug, Default)]
-pub struct BatchCounters {
-    pub batches: std::sync::atomic::AtomicU64,
-    pub items: std::sync::atomic::AtomicU64,
-    /// Total inference time, in microseconds.
-    pub inference_us: std::sync::atomic::AtomicU64,
-}
-
 pub struct EmbeddingService {
     info: ModelInfo,
     model_name: String,
-    queue: Queue<Prepared, Result<Embedding, ServiceError>>,
+    revision: Option<String>,
+    queue: Queue<(Prepared, PoolOptions), Result<Embedding, ServiceError>>,
     preprocess: Arc<Semaphore>,
     model: Arc<dyn EmbedModel>,
     pub limits: ServiceLimits,
-    pub counters: Arc<BatchCounters>,
 }
 
 impl EmbeddingService {
-    /// Starts the inference thread for `model`.
+    /// Starts the inference thread for `model`; batches are recorded in
+    /// `metrics`.
     pub fn start(
         model: Box<dyn EmbedModel>,
         model_name: String,
+        revision: Option<String>,
         limits: ServiceLimits,
+        metrics: Arc<Metrics>,
     ) -> std::io::Result<(Self, std::thread::JoinHandle<()>)> {
         let model: Arc<dyn EmbedModel> = Arc::from(model);
         let info = model.info().clone();
-        let counters = Arc::new(BatchCounters::default());
         let worker_model = model.clone();
-        let worker_counters = counters.clone();
         let (queue, handle) = Queue::start(
             limits.max_queued_items,
             limits.batch,
-            move |items: Vec<Prepared>| run_batch(worker_model.as_ref(), items),
-            move |stats: BatchStats| {
-                use std::sync::atomic::Ordering::Relaxed;
-                worker_counters.batches.fetch_add(1, Relaxed);
-                worker_counters.items.fetch_add(stats.items as u64, Relaxed);
-                worker_counters
-                    .inference_us
-                    .fetch_add((stats.seconds * 1e6) as u64, Relaxed);
-            },
+            move |items: Vec<(Prepared, PoolOptions)>| run_batch(worker_model.as_ref(), items),
+            move |stats| metrics.record_batch(stats.items, Duration::from_secs_f64(stats.seconds)),
         )?;
         Ok((
             Self {
                 info,
                 model_name,
+                revision,
                 queue,
                 preprocess: Arc::new(Semaphore::new(limits.preprocess_workers.max(1))),
                 model,
                 limits,
-                counters,
             },
             handle,
         ))
@@ -145,6 +197,10 @@ impl EmbeddingService {
         &self.model_name
     }
 
+    pub fn revision(&self) -> Option<&str> {
+        self.revision.as_deref()
+    }
+
     pub fn queue_len(&self) -> usize {
         self.queue.len()
     }
@@ -154,17 +210,76 @@ impl EmbeddingService {
         self.queue.close();
     }
 
-    /// Decodes, preprocesses, queues and awaits `images` with `options`.
+    /// Checks `options` against the model for each item's tower and resolves
+    /// the layer; fails before any work is done.
+    fn resolve(
+        &self,
+        items: &[ItemInput],
+        options: EmbedOptions,
+    ) -> Result<(Vec<PoolOptions>, usize), ServiceError> {
+        let info = &self.info;
+        if options.source == Source::Generated && !info.can_generate {
+            return Err(ServiceError::unprocessable(
+                "source",
+                format!(
+                    "source=generated needs a generative model; `{}` is an encoder: use source=prompt",
+                    info.model_type
+                ),
+            ));
+        }
+        if options.max_new_tokens.is_some() && options.source != Source::Generated {
+            return Err(ServiceError::unprocessable(
+                "max_new_tokens",
+                "max_new_tokens only applies to source=generated",
+            ));
+        }
+        let mut resolved = Vec::with_capacity(items.len());
+        let mut width = None;
+        for (i, item) in items.iter().enumerate() {
+            // An item without an image goes to the text tower.
+            let (count, hidden_size) = match (&item.image, &info.text) {
+                (Some(_), _) => (info.num_hidden_states, info.hidden_size),
+                (None, Some(text)) => (text.num_hidden_states, text.hidden_size),
+                (None, None) => {
+                    return Err(ServiceError::unprocessable(
+                        format!("items[{i}].image"),
+                        format!(
+                            "items[{i}] has no image and `{}` has no text tower: every item needs an image",
+                            info.model_type
+                        ),
+                    ));
+                }
+            };
+            let layer = layer_index(options.layer, count)
+                .map_err(|e| ServiceError::unprocessable("layer", format!("items[{i}]: {e}")))?;
+            if *width.get_or_insert(hidden_size) != hidden_size {
+                return Err(ServiceError::unprocessable(
+                    "items",
+                    "images and prompts of this model give vectors of different widths: send them in separate requests",
+                ));
+            }
+            resolved.push(PoolOptions {
+                layer,
+                reduce: options.reduce,
+                normalize: options.normalize,
+            });
+        }
+        Ok((resolved, width.unwrap_or(info.hidden_size)))
+    }
+
+    /// Validates, decodes, preprocesses, queues and awaits `items`.
     pub async fn embed(
         &self,
-        images: Vec<Vec<u8>>,
-        options: PoolOptions,
-    ) -> Result<Vec<Embedding>, ServiceError> {
-        let deadline = Instant::now() + self.limits.request_timeout;
-        let admission = self.queue.try_admit(images.len())?;
-        // All images of the request are decoded in parallel on the pool.
-        let mut jobs = Vec::with_capacity(images.len());
-        for (index, bytes) in images.into_iter().enumerate() {
+        items: Vec<ItemInput>,
+        options: EmbedOptions,
+    ) -> Result<EmbedOutput, ServiceError> {
+        let started = Instant::now();
+        let deadline = started + self.limits.request_timeout;
+        let (pool_options, hidden_size) = self.resolve(&items, options)?;
+        let admission = self.queue.try_admit(items.len())?;
+        // All items of the request are prepared in parallel on the pool.
+        let mut jobs = Vec::with_capacity(items.len());
+        for (index, item) in items.into_iter().enumerate() {
             let pool = self.preprocess.clone();
             let model = self.model.clone();
             let limits = self.limits.image;
@@ -175,48 +290,79 @@ impl EmbeddingService {
                     .map_err(|_| ServiceError::Queue(QueueError::ShuttingDown))?;
                 tokio::task::spawn_blocking(move || {
                     let _permit = permit;
-                    let image: DynamicImage = decode_image(&bytes, &limits)
-                        .map_err(|e| ServiceError::Image(format!("items[{index}].image: {e}")))?;
-                    model
-                        .preprocess(&image)
-                        .map_err(|e| ServiceError::Image(format!("items[{index}].image: {e}")))
+                    prepare_item(model.as_ref(), index, item, &limits)
                 })
                 .await
                 .map_err(|e| ServiceError::Model(format!("preprocessing task failed: {e}")))?
             }));
         }
         let mut prepared = Vec::with_capacity(jobs.len());
-        for job in jobs {
-            let pixels = job
+        for (job, options) in jobs.into_iter().zip(pool_options) {
+            let item = job
                 .await
                 .map_err(|e| ServiceError::Model(format!("preprocessing task failed: {e}")))??;
-            prepared.push((
-                Prepared {
-                    pixel_values: pixels,
-                    options,
-                },
-                self.info.num_image_tokens.max(1),
-            ));
+            let cost = item.cost(&self.info);
+            prepared.push(((item, options), cost));
         }
+        let preprocess = started.elapsed();
         let receivers = self.queue.push(admission, prepared, deadline);
         let left = deadline.saturating_duration_since(Instant::now());
         let answers = tokio::time::timeout(left, futures_join(receivers))
             .await
             .map_err(|_| ServiceError::Timeout)?;
-        answers.into_iter().collect()
+        let mut timings = Timings {
+            preprocess,
+            ..Timings::default()
+        };
+        let mut embeddings = Vec::with_capacity(answers.len());
+        for answer in answers {
+            let done = answer?;
+            timings.queue = timings.queue.max(done.queued);
+            timings.inference = timings.inference.max(done.inference);
+            embeddings.push(done.output?);
+        }
+        Ok(EmbedOutput {
+            embeddings,
+            hidden_size,
+            timings,
+        })
     }
+}
+
+/// Decodes one item's image and lets the model prepare it.
+fn prepare_item(
+    model: &dyn EmbedModel,
+    index: usize,
+    item: ItemInput,
+    limits: &ImageLimits,
+) -> Result<Prepared, ServiceError> {
+    let image = match &item.image {
+        Some(bytes) => Some(
+            decode_image(bytes, limits).map_err(|e| ServiceError::Invalid {
+                param: Some(format!("items[{index}].image")),
+                message: format!("items[{index}].image: {e}"),
+            })?,
+        ),
+        None => None,
+    };
+    let field = if item.prompt.is_some() {
+        "prompt"
+    } else {
+        "image"
+    };
+    model
+        .prepare(image.as_ref(), item.prompt.as_deref())
+        .map_err(|e| ServiceError::from_item(index, field, e))
 }
 
 /// Awaits every receiver in order.
 async fn futures_join(
-    receivers: Vec<
-        tokio::sync::oneshot::Receiver<Result<Result<Embedding, ServiceError>, QueueError>>,
-    >,
-) -> Vec<Result<Embedding, ServiceError>> {
+    receivers: Vec<tokio::sync::oneshot::Receiver<Reply<Result<Embedding, ServiceError>>>>,
+) -> Vec<Result<Done<Result<Embedding, ServiceError>>, ServiceError>> {
     let mut out = Vec::with_capacity(receivers.len());
     for rx in receivers {
         out.push(match rx.await {
-            Ok(Ok(result)) => result,
+            Ok(Ok(done)) => Ok(done),
             Ok(Err(e)) => Err(ServiceError::Queue(e)),
             Err(_) => Err(ServiceError::Queue(QueueError::ShuttingDown)),
         });
@@ -224,23 +370,36 @@ async fn futures_join(
     out
 }
 
-/// The inference thread's work: one forward for the batch, then pooling
-/// per item. A failing forward fails every item of the batch with its message.
-fn run_batch(model: &dyn EmbedModel, items: Vec<Prepared>) -> Vec<Result<Embedding, ServiceError>> {
-    let n = items.len();
-    let forward = || -> Result<Vec<Tensor>, ServiceError> {
-        let pixels: Vec<&Tensor> = items.iter().map(|p| &p.pixel_values).collect();
-        let batch = Tensor::stack(&pixels, 0).map_err(model_err)?;
-        model.vision_hidden_states(&batch).map_err(model_err)
-    };
-    match forward() {
-        Err(e) => vec![Err(e); n],
-        Ok(hidden) => items
-            .iter()
-            .enumerate()
-            .map(|(i, item)| pool_item(&hidden, i, item.options))
-            .collect(),
+/// The inference thread's work: one forward per tower present in the batch,
+/// then pooling per item. A failing forward fails its group's items.
+fn run_batch(
+    model: &dyn EmbedModel,
+    items: Vec<(Prepared, PoolOptions)>,
+) -> Vec<Result<Embedding, ServiceError>> {
+    let mut results: Vec<Option<Result<Embedding, ServiceError>>> = vec![None; items.len()];
+    for tower in [Tower::Vision, Tower::Text] {
+        let group: Vec<usize> = (0..items.len())
+            .filter(|&i| items[i].0.tower() == tower)
+            .collect();
+        if group.is_empty() {
+            continue;
+        }
+        let inputs: Vec<&Prepared> = group.iter().map(|&i| &items[i].0).collect();
+        match model.forward(&inputs).map_err(model_err) {
+            Err(e) => group
+                .iter()
+                .for_each(|&i| results[i] = Some(Err(e.clone()))),
+            Ok(hidden) => {
+                for (row, &i) in group.iter().enumerate() {
+                    results[i] = Some(pool_item(&hidden, row, items[i].1, tower));
+                }
+            }
+        }
     }
+    results
+        .into_iter()
+        .map(|r| r.unwrap_or_else(|| Err(ServiceError::Model("an item was not run".into()))))
+        .collect()
 }
 
 fn model_err(e: impl std::fmt::Display) -> ServiceError {
@@ -248,24 +407,28 @@ fn model_err(e: impl std::fmt::Display) -> ServiceError {
 }
 
 fn pool_item(
-    hidden: &[Tensor],
-    index: usize,
+    hidden: &BatchHiddenStates,
+    row: usize,
     options: PoolOptions,
+    tower: Tower,
 ) -> Result<Embedding, ServiceError> {
     let layer = hidden
+        .layers
         .get(options.layer)
         .ok_or_else(|| ServiceError::Model(format!("layer {} missing", options.layer)))?;
-    let states = layer.narrow(0, index, 1).map_err(model_err)?;
-    let tokens = states.dim(1).map_err(model_err)?;
-    let mask = Tensor::ones((1, tokens), DType::U8, &Device::Cpu)
-        .and_then(|m| m.to_device(states.device()))
-        .map_err(model_err)?;
+    let states = layer.narrow(0, row, 1).map_err(model_err)?;
+    let mask = hidden.mask.narrow(0, row, 1).map_err(model_err)?;
+    let n_tokens = mask
+        .to_dtype(DType::F32)
+        .and_then(|m| m.sum_all())
+        .and_then(|m| m.to_scalar::<f32>())
+        .map_err(model_err)? as usize;
     let pooled =
         pooling::pool(&states, &mask, options.reduce, options.normalize).map_err(model_err)?;
     let vector = pooled
         .squeeze(0)
         .and_then(|v| v.to_dtype(DType::F32))
-        .and_then(|v| v.to_vec1::<f32>())
+        .and_then(|v: Tensor| v.to_vec1::<f32>())
         .map_err(model_err)?;
     if vector.iter().any(|v| !v.is_finite()) {
         return Err(ServiceError::Model(
@@ -274,6 +437,7 @@ fn pool_item(
     }
     Ok(Embedding {
         vector,
-        n_tokens: tokens,
+        n_tokens,
+        tower,
     })
 }

@@ -36,6 +36,68 @@ pub fn bin_path(name: &str) -> PathBuf {
     path
 }
 
+/// Tiny random-weight models made by `tests/parity/make_tiny_models.py` with
+/// transformers (clip/, clip_vision/, siglip/, siglip_vision/, dinov2/, ...),
+/// built once per version of the script and shared by the test binaries:
+/// made in a temporary folder, then renamed into place.
+pub fn tiny_models() -> PathBuf {
+    let script = workspace_root().join("tests/parity/make_tiny_models.py");
+    let source = std::fs::read(&script).expect("read make_tiny_models.py");
+    let hash = source.iter().fold(0xcbf29ce484222325u64, |h, b| {
+        (h ^ *b as u64).wrapping_mul(0x100000001b3)
+    });
+    let dir = std::env::temp_dir().join(format!("promptlam-tiny-models-{hash:016x}"));
+    if dir.join("dinov2/config.json").exists() {
+        return dir;
+    }
+    let staging = std::env::temp_dir().join(format!(
+        "promptlam-tiny-models-{hash:016x}.{}.{:?}",
+        std::process::id(),
+        std::thread::current().id()
+    ));
+    let python = workspace_root().join(".venv/bin/python");
+    let out = Command::new(&python)
+        .arg(&script)
+        .arg(&staging)
+        .output()
+        .expect("run the venv's python (make setup)");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    // Another test may have won the race; its folder is as good as ours.
+    if std::fs::rename(&staging, &dir).is_err() {
+        let _ = std::fs::remove_dir_all(&staging);
+    }
+    assert!(
+        dir.join("dinov2/config.json").exists(),
+        "no models in {}",
+        dir.display()
+    );
+    dir
+}
+
+/// A deterministic RGB test picture, PNG-encoded.
+pub fn png_bytes(width: u32, height: u32, seed: u8) -> Vec<u8> {
+    let img = image::RgbImage::from_fn(width, height, |x, y| {
+        image::Rgb([(x * 7) as u8 ^ seed, (y * 5) as u8, seed.wrapping_mul(3)])
+    });
+    let mut bytes = Vec::new();
+    img.write_to(
+        &mut std::io::Cursor::new(&mut bytes),
+        image::ImageFormat::Png,
+    )
+    .expect("encode PNG");
+    bytes
+}
+
+/// [`png_bytes`] in base64, as JSON requests carry images.
+pub fn png_b64(width: u32, height: u32, seed: u8) -> String {
+    use base64::Engine;
+    base64::engine::general_purpose::STANDARD.encode(png_bytes(width, height, seed))
+}
+
 /// A child process killed when dropped, so a failing test leaves nothing behind.
 pub struct ChildGuard(pub Child);
 

@@ -3,43 +3,9 @@
 //! answers in item order, batches equal singles, and bad input gets the JSON
 //! envelope with the field at fault.
 
-use std::path::PathBuf;
-use std::process::Command;
-
 use base64::Engine;
-use promptlam_tests::{Server, workspace_root};
+use promptlam_tests::{Server, png_b64, png_bytes, tiny_models};
 use serde_json::{Value, json};
-
-fn tiny_models() -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("embed-api-models-{}", std::process::id()));
-    if !dir.join("dinov2/config.json").exists() {
-        let python = workspace_root().join(".venv/bin/python");
-        let out = Command::new(&python)
-            .arg(workspace_root().join("tests/parity/make_tiny_models.py"))
-            .arg(&dir)
-            .output()
-            .expect("run the venv's python (make setup)");
-        assert!(
-            out.status.success(),
-            "{}",
-            String::from_utf8_lossy(&out.stderr)
-        );
-    }
-    dir
-}
-
-fn png_b64(width: u32, height: u32, seed: u8) -> String {
-    let img = image::RgbImage::from_fn(width, height, |x, y| {
-        image::Rgb([(x * 7) as u8 ^ seed, (y * 5) as u8, seed.wrapping_mul(3)])
-    });
-    let mut bytes = Vec::new();
-    img.write_to(
-        &mut std::io::Cursor::new(&mut bytes),
-        image::ImageFormat::Png,
-    )
-    .unwrap();
-    base64::engine::general_purpose::STANDARD.encode(bytes)
-}
 
 fn post(client: &reqwest::blocking::Client, url: &str, body: &Value) -> (u16, Value) {
     let r = client.post(url).json(body).send().unwrap();
@@ -157,7 +123,7 @@ fn embed_answers_in_order_batches_equal_singles_and_errors_name_the_field() {
         (
             json!({"items": [{"image": base64::engine::general_purpose::STANDARD.encode(b"not an image")}]}),
             400,
-            "items",
+            "items[0].image",
         ),
         (json!({"items": []}), 400, "items"),
     ];
@@ -184,4 +150,200 @@ fn embed_answers_in_order_batches_equal_singles_and_errors_name_the_field() {
         .send()
         .unwrap();
     assert_eq!(plain.status(), 400);
+}
+
+fn vector(v: &Value) -> Vec<f64> {
+    v.as_array()
+        .unwrap()
+        .iter()
+        .map(|x| x.as_f64().unwrap())
+        .collect()
+}
+
+fn assert_close(a: &[f64], b: &[f64], tol: f64, what: &str) {
+    assert_eq!(a.len(), b.len(), "{what}: lengths");
+    let worst = a
+        .iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0, f64::max);
+    assert!(worst < tol, "{what}: max abs difference {worst}");
+}
+
+#[test]
+fn multipart_order_independence_timings_and_metrics() {
+    let models = tiny_models();
+    let server = Server::start(&["--model", models.join("dinov2").to_str().unwrap()]);
+    let client = reqwest::blocking::Client::new();
+    let url = server.url("/v1/embed");
+    let pngs = [
+        png_bytes(40, 30, 1),
+        png_bytes(23, 57, 2),
+        png_bytes(64, 64, 3),
+    ];
+    let b64: Vec<String> = pngs
+        .iter()
+        .map(|p| base64::engine::general_purpose::STANDARD.encode(p))
+        .collect();
+
+    let r = client
+        .post(&url)
+        .json(&json!({"items": b64.iter().map(|i| json!({"image": i})).collect::<Vec<_>>(), "reduce": "last"}))
+        .send()
+        .unwrap();
+    assert_eq!(r.status(), 200);
+    for header in [
+        "x-preprocess-time-ms",
+        "x-queue-time-ms",
+        "x-inference-time-ms",
+        "x-total-time-ms",
+    ] {
+        let v: f64 = r.headers()[header].to_str().unwrap().parse().unwrap();
+        assert!(v >= 0.0, "{header}");
+    }
+    let forward: Value = r.json().unwrap();
+
+    // Reversed order gives the same vector per image.
+    let (status, reversed) = post(
+        &client,
+        &url,
+        &json!({"items": b64.iter().rev().map(|i| json!({"image": i})).collect::<Vec<_>>(), "reduce": "last"}),
+    );
+    assert_eq!(status, 200);
+    for i in 0..3 {
+        assert_close(
+            &vector(&forward["data"][i]["embedding"]),
+            &vector(&reversed["data"][2 - i]["embedding"]),
+            1e-5,
+            "reversed batch",
+        );
+    }
+
+    // The same request as multipart/form-data with raw image parts.
+    let mut form = reqwest::blocking::multipart::Form::new().text("reduce", "last");
+    for (i, png) in pngs.iter().enumerate() {
+        form = form
+            .part(
+                "image",
+                reqwest::blocking::multipart::Part::bytes(png.clone())
+                    .file_name(format!("frame{i}.png"))
+                    .mime_str("image/png")
+                    .unwrap(),
+            )
+            .text("id", format!("f{i}"));
+    }
+    let r = client.post(&url).multipart(form).send().unwrap();
+    assert_eq!(r.status(), 200);
+    let multipart: Value = r.json().unwrap();
+    for i in 0..3 {
+        assert_eq!(multipart["data"][i]["id"], format!("f{i}"));
+        assert_close(
+            &vector(&forward["data"][i]["embedding"]),
+            &vector(&multipart["data"][i]["embedding"]),
+            1e-6,
+            "multipart",
+        );
+    }
+    let bad = reqwest::blocking::multipart::Form::new().text("colour", "blue");
+    let r = client.post(&url).multipart(bad).send().unwrap();
+    assert_eq!(r.status(), 400);
+    let err: Value = r.json().unwrap();
+    assert_eq!(err["error"]["param"], "colour", "{err}");
+
+    let metrics = client
+        .get(server.url("/metrics"))
+        .send()
+        .unwrap()
+        .text()
+        .unwrap();
+    for needle in [
+        "embed_server_requests_total{route=\"/v1/embed\",status=\"200\"} 3",
+        "embed_server_requests_total{route=\"/v1/embed\",status=\"400\"} 1",
+        "embed_server_request_failures_total{type=\"invalid_request\"} 1",
+        "embed_server_items_total 9",
+        "embed_server_queue_size 0",
+    ] {
+        assert!(
+            metrics.lines().any(|l| l == needle),
+            "no `{needle}` in\n{metrics}"
+        );
+    }
+    assert!(metrics.contains("embed_server_batch_duration_seconds_count"));
+}
+
+#[test]
+fn clip_text_tower_pads_invariantly_and_refuses_long_prompts() {
+    let models = tiny_models();
+    let server = Server::start(&["--model", models.join("clip").to_str().unwrap()]);
+    let client = reqwest::blocking::Client::new();
+    let url = server.url("/v1/embed");
+    let info: Value = client
+        .get(server.url("/info"))
+        .send()
+        .unwrap()
+        .json()
+        .unwrap();
+    let text_width = info["model"]["text"]["hidden_size"].as_u64().unwrap();
+    let short = "the robot arm";
+    let long = "focus on the robot arm and the drawer handle";
+
+    let (status, alone) = post(
+        &client,
+        &url,
+        &json!({"items": [{"prompt": short}], "layer": -1, "reduce": "last"}),
+    );
+    assert_eq!(status, 200, "{alone}");
+    assert_eq!(alone["hidden_size"], text_width);
+    assert!(alone["usage"]["prompt_tokens"].as_u64().unwrap() > 0);
+    // Beside a longer prompt, the short one is padded: same vector.
+    let (status, padded) = post(
+        &client,
+        &url,
+        &json!({"items": [{"prompt": long}, {"prompt": short}], "layer": -1, "reduce": "last"}),
+    );
+    assert_eq!(status, 200, "{padded}");
+    assert!(
+        padded["data"][0]["n_tokens"].as_u64() > padded["data"][1]["n_tokens"].as_u64(),
+        "{padded:?}"
+    );
+    assert_close(
+        &vector(&alone["data"][0]["embedding"]),
+        &vector(&padded["data"][1]["embedding"]),
+        1e-5,
+        "padded text",
+    );
+    for reduce in ["mean", "last"] {
+        let (_, a) = post(
+            &client,
+            &url,
+            &json!({"items": [{"prompt": short}], "reduce": reduce}),
+        );
+        let (_, b) = post(
+            &client,
+            &url,
+            &json!({"items": [{"prompt": short}, {"prompt": long}], "reduce": reduce}),
+        );
+        assert_close(
+            &vector(&a["data"][0]["embedding"]),
+            &vector(&b["data"][0]["embedding"]),
+            1e-5,
+            reduce,
+        );
+    }
+
+    let too_long = "the robot arm is opening the window ".repeat(10);
+    let (status, err) = post(&client, &url, &json!({"items": [{"prompt": too_long}]}));
+    assert_eq!(status, 422, "{err}");
+    assert_eq!(err["error"]["param"], "items[0].prompt");
+    assert!(err["error"]["message"].as_str().unwrap().contains("tokens"));
+
+    // Image and text vectors of this model differ in width: one request, one width.
+    if info["model"]["hidden_size"].as_u64() != Some(text_width) {
+        let (status, err) = post(
+            &client,
+            &url,
+            &json!({"items": [{"prompt": short}, {"image": png_b64(20, 20, 1)}]}),
+        );
+        assert_eq!(status, 422, "{err}");
+    }
 }

@@ -9,6 +9,7 @@ use std::sync::Arc;
 use anyhow::Context;
 use candle_core::{DType, Device, Tensor};
 use clap::Parser;
+use embed_server::metrics::Metrics;
 use embed_server::queue::BatchLimits;
 use embed_server::service::{EmbeddingService, ServiceLimits};
 use embed_server::{ServerState, http};
@@ -29,14 +30,28 @@ struct Args {
     /// Seconds in-flight requests get to finish after SIGTERM/SIGINT.
     #[arg(long, env = "EMBED_SERVER_DRAIN_SECS", default_value_t = 30)]
     drain_secs: u64,
-    /// A local model folder in the Hugging Face layout (config.json,
-    /// safetensors, preprocessor and tokenizer configs). Without it only the
-    /// health and info routes answer.
+    /// A hub id (`org/name`, fetched through the Hugging Face cache: HF_HOME,
+    /// HF_HUB_OFFLINE) or a local folder in the transformers layout
+    /// (config.json, safetensors, preprocessor and tokenizer configs).
+    /// Without it only the health and info routes answer.
     #[arg(long, env = "EMBED_SERVER_MODEL")]
-    model: Option<std::path::PathBuf>,
+    model: Option<String>,
+    /// Hub revision (branch, tag or commit) of a hub `--model`.
+    #[arg(long, env = "EMBED_SERVER_REVISION")]
+    revision: Option<String>,
     /// f32, f16 or bf16.
     #[arg(long, env = "EMBED_SERVER_DTYPE", default_value = "f32")]
     dtype: String,
+    /// cpu or cuda (needs a build with `--features cuda`).
+    #[arg(long, env = "EMBED_SERVER_DEVICE", default_value = "cpu")]
+    device: String,
+    /// With a key, every route but health and metrics needs
+    /// `Authorization: Bearer KEY`.
+    #[arg(long, env = "EMBED_SERVER_API_KEY", hide_env_values = true)]
+    api_key: Option<String>,
+    /// Print the OpenAPI document and exit.
+    #[arg(long)]
+    openapi: bool,
     /// Items per batch on the model.
     #[arg(long, env = "EMBED_SERVER_MAX_BATCH_SIZE", default_value_t = 32)]
     max_batch_size: usize,
@@ -48,9 +63,23 @@ struct Args {
     request_timeout_secs: u64,
 }
 
+fn device(name: &str) -> anyhow::Result<Device> {
+    match name {
+        "cpu" => Ok(Device::Cpu),
+        "cuda" if candle_core::utils::cuda_is_available() => Ok(Device::new_cuda(0)?),
+        "cuda" => anyhow::bail!(
+            "--device cuda: this build has no CUDA backend; rebuild with `cargo build --release -p embed-server --features cuda` (needs nvcc)"
+        ),
+        other => anyhow::bail!("--device {other}: expected cpu or cuda"),
+    }
+}
+
 /// Loads the model, warms it up at the largest batch, and starts the service.
-fn start_service(args: &Args) -> anyhow::Result<Option<Arc<EmbeddingService>>> {
-    let Some(dir) = &args.model else {
+fn start_service(
+    args: &Args,
+    metrics: Arc<Metrics>,
+) -> anyhow::Result<Option<Arc<EmbeddingService>>> {
+    let Some(spec) = &args.model else {
         tracing::warn!("no --model given: serving health and info only");
         return Ok(None);
     };
@@ -60,8 +89,10 @@ fn start_service(args: &Args) -> anyhow::Result<Option<Arc<EmbeddingService>>> {
         "bf16" => DType::BF16,
         other => anyhow::bail!("--dtype {other}: expected f32, f16 or bf16"),
     };
-    let model = embed_server::models::load(dir, &Device::Cpu, dtype)
-        .with_context(|| format!("loading the model in {}", dir.display()))?;
+    let device = device(&args.device)?;
+    let source = embed_server::hub::resolve(spec, args.revision.as_deref())?;
+    let model = embed_server::models::load(&source.dir, &device, dtype)
+        .with_context(|| format!("loading the model in {}", source.dir.display()))?;
     let info = model.info().clone();
     let warmup = Tensor::zeros(
         (
@@ -74,9 +105,23 @@ fn start_service(args: &Args) -> anyhow::Result<Option<Arc<EmbeddingService>>> {
         &Device::Cpu,
     )?;
     let started = std::time::Instant::now();
-    model
+    let warm = model
         .vision_hidden_states(&warmup)
         .context("warm-up forward at the largest batch")?;
+    if let Some(last) = warm.last() {
+        let finite = last
+            .to_dtype(DType::F32)
+            .and_then(|t| t.abs())
+            .and_then(|t| t.max_all())
+            .and_then(|t| t.to_scalar::<f32>())
+            .map(f32::is_finite)
+            .unwrap_or(false);
+        anyhow::ensure!(
+            finite,
+            "the model gives NaN or infinity at --dtype {}; use --dtype f32",
+            args.dtype
+        );
+    }
     tracing::info!(model_type = %info.model_type, hidden_size = info.hidden_size, layers = info.num_hidden_states, warmup_s = started.elapsed().as_secs_f64(), "model loaded");
     let limits = ServiceLimits {
         batch: BatchLimits {
@@ -87,11 +132,8 @@ fn start_service(args: &Args) -> anyhow::Result<Option<Arc<EmbeddingService>>> {
         request_timeout: Duration::from_secs(args.request_timeout_secs.max(1)),
         ..ServiceLimits::default()
     };
-    let name = dir.file_name().map_or_else(
-        || dir.display().to_string(),
-        |n| n.to_string_lossy().into_owned(),
-    );
-    let (service, _inference_thread) = EmbeddingService::start(model, name, limits)?;
+    let (service, _inference_thread) =
+        EmbeddingService::start(model, source.name, source.revision, limits, metrics)?;
     Ok(Some(Arc::new(service)))
 }
 
@@ -104,13 +146,18 @@ async fn main() -> anyhow::Result<()> {
         .with_writer(std::io::stderr)
         .init();
     let args = Args::parse();
+    if args.openapi {
+        print!("{}", http::openapi_json());
+        return Ok(());
+    }
     let addr = SocketAddr::new(args.host, args.port);
     let listener = TcpListener::bind(addr).await.with_context(|| {
         format!("could not bind {addr}: is another server on that port? try --port")
     })?;
     let bound = listener.local_addr()?;
-    let service = start_service(&args)?;
-    let state = ServerState::with_service(service.clone());
+    let metrics = Arc::new(Metrics::default());
+    let service = start_service(&args, metrics.clone())?;
+    let state = ServerState::with_service(service.clone(), metrics, args.api_key.clone());
     state.set_ready(true);
     tracing::info!(addr = %bound, "listening on http://{bound}");
 

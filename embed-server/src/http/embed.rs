@@ -1,27 +1,21 @@
-//! `POST /v1/embed`: the native embedding API.
-//!
-//! Body: `{"items":[{"id","image","prompt"}], "layer":-2, "source":"prompt",
-//! "reduce":"mean", "normalize":false, "encoding":"float"|"base64",
-//! "dtype":"f32"|"f16"}` with images as base64 or data URIs. The response's
-//! `data` is in item order.
-
-use std::time::Instant;
+//! `POST /v1/embed`: the native embedding API, as JSON (images as base64 or
+//! data URIs) or as `multipart/form-data` (raw image parts).
 
 use axum::Json;
-use axum::body::Bytes;
-use axum::extract::State;
-use axum::extract::rejection::BytesRejection;
-use axum::http::{HeaderMap, HeaderValue, header};
+use axum::extract::{FromRequest, Multipart, Request, State};
 use axum::response::{IntoResponse, Response};
-use base64::Engine;
 use serde::{Deserialize, Serialize};
+use utoipa::ToSchema;
 
-use super::{ApiError, ErrorKind};
+use super::output::{
+    EmbeddingValue, Encoding, OutputDtype, body_error, encode, json_content_type, read_json,
+    with_timings,
+};
+use super::{ApiError, ErrorEnvelope, ErrorKind};
 use crate::ServerState;
 use crate::images::decode_base64_field;
-use crate::pooling::{Reduce, layer_index};
-use crate::queue::QueueError;
-use crate::service::{PoolOptions, ServiceError};
+use crate::pooling::{Reduce, Source};
+use crate::service::{EmbedOptions, EmbeddingService, ItemInput};
 
 /// Most items one request may carry.
 pub const MAX_ITEMS_PER_REQUEST: usize = 256;
@@ -30,266 +24,342 @@ fn default_layer() -> i64 {
     -2
 }
 
-/// Which positions are pooled.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize, Serialize)]
-#[serde(rename_all = "lowercase")]
-pub enum Source {
-    /// The positions of the prompt forward pass (image and prompt tokens).
-    #[default]
-    Prompt,
-    /// The positions of a greedy answer (generative models only).
-    Generated,
-}
-
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize, Serialize)]
-#[serde(rename_all = "lowercase")]
-pub enum Encoding {
-    #[default]
-    Float,
-    /// Little-endian bytes of `dtype`, base64-encoded.
-    Base64,
-}
-
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize, Serialize)]
-#[serde(rename_all = "lowercase")]
-pub enum OutputDtype {
-    #[default]
-    F32,
-    F16,
-}
-
-#[derive(Debug, Deserialize)]
+/// One image, one prompt, or (promptable models) both.
+#[derive(Debug, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct EmbedItem {
+    /// Echoed back in the response.
     pub id: Option<String>,
-    pub image: String,
+    /// Base64 or a data URI (`data:image/png;base64,...`).
+    pub image: Option<String>,
+    /// A prompt: for promptable models together with the image; for encoders
+    /// with a text tower (CLIP, SigLIP) alone, to embed the text.
     pub prompt: Option<String>,
 }
 
-#[derive(Debug, Deserialize)]
+/// The pooling options, shared by JSON and multipart requests.
+#[derive(Debug, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct EmbedRequest {
+    #[schema(min_items = 1, max_items = 256)]
     pub items: Vec<EmbedItem>,
+    /// Index into the `hidden_states` tuple (0 = embeddings, negative from
+    /// the end).
     #[serde(default = "default_layer")]
+    #[schema(default = -2)]
     pub layer: i64,
     #[serde(default)]
     pub source: Source,
     #[serde(default)]
     pub reduce: Reduce,
+    /// Answer length for `source=generated`.
+    #[schema(minimum = 1)]
     pub max_new_tokens: Option<usize>,
+    /// L2-normalise each vector.
     #[serde(default)]
     pub normalize: bool,
     #[serde(default)]
     pub encoding: Encoding,
+    /// The element type of base64 vectors.
     #[serde(default)]
     pub dtype: OutputDtype,
 }
 
-#[derive(Debug, Serialize, Deserialize)]
-#[serde(untagged)]
-pub enum EmbeddingValue {
-    Float(Vec<f32>),
-    Base64(String),
+/// The `multipart/form-data` form of a request: repeat `image` (a file part)
+/// per item; `prompt` and `id` parts, when given, pair up with the images in
+/// order; the options are text parts.
+#[derive(ToSchema)]
+#[allow(dead_code)] // Only describes the form for the OpenAPI document.
+pub struct EmbedForm {
+    #[schema(content_media_type = "application/octet-stream")]
+    image: Vec<Vec<u8>>,
+    prompt: Option<Vec<String>>,
+    id: Option<Vec<String>>,
+    layer: Option<i64>,
+    source: Option<Source>,
+    reduce: Option<Reduce>,
+    max_new_tokens: Option<usize>,
+    normalize: Option<bool>,
+    encoding: Option<Encoding>,
+    dtype: Option<OutputDtype>,
 }
 
-#[derive(Debug, Serialize, Deserialize)]
+#[derive(Debug, Serialize, Deserialize, ToSchema)]
 pub struct EmbedData {
     pub id: Option<String>,
+    /// The item's position in the request.
     pub index: usize,
     pub embedding: EmbeddingValue,
+    /// Positions pooled over.
     pub n_tokens: usize,
 }
 
-#[derive(Debug, Serialize, Deserialize)]
+#[derive(Debug, Serialize, Deserialize, ToSchema)]
 pub struct Usage {
     pub items: usize,
+    /// Positions pooled over, from images.
     pub image_tokens: usize,
+    /// Positions pooled over, from prompts.
     pub prompt_tokens: usize,
 }
 
-#[derive(Debug, Serialize, Deserialize)]
+#[derive(Debug, Serialize, Deserialize, ToSchema)]
 pub struct EmbedResponse {
     pub model: String,
     pub revision: Option<String>,
     /// The requested layer, as given.
     pub layer: i64,
+    /// Length of every vector.
     pub hidden_size: usize,
+    /// In item order.
     pub data: Vec<EmbedData>,
     pub usage: Usage,
 }
 
-/// Parses and validates the body; every failure names the field.
-fn parse(
-    headers: &HeaderMap,
-    body: Result<Bytes, BytesRejection>,
-) -> Result<EmbedRequest, ApiError> {
-    let body = body.map_err(|e| {
-        let kind = if e.status() == axum::http::StatusCode::PAYLOAD_TOO_LARGE {
-            ErrorKind::PayloadTooLarge
-        } else {
-            ErrorKind::InvalidRequest
-        };
-        ApiError::new(kind, format!("could not read the body: {e}"))
-    })?;
-    let content_type = headers
-        .get(header::CONTENT_TYPE)
-        .and_then(|v| v.to_str().ok())
-        .unwrap_or("");
-    if !content_type.starts_with("application/json") {
-        return Err(ApiError::new(
-            ErrorKind::InvalidRequest,
-            format!("Content-Type must be application/json, got `{content_type}`"),
-        )
-        .with_param("Content-Type"));
-    }
-    let request: EmbedRequest = serde_json::from_slice(&body).map_err(|e| {
+/// The loaded model, or 503.
+pub(super) fn service(state: &ServerState) -> Result<&EmbeddingService, ApiError> {
+    state.service().map(|s| s.as_ref()).ok_or_else(|| {
         ApiError::new(
-            ErrorKind::InvalidRequest,
-            format!("invalid request body: {e}"),
+            ErrorKind::Unavailable,
+            "no model is loaded: start embed-server with --model",
         )
-    })?;
-    if request.items.is_empty() {
+    })
+}
+
+/// Checks the item count.
+fn check_items(n: usize) -> Result<(), ApiError> {
+    if n == 0 {
         return Err(ApiError::new(
             ErrorKind::InvalidRequest,
             "`items` must hold at least one item",
         )
         .with_param("items"));
     }
-    if request.items.len() > MAX_ITEMS_PER_REQUEST {
+    if n > MAX_ITEMS_PER_REQUEST {
         return Err(ApiError::new(
             ErrorKind::PayloadTooLarge,
-            format!(
-                "{} items; at most {MAX_ITEMS_PER_REQUEST} per request",
-                request.items.len()
-            ),
+            format!("{n} items; at most {MAX_ITEMS_PER_REQUEST} per request"),
         )
         .with_param("items"));
     }
-    Ok(request)
+    Ok(())
 }
 
-fn service_error(e: ServiceError) -> ApiError {
-    match e {
-        ServiceError::Image(message) => {
-            ApiError::new(ErrorKind::InvalidRequest, message).with_param("items")
+impl EmbedRequest {
+    fn options(&self) -> EmbedOptions {
+        EmbedOptions {
+            layer: self.layer,
+            source: self.source,
+            reduce: self.reduce,
+            normalize: self.normalize,
+            max_new_tokens: self.max_new_tokens,
         }
-        ServiceError::Model(message) => ApiError::new(ErrorKind::Internal, message),
-        ServiceError::Queue(QueueError::Full { .. }) => {
-            ApiError::new(ErrorKind::Overloaded, e.to_string())
+    }
+
+    /// Decodes the JSON images; every failure names its item.
+    fn inputs(&mut self) -> Result<(Vec<ItemInput>, Vec<Option<String>>), ApiError> {
+        check_items(self.items.len())?;
+        let mut inputs = Vec::with_capacity(self.items.len());
+        let mut ids = Vec::with_capacity(self.items.len());
+        for (i, item) in self.items.iter_mut().enumerate() {
+            let image = match &item.image {
+                Some(field) => Some(decode_base64_field(field).map_err(|e| {
+                    ApiError::new(ErrorKind::InvalidRequest, e.to_string())
+                        .with_param(format!("items[{i}].image"))
+                })?),
+                None => None,
+            };
+            if image.is_none() && item.prompt.is_none() {
+                return Err(ApiError::new(
+                    ErrorKind::InvalidRequest,
+                    format!("items[{i}] has neither an image nor a prompt"),
+                )
+                .with_param(format!("items[{i}]")));
+            }
+            inputs.push(ItemInput {
+                image,
+                prompt: item.prompt.take(),
+            });
+            ids.push(item.id.take());
         }
-        ServiceError::Queue(QueueError::DeadlineExceeded) | ServiceError::Timeout => {
-            ApiError::new(ErrorKind::Timeout, e.to_string())
-        }
-        ServiceError::Queue(QueueError::ShuttingDown) => {
-            ApiError::new(ErrorKind::Unavailable, e.to_string())
-        }
+        Ok((inputs, ids))
     }
 }
 
-fn encode(vector: Vec<f32>, encoding: Encoding, dtype: OutputDtype) -> EmbeddingValue {
-    match (encoding, dtype) {
-        (Encoding::Float, _) => EmbeddingValue::Float(vector),
-        (Encoding::Base64, OutputDtype::F32) => {
-            let bytes: Vec<u8> = vector.iter().flat_map(|v| v.to_le_bytes()).collect();
-            EmbeddingValue::Base64(base64::engine::general_purpose::STANDARD.encode(bytes))
-        }
-        (Encoding::Base64, OutputDtype::F16) => {
-            let bytes: Vec<u8> = vector
-                .iter()
-                .flat_map(|v| half::f16::from_f32(*v).to_le_bytes())
-                .collect();
-            EmbeddingValue::Base64(base64::engine::general_purpose::STANDARD.encode(bytes))
-        }
-    }
-}
-
-pub async fn embed(
-    State(state): State<ServerState>,
-    headers: HeaderMap,
-    body: Result<Bytes, BytesRejection>,
-) -> Result<Response, ApiError> {
-    let started = Instant::now();
-    let request = parse(&headers, body)?;
-    let service = state.service().ok_or_else(|| {
-        ApiError::new(
-            ErrorKind::Unavailable,
-            "no model is loaded: start embed-server with --model",
-        )
-    })?;
-    let info = service.info();
-    if request.source == Source::Generated && !info.can_generate {
-        return Err(ApiError::new(
-            ErrorKind::Unprocessable,
-            format!(
-                "source=generated needs a generative model; `{}` is an encoder: use source=prompt",
-                info.model_type
-            ),
-        )
-        .with_param("source"));
-    }
-    if request.max_new_tokens.is_some() && request.source != Source::Generated {
-        return Err(ApiError::new(
-            ErrorKind::Unprocessable,
-            "max_new_tokens only applies to source=generated",
-        )
-        .with_param("max_new_tokens"));
-    }
-    if let Some(i) = request.items.iter().position(|item| item.prompt.is_some()) {
-        return Err(ApiError::new(
-            ErrorKind::Unprocessable,
-            format!(
-                "`{}` is not promptable (an image encoder); omit the prompt",
-                info.model_type
-            ),
-        )
-        .with_param(format!("items[{i}].prompt")));
-    }
-    let layer = layer_index(request.layer, info.num_hidden_states)
-        .map_err(|e| ApiError::new(ErrorKind::Unprocessable, e.to_string()).with_param("layer"))?;
-    let options = PoolOptions {
-        layer,
-        reduce: request.reduce,
-        normalize: request.normalize,
+/// Reads a multipart form into the same request (items without images) plus
+/// the raw image bytes.
+async fn read_multipart(
+    mut form: Multipart,
+) -> Result<(EmbedRequest, Vec<ItemInput>, Vec<Option<String>>), ApiError> {
+    let bad = |m: String, param: &str| {
+        ApiError::new(ErrorKind::InvalidRequest, m).with_param(param.to_string())
     };
-    let mut images = Vec::with_capacity(request.items.len());
-    for (i, item) in request.items.iter().enumerate() {
-        images.push(decode_base64_field(&item.image).map_err(|e| {
-            ApiError::new(ErrorKind::InvalidRequest, e.to_string())
-                .with_param(format!("items[{i}].image"))
-        })?);
-    }
-    let embeddings = service
-        .embed(images, options)
+    let mut images = Vec::new();
+    let mut prompts = Vec::new();
+    let mut ids = Vec::new();
+    let mut options = serde_json::Map::new();
+    while let Some(field) = form
+        .next_field()
         .await
-        .map_err(service_error)?;
-    let image_tokens = embeddings.iter().map(|e| e.n_tokens).sum();
-    let data = request
-        .items
-        .into_iter()
-        .zip(embeddings)
-        .enumerate()
-        .map(|(index, (item, e))| EmbedData {
-            id: item.id,
-            index,
-            embedding: encode(e.vector, request.encoding, request.dtype),
-            n_tokens: e.n_tokens,
+        .map_err(|e| body_error(e.status(), e.body_text()))?
+    {
+        let name = field.name().unwrap_or_default().to_string();
+        match name.as_str() {
+            "image" => images.push(
+                field
+                    .bytes()
+                    .await
+                    .map_err(|e| body_error(e.status(), e.body_text()))?
+                    .to_vec(),
+            ),
+            "prompt" | "id" | "layer" | "source" | "reduce" | "max_new_tokens" | "normalize"
+            | "encoding" | "dtype" => {
+                let text = field
+                    .text()
+                    .await
+                    .map_err(|e| body_error(e.status(), e.body_text()))?;
+                match name.as_str() {
+                    "prompt" => prompts.push(text),
+                    "id" => ids.push(text),
+                    _ => {
+                        // Numbers and booleans as JSON, anything else as a string.
+                        let value = serde_json::from_str::<serde_json::Value>(&text)
+                            .ok()
+                            .filter(|v| v.is_number() || v.is_boolean())
+                            .unwrap_or(serde_json::Value::String(text));
+                        options.insert(name, value);
+                    }
+                }
+            }
+            other => {
+                return Err(bad(
+                    format!(
+                        "unknown form part `{other}`; expected image, prompt, id or an option (layer, source, reduce, max_new_tokens, normalize, encoding, dtype)"
+                    ),
+                    other,
+                ));
+            }
+        }
+    }
+    check_items(images.len().max(prompts.len()))?;
+    if !images.is_empty() && !prompts.is_empty() && prompts.len() != images.len() {
+        return Err(bad(
+            format!(
+                "{} prompt parts for {} image parts: give one per image or none",
+                prompts.len(),
+                images.len()
+            ),
+            "prompt",
+        ));
+    }
+    let n = images.len().max(prompts.len());
+    if !ids.is_empty() && ids.len() != n {
+        return Err(bad(
+            format!(
+                "{} id parts for {n} items: give one per item or none",
+                ids.len()
+            ),
+            "id",
+        ));
+    }
+    options.insert("items".into(), serde_json::Value::Array(Vec::new()));
+    let request: EmbedRequest = serde_json::from_value(serde_json::Value::Object(options))
+        .map_err(|e| ApiError::new(ErrorKind::InvalidRequest, format!("invalid form: {e}")))?;
+    let mut images = images.into_iter().map(Some);
+    let mut prompts = prompts.into_iter().map(Some);
+    let inputs = (0..n)
+        .map(|_| ItemInput {
+            image: images.next().flatten(),
+            prompt: prompts.next().flatten(),
         })
-        .collect::<Vec<_>>();
+        .collect();
+    let mut ids = ids.into_iter().map(Some);
+    let ids = (0..n).map(|_| ids.next().flatten()).collect();
+    Ok((request, inputs, ids))
+}
+
+/// Embed images (and prompts) with the chosen layer, positions and pooling.
+#[utoipa::path(
+    post,
+    path = "/v1/embed",
+    tag = "embeddings",
+    request_body(content(
+        (EmbedRequest = "application/json"),
+        (EmbedForm = "multipart/form-data")
+    )),
+    responses(
+        (status = 200, description = "One vector per item, in item order", body = EmbedResponse,
+            headers(
+                ("x-preprocess-time-ms" = String, description = "Decoding and preprocessing"),
+                ("x-queue-time-ms" = String, description = "Waiting for the model"),
+                ("x-inference-time-ms" = String, description = "The model's batch"),
+                ("x-total-time-ms" = String, description = "The whole request"),
+            )),
+        (status = 400, description = "Malformed request or image", body = ErrorEnvelope),
+        (status = 401, description = "Missing or wrong API key", body = ErrorEnvelope),
+        (status = 413, description = "Body or item count over the limit", body = ErrorEnvelope),
+        (status = 422, description = "An option this model cannot serve", body = ErrorEnvelope),
+        (status = 429, description = "At capacity; retry after `Retry-After` seconds", body = ErrorEnvelope),
+        (status = 503, description = "No model loaded, or shutting down", body = ErrorEnvelope),
+        (status = 504, description = "The request's deadline passed", body = ErrorEnvelope),
+        (status = 500, description = "The model failed", body = ErrorEnvelope),
+    ),
+    security((), ("bearer" = []))
+)]
+pub async fn embed(State(state): State<ServerState>, request: Request) -> Response {
+    let started = std::time::Instant::now();
+    match embed_inner(&state, request).await {
+        Ok(response) => with_timings(response, started),
+        Err(e) => e.into_response(),
+    }
+}
+
+async fn embed_inner(
+    state: &ServerState,
+    request: Request,
+) -> Result<(Response, crate::service::Timings), ApiError> {
+    let content_type = json_content_type(request.headers());
+    let (request, inputs, ids) = if content_type.starts_with("multipart/form-data") {
+        let form = Multipart::from_request(request, state)
+            .await
+            .map_err(|e| body_error(e.status(), e.body_text()))?;
+        read_multipart(form).await?
+    } else {
+        let mut parsed: EmbedRequest = read_json(request, state).await?;
+        let (inputs, ids) = parsed.inputs()?;
+        (parsed, inputs, ids)
+    };
+    let service = service(state)?;
+    let output = service.embed(inputs, request.options()).await?;
+    let mut usage = Usage {
+        items: output.embeddings.len(),
+        image_tokens: 0,
+        prompt_tokens: 0,
+    };
+    let data = ids
+        .into_iter()
+        .zip(output.embeddings)
+        .enumerate()
+        .map(|(index, (id, e))| {
+            match e.tower {
+                crate::models::Tower::Vision => usage.image_tokens += e.n_tokens,
+                crate::models::Tower::Text => usage.prompt_tokens += e.n_tokens,
+            }
+            EmbedData {
+                id,
+                index,
+                embedding: encode(e.vector, request.encoding, request.dtype),
+                n_tokens: e.n_tokens,
+            }
+        })
+        .collect();
     let response = EmbedResponse {
         model: service.model_name().to_string(),
-        revision: None,
+        revision: service.revision().map(str::to_string),
         layer: request.layer,
-        hidden_size: info.hidden_size,
-        usage: Usage {
-            items: data.len(),
-            image_tokens,
-            prompt_tokens: 0,
-        },
+        hidden_size: output.hidden_size,
         data,
+        usage,
     };
-    let mut http = Json(response).into_response();
-    if let Ok(v) = HeaderValue::from_str(&format!("{:.3}", started.elapsed().as_secs_f64() * 1e3)) {
-        http.headers_mut().insert("x-total-time-ms", v);
-    }
-    Ok(http)
+    Ok((Json(response).into_response(), output.timings))
 }

@@ -5,12 +5,17 @@ use axum::Json;
 use axum::http::StatusCode;
 use axum::response::{IntoResponse, Response};
 use serde::Serialize;
+use utoipa::ToSchema;
+
+use crate::queue::QueueError;
+use crate::service::ServiceError;
 
 /// The kinds of failure, each with one HTTP status.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, ToSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum ErrorKind {
     InvalidRequest,
+    Unauthorized,
     NotFound,
     PayloadTooLarge,
     Unprocessable,
@@ -24,6 +29,7 @@ impl ErrorKind {
     pub fn status(self) -> StatusCode {
         match self {
             Self::InvalidRequest => StatusCode::BAD_REQUEST,
+            Self::Unauthorized => StatusCode::UNAUTHORIZED,
             Self::NotFound => StatusCode::NOT_FOUND,
             Self::PayloadTooLarge => StatusCode::PAYLOAD_TOO_LARGE,
             Self::Unprocessable => StatusCode::UNPROCESSABLE_ENTITY,
@@ -33,9 +39,42 @@ impl ErrorKind {
             Self::Internal => StatusCode::INTERNAL_SERVER_ERROR,
         }
     }
+
+    /// The envelope's `type`, also the label of the failure metric.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::InvalidRequest => "invalid_request",
+            Self::Unauthorized => "unauthorized",
+            Self::NotFound => "not_found",
+            Self::PayloadTooLarge => "payload_too_large",
+            Self::Unprocessable => "unprocessable",
+            Self::Overloaded => "overloaded",
+            Self::Unavailable => "unavailable",
+            Self::Timeout => "timeout",
+            Self::Internal => "internal",
+        }
+    }
+
+    /// The kind a status code stands for (for responses built elsewhere).
+    pub fn from_status(status: StatusCode) -> Option<Self> {
+        [
+            Self::InvalidRequest,
+            Self::Unauthorized,
+            Self::NotFound,
+            Self::PayloadTooLarge,
+            Self::Unprocessable,
+            Self::Overloaded,
+            Self::Unavailable,
+            Self::Timeout,
+            Self::Internal,
+        ]
+        .into_iter()
+        .find(|k| k.status() == status)
+    }
 }
 
-#[derive(Debug, Clone, Serialize)]
+/// What went wrong, and the request field at fault.
+#[derive(Debug, Clone, Serialize, ToSchema)]
 pub struct ApiError {
     pub message: String,
     #[serde(rename = "type")]
@@ -61,15 +100,43 @@ impl ApiError {
     }
 }
 
-#[derive(Serialize)]
-struct Envelope<'a> {
-    error: &'a ApiError,
+/// Every failing response's body.
+#[derive(Serialize, ToSchema)]
+pub struct ErrorEnvelope {
+    pub error: ApiError,
+}
+
+impl From<ServiceError> for ApiError {
+    fn from(e: ServiceError) -> Self {
+        match e {
+            ServiceError::Invalid { param, message } => Self {
+                param,
+                ..Self::new(ErrorKind::InvalidRequest, message)
+            },
+            ServiceError::Unprocessable { param, message } => Self {
+                param,
+                ..Self::new(ErrorKind::Unprocessable, message)
+            },
+            ServiceError::Model(message) => Self::new(ErrorKind::Internal, message),
+            ServiceError::Queue(QueueError::Full { .. }) => {
+                Self::new(ErrorKind::Overloaded, e.to_string())
+            }
+            ServiceError::Queue(QueueError::DeadlineExceeded) | ServiceError::Timeout => {
+                Self::new(ErrorKind::Timeout, e.to_string())
+            }
+            ServiceError::Queue(QueueError::ShuttingDown) => {
+                Self::new(ErrorKind::Unavailable, e.to_string())
+            }
+        }
+    }
 }
 
 impl IntoResponse for ApiError {
     fn into_response(self) -> Response {
-        let mut response = (self.kind.status(), Json(Envelope { error: &self })).into_response();
-        if self.kind == ErrorKind::Overloaded {
+        let status = self.kind.status();
+        let overloaded = self.kind == ErrorKind::Overloaded;
+        let mut response = (status, Json(ErrorEnvelope { error: self })).into_response();
+        if overloaded {
             // Capacity frees as soon as the running batch finishes.
             response.headers_mut().insert(
                 axum::http::header::RETRY_AFTER,

@@ -1,26 +1,39 @@
-//! Liveness, readiness and `/info`.
+//! Liveness, readiness, `/info` and `/metrics`.
 
 use axum::Json;
 use axum::extract::State;
-use axum::http::StatusCode;
-use serde_json::{Value, json};
+use axum::http::{HeaderValue, StatusCode, header};
+use axum::response::{IntoResponse, Response};
+use serde::Serialize;
+use utoipa::ToSchema;
 
-use super::{ApiError, ErrorKind};
+use super::{ApiError, ErrorEnvelope, ErrorKind};
 use crate::ServerState;
 use crate::state::ServerInfo;
 
+#[derive(Debug, Serialize, ToSchema)]
+pub struct Status {
+    /// `live` or `ready`.
+    pub status: &'static str,
+}
+
 /// 200 while the process runs: restart it when this fails.
-pub async fn live() -> Json<Value> {
-    Json(json!({ "status": "live" }))
+#[utoipa::path(get, path = "/health/live", tag = "health",
+    responses((status = 200, description = "The process runs", body = Status)))]
+pub async fn live() -> Json<Status> {
+    Json(Status { status: "live" })
 }
 
 /// 200 once requests can be served, 503 before that and while draining:
 /// route traffic elsewhere when this fails.
+#[utoipa::path(get, path = "/health/ready", tag = "health", responses(
+    (status = 200, description = "Serving", body = Status),
+    (status = 503, description = "Starting up or draining", body = ErrorEnvelope)))]
 pub async fn ready(
     State(state): State<ServerState>,
-) -> Result<(StatusCode, Json<Value>), ApiError> {
+) -> Result<(StatusCode, Json<Status>), ApiError> {
     if state.is_ready() {
-        Ok((StatusCode::OK, Json(json!({ "status": "ready" }))))
+        Ok((StatusCode::OK, Json(Status { status: "ready" })))
     } else {
         Err(ApiError::new(
             ErrorKind::Unavailable,
@@ -29,8 +42,27 @@ pub async fn ready(
     }
 }
 
+/// The server, its backend and the loaded model.
+#[utoipa::path(get, path = "/info", tag = "health", responses(
+    (status = 200, description = "What this server is", body = ServerInfo),
+    (status = 401, description = "Missing or wrong API key", body = ErrorEnvelope)),
+    security((), ("bearer" = [])))]
 pub async fn info(State(state): State<ServerState>) -> Json<ServerInfo> {
     Json(state.info().clone())
+}
+
+/// Prometheus metrics (text exposition format).
+#[utoipa::path(get, path = "/metrics", tag = "health",
+    responses((status = 200, description = "Counters, gauges and histograms", body = String,
+        content_type = "text/plain")))]
+pub async fn metrics(State(state): State<ServerState>) -> Response {
+    let queued = state.service().map_or(0, |s| s.queue_len());
+    let mut response = state.metrics().render(queued).into_response();
+    response.headers_mut().insert(
+        header::CONTENT_TYPE,
+        HeaderValue::from_static("text/plain; version=0.0.4; charset=utf-8"),
+    );
+    response
 }
 
 #[cfg(test)]

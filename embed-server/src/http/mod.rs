@@ -1,33 +1,129 @@
-//! The HTTP layer: routes and the JSON error envelope.
+//! The HTTP layer: routes, middleware, the JSON error envelope and the
+//! OpenAPI document generated from the handlers.
 
 mod embed;
 mod error;
+mod guard;
 mod health;
+mod openai;
+mod output;
 
-pub use error::{ApiError, ErrorKind};
+pub use embed::{EmbedData, EmbedResponse, MAX_ITEMS_PER_REQUEST};
+pub use error::{ApiError, ErrorEnvelope, ErrorKind};
 
 use axum::Router;
 use axum::extract::DefaultBodyLimit;
+use axum::middleware::from_fn_with_state;
 use axum::routing::{get, post};
+use utoipa::openapi::security::{HttpAuthScheme, HttpBuilder, SecurityScheme};
+use utoipa::{Modify, OpenApi};
+use utoipa_swagger_ui::SwaggerUi;
 
 use crate::ServerState;
 
 /// Largest request body accepted (images are base64 inside JSON).
 pub const MAX_BODY_BYTES: usize = 64 << 20;
 
+/// Where the OpenAPI document is served (and what `/docs` reads).
+pub const OPENAPI_PATH: &str = "/api-doc/openapi.json";
+
+#[derive(OpenApi)]
+#[openapi(
+    info(
+        title = "embed-server",
+        description = "Batched promptable embeddings: hidden states of the requested layer, positions and pooling for image+prompt pairs."
+    ),
+    paths(
+        embed::embed,
+        openai::embeddings,
+        openai::models,
+        health::live,
+        health::ready,
+        health::info,
+        health::metrics
+    ),
+    modifiers(&BearerAuth),
+    tags(
+        (name = "embeddings", description = "The native API"),
+        (name = "openai", description = "OpenAI/vLLM-compatible API"),
+        (name = "health", description = "Probes, server information and metrics")
+    )
+)]
+pub struct ApiDoc;
+
+struct BearerAuth;
+
+impl Modify for BearerAuth {
+    fn modify(&self, openapi: &mut utoipa::openapi::OpenApi) {
+        let components = openapi.components.get_or_insert_with(Default::default);
+        components.add_security_scheme(
+            "bearer",
+            SecurityScheme::Http(HttpBuilder::new().scheme(HttpAuthScheme::Bearer).build()),
+        );
+    }
+}
+
+/// The OpenAPI document as committed at `openapi/openapi.json`.
+pub fn openapi_json() -> String {
+    let mut json = ApiDoc::openapi()
+        .to_pretty_json()
+        .unwrap_or_else(|e| format!("{{\"error\": \"{e}\"}}"));
+    json.push('\n');
+    json
+}
+
 /// All routes of the server.
 pub fn router(state: ServerState) -> Router {
     Router::new()
+        .route("/v1/embed", post(embed::embed))
+        .route("/v1/embeddings", post(openai::embeddings))
+        .route("/v1/models", get(openai::models))
         .route("/health/live", get(health::live))
         .route("/health/ready", get(health::ready))
         .route("/info", get(health::info))
-        .route("/v1/embed", post(embed::embed))
+        .route("/metrics", get(health::metrics))
+        .route_layer(from_fn_with_state(state.clone(), guard::record))
+        .merge(SwaggerUi::new("/docs").url(OPENAPI_PATH, ApiDoc::openapi()))
         .layer(DefaultBodyLimit::max(MAX_BODY_BYTES))
         .fallback(|uri: axum::http::Uri| async move {
             ApiError::new(
                 ErrorKind::NotFound,
-                format!("no route for {uri}; see GET /info"),
+                format!("no route for {uri}; see GET /info and /docs"),
             )
         })
+        .layer(from_fn_with_state(state.clone(), guard::require_key))
         .with_state(state)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The committed document is what the code generates; regenerate with
+    /// `cargo run -p embed-server -- --openapi > openapi/openapi.json`.
+    #[test]
+    fn committed_openapi_matches_the_code() {
+        let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../openapi/openapi.json");
+        let committed = std::fs::read_to_string(path).unwrap_or_default();
+        assert!(
+            committed == openapi_json(),
+            "openapi/openapi.json is stale: run `cargo run -p embed-server -- --openapi > openapi/openapi.json`"
+        );
+    }
+
+    #[test]
+    fn every_route_is_documented() {
+        let doc = ApiDoc::openapi();
+        for path in [
+            "/v1/embed",
+            "/v1/embeddings",
+            "/v1/models",
+            "/health/live",
+            "/health/ready",
+            "/info",
+            "/metrics",
+        ] {
+            assert!(doc.paths.paths.contains_key(path), "{path} is undocumented");
+        }
+    }
 }

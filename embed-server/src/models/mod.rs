@@ -25,6 +25,7 @@ use candle_core::{DType, Device, Tensor};
 use candle_nn::VarBuilder;
 use image::DynamicImage;
 use serde::Serialize;
+use utoipa::ToSchema;
 
 pub use layers::Activation;
 pub use tokenizer::{TextBatch, TextPadding};
@@ -64,8 +65,14 @@ pub enum ModelError {
     NoWeights { dir: PathBuf },
     #[error("tokenizer in {dir}: {message}")]
     Tokenizer { dir: PathBuf, message: String },
-    #[error("model `{model_type}` has no text tower")]
+    #[error("model `{model_type}` has no text tower: send an image without a prompt")]
     NoTextTower { model_type: String },
+    #[error(
+        "model `{model_type}` is not promptable: an item is an image or (for models with a text tower) a prompt, not both"
+    )]
+    NotPromptable { model_type: String },
+    #[error("the prompt has more than the {max_tokens} tokens this model takes; shorten it")]
+    PromptTooLong { max_tokens: usize },
     #[error("invalid input: {0}")]
     InvalidInput(String),
     #[error(transparent)]
@@ -77,14 +84,14 @@ pub enum ModelError {
 pub type Result<T> = std::result::Result<T, ModelError>;
 
 /// `(height, width)` in pixels.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, ToSchema)]
 pub struct ImageSize {
     pub height: usize,
     pub width: usize,
 }
 
 /// What a text tower takes and gives.
-#[derive(Debug, Clone, PartialEq, Eq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, ToSchema)]
 pub struct TextTowerInfo {
     pub hidden_size: usize,
     /// Length of the text tower's `hidden_states` (layers + 1).
@@ -95,7 +102,7 @@ pub struct TextTowerInfo {
 }
 
 /// What a loaded model is, for `/info` and for request validation.
-#[derive(Debug, Clone, PartialEq, Eq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, ToSchema)]
 pub struct ModelInfo {
     /// `model_type` from `config.json`, as written there.
     pub model_type: String,
@@ -113,6 +120,47 @@ pub struct ModelInfo {
     pub text: Option<TextTowerInfo>,
     /// Whether the model can produce a greedy answer (`source: generated`).
     pub can_generate: bool,
+}
+
+/// One request item after preprocessing (on the CPU pool), ready to batch.
+#[derive(Debug, Clone)]
+pub enum Prepared {
+    /// `[3, H, W]` pixel values for the vision tower.
+    Image(Tensor),
+    /// A prompt for the text tower, known to fit it untruncated.
+    Text { prompt: String, tokens: usize },
+}
+
+impl Prepared {
+    /// What the item costs a batch: the positions it adds.
+    pub fn cost(&self, info: &ModelInfo) -> usize {
+        match self {
+            Self::Image(_) => info.num_image_tokens.max(1),
+            Self::Text { tokens, .. } => (*tokens).max(1),
+        }
+    }
+
+    /// Which tower runs it; a batch goes to one tower at a time.
+    pub fn tower(&self) -> Tower {
+        match self {
+            Self::Image(_) => Tower::Vision,
+            Self::Text { .. } => Tower::Text,
+        }
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub enum Tower {
+    Vision,
+    Text,
+}
+
+/// Every entry of a batch's `hidden_states` (`[B, T, D]` each) and which
+/// positions are real (`mask` `[B, T]`, 1 = token, 0 = padding).
+#[derive(Debug, Clone)]
+pub struct BatchHiddenStates {
+    pub layers: Vec<Tensor>,
+    pub mask: Tensor,
 }
 
 /// One loaded model of any family. Shared between the preprocessing pool and
@@ -146,6 +194,69 @@ pub trait EmbedModel: Send + Sync {
     ) -> Result<Vec<Tensor>> {
         let _ = (input_ids, attention_mask);
         Err(no_text_tower(self.info()))
+    }
+
+    /// Turns one request item into model input: an image alone goes to the
+    /// vision tower, a prompt alone to the text tower. Runs on the CPU pool.
+    fn prepare(&self, image: Option<&DynamicImage>, prompt: Option<&str>) -> Result<Prepared> {
+        match (image, prompt) {
+            (Some(image), None) => Ok(Prepared::Image(self.preprocess(image)?)),
+            (None, Some(prompt)) => {
+                let batch = self.tokenize(&[prompt])?;
+                if batch.truncated.first().copied().unwrap_or(false) {
+                    let max_tokens = self.info().text.as_ref().map_or(0, |t| t.max_length);
+                    return Err(ModelError::PromptTooLong { max_tokens });
+                }
+                Ok(Prepared::Text {
+                    prompt: prompt.to_string(),
+                    tokens: batch.lengths.first().copied().unwrap_or(0),
+                })
+            }
+            (Some(_), Some(_)) => Err(ModelError::NotPromptable {
+                model_type: self.info().model_type.clone(),
+            }),
+            (None, None) => Err(ModelError::InvalidInput(
+                "an item needs an image or a prompt".into(),
+            )),
+        }
+    }
+
+    /// The hidden states of a batch of prepared items of one [`Tower`].
+    fn forward(&self, batch: &[&Prepared]) -> Result<BatchHiddenStates> {
+        let mixed = || ModelError::InvalidInput("a batch must go to one tower".into());
+        match batch.first().map(|p| p.tower()) {
+            None => Err(ModelError::InvalidInput("an empty batch".into())),
+            Some(Tower::Vision) => {
+                let pixels = batch
+                    .iter()
+                    .map(|p| match p {
+                        Prepared::Image(t) => Ok(t),
+                        Prepared::Text { .. } => Err(mixed()),
+                    })
+                    .collect::<Result<Vec<_>>>()?;
+                let layers = self.vision_hidden_states(&Tensor::stack(&pixels, 0)?)?;
+                let (b, t) = match layers.first() {
+                    Some(l) => (l.dim(0)?, l.dim(1)?),
+                    None => return Err(ModelError::InvalidInput("no hidden states".into())),
+                };
+                let mask = Tensor::ones((b, t), DType::U8, layers[0].device())?;
+                Ok(BatchHiddenStates { layers, mask })
+            }
+            Some(Tower::Text) => {
+                let prompts = batch
+                    .iter()
+                    .map(|p| match p {
+                        Prepared::Text { prompt, .. } => Ok(prompt.as_str()),
+                        Prepared::Image(_) => Err(mixed()),
+                    })
+                    .collect::<Result<Vec<_>>>()?;
+                let tokens = self.tokenize(&prompts)?;
+                let layers = self.text_hidden_states(&tokens.input_ids, &tokens.attention_mask)?;
+                let device = layers.first().map_or(Device::Cpu, |l| l.device().clone());
+                let mask = tokens.attention_mask.to_device(&device)?;
+                Ok(BatchHiddenStates { layers, mask })
+            }
+        }
     }
 }
 

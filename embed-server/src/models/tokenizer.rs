@@ -11,7 +11,7 @@ use super::{ModelError, Result, read_json};
 
 /// How a batch of prompts is padded (always on the right), mirroring how each
 /// family is used with transformers.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, utoipa::ToSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum TextPadding {
     /// To the longest prompt of the batch (`padding=True`): CLIP.
@@ -27,6 +27,8 @@ pub struct TextBatch {
     pub input_ids: Tensor,
     pub attention_mask: Tensor,
     pub lengths: Vec<usize>,
+    /// Whether prompt `b` was longer than the tower takes and was cut.
+    pub truncated: Vec<bool>,
 }
 
 pub(crate) struct TextTokenizer {
@@ -74,11 +76,13 @@ impl TextTokenizer {
             return Err(ModelError::InvalidInput("no prompts".into()));
         }
         let mut rows = Vec::with_capacity(prompts.len());
+        let mut truncated = Vec::with_capacity(prompts.len());
         for prompt in prompts {
             let encoding = self
                 .tokenizer
                 .encode(*prompt, true)
                 .map_err(|e| ModelError::InvalidInput(format!("tokenizing {prompt:?}: {e}")))?;
+            truncated.push(!encoding.get_overflowing().is_empty());
             rows.push(encoding.get_ids().to_vec());
         }
         let lengths: Vec<usize> = rows.iter().map(Vec::len).collect();
@@ -99,6 +103,7 @@ impl TextTokenizer {
             input_ids: Tensor::from_vec(ids, shape, &Device::Cpu)?,
             attention_mask: Tensor::from_vec(mask, shape, &Device::Cpu)?,
             lengths,
+            truncated,
         })
     }
 }

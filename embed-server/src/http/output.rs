@@ -1,0 +1,155 @@
+//! What the embedding routes share: reading JSON bodies with enveloped
+//! errors, encoding vectors, and the timing headers.
+
+use axum::body::Bytes;
+use axum::extract::{FromRequest, Request};
+use axum::http::{HeaderMap, HeaderValue, StatusCode, header};
+use axum::response::Response;
+use base64::Engine;
+use serde::de::DeserializeOwned;
+use serde::{Deserialize, Serialize};
+use utoipa::ToSchema;
+
+use super::{ApiError, ErrorKind};
+use crate::ServerState;
+use crate::service::Timings;
+
+/// How vectors are written in the response.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize, Serialize, ToSchema)]
+#[serde(rename_all = "lowercase")]
+pub enum Encoding {
+    /// JSON numbers.
+    #[default]
+    Float,
+    /// Little-endian bytes of `dtype`, base64-encoded.
+    Base64,
+}
+
+/// Element type of base64-encoded vectors.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize, Serialize, ToSchema)]
+#[serde(rename_all = "lowercase")]
+pub enum OutputDtype {
+    #[default]
+    F32,
+    F16,
+}
+
+/// A vector as JSON numbers or as base64 bytes.
+#[derive(Debug, Serialize, Deserialize, ToSchema)]
+#[serde(untagged)]
+pub enum EmbeddingValue {
+    Float(Vec<f32>),
+    Base64(String),
+}
+
+pub fn encode(vector: Vec<f32>, encoding: Encoding, dtype: OutputDtype) -> EmbeddingValue {
+    let b64 = |bytes: Vec<u8>| base64::engine::general_purpose::STANDARD.encode(bytes);
+    match (encoding, dtype) {
+        (Encoding::Float, _) => EmbeddingValue::Float(vector),
+        (Encoding::Base64, OutputDtype::F32) => {
+            EmbeddingValue::Base64(b64(vector.iter().flat_map(|v| v.to_le_bytes()).collect()))
+        }
+        (Encoding::Base64, OutputDtype::F16) => EmbeddingValue::Base64(b64(vector
+            .iter()
+            .flat_map(|v| half::f16::from_f32(*v).to_le_bytes())
+            .collect())),
+    }
+}
+
+/// The request's media type, lower-cased, without parameters.
+pub fn json_content_type(headers: &HeaderMap) -> String {
+    headers
+        .get(header::CONTENT_TYPE)
+        .and_then(|v| v.to_str().ok())
+        .unwrap_or("")
+        .trim()
+        .to_ascii_lowercase()
+}
+
+/// A body that could not be read: 413 when over the limit, 400 otherwise.
+pub fn body_error(status: StatusCode, detail: String) -> ApiError {
+    let kind = if status == StatusCode::PAYLOAD_TOO_LARGE {
+        ErrorKind::PayloadTooLarge
+    } else {
+        ErrorKind::InvalidRequest
+    };
+    ApiError::new(kind, format!("could not read the body: {detail}"))
+}
+
+/// Reads a JSON body (Content-Type `application/json`) into `T`.
+pub async fn read_json<T: DeserializeOwned>(
+    request: Request,
+    state: &ServerState,
+) -> Result<T, ApiError> {
+    let content_type = json_content_type(request.headers());
+    if !content_type.starts_with("application/json") {
+        return Err(ApiError::new(
+            ErrorKind::InvalidRequest,
+            format!(
+                "Content-Type must be application/json (or multipart/form-data on /v1/embed), got `{content_type}`"
+            ),
+        )
+        .with_param("Content-Type"));
+    }
+    let body = Bytes::from_request(request, state)
+        .await
+        .map_err(|e| body_error(e.status(), e.body_text()))?;
+    serde_json::from_slice(&body).map_err(|e| {
+        ApiError::new(
+            ErrorKind::InvalidRequest,
+            format!("invalid request body: {e}"),
+        )
+    })
+}
+
+fn millis(d: std::time::Duration) -> Option<HeaderValue> {
+    HeaderValue::from_str(&format!("{:.3}", d.as_secs_f64() * 1e3)).ok()
+}
+
+/// Adds where the time went to a successful response.
+pub fn with_timings(
+    (mut response, timings): (Response, Timings),
+    started: std::time::Instant,
+) -> Response {
+    let headers = response.headers_mut();
+    for (name, d) in [
+        ("x-preprocess-time-ms", timings.preprocess),
+        ("x-queue-time-ms", timings.queue),
+        ("x-inference-time-ms", timings.inference),
+        ("x-total-time-ms", started.elapsed()),
+    ] {
+        if let Some(v) = millis(d) {
+            headers.insert(name, v);
+        }
+    }
+    response
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn base64_vectors_are_little_endian_of_the_dtype() {
+        let v = vec![1.0f32, -2.5];
+        let EmbeddingValue::Base64(s) = encode(v.clone(), Encoding::Base64, OutputDtype::F32)
+        else {
+            panic!("expected base64");
+        };
+        let bytes = base64::engine::general_purpose::STANDARD.decode(s).unwrap();
+        let back: Vec<f32> = bytes
+            .chunks(4)
+            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+            .collect();
+        assert_eq!(back, v);
+        let EmbeddingValue::Base64(s) = encode(v, Encoding::Base64, OutputDtype::F16) else {
+            panic!("expected base64");
+        };
+        let bytes = base64::engine::general_purpose::STANDARD.decode(s).unwrap();
+        assert_eq!(bytes.len(), 4);
+        assert_eq!(
+            half::f16::from_le_bytes([bytes[2], bytes[3]]).to_f32(),
+            -2.5
+        );
+    }
+}

@@ -1,0 +1,233 @@
+//! Where a model's files come from: a local folder, or a Hugging Face hub id
+//! resolved through `hf-hub` and its cache (honouring `HF_HOME`,
+//! `HF_HUB_OFFLINE` and `HF_ENDPOINT`).
+//!
+//! Either way the result is one folder in the transformers layout, which the
+//! model loaders read; from the hub that is the cache's snapshot folder.
+
+use std::path::{Path, PathBuf};
+
+use hf_hub::{Cache, Repo, RepoType};
+
+/// Files a checkpoint may have besides its weights; absent ones are fine.
+const OPTIONAL_FILES: &[&str] = &[
+    "preprocessor_config.json",
+    "processor_config.json",
+    "tokenizer.json",
+    "tokenizer_config.json",
+    "special_tokens_map.json",
+    "generation_config.json",
+];
+
+#[derive(Debug, thiserror::Error)]
+pub enum HubError {
+    #[error(
+        "`{spec}` is neither a local folder nor a hub id like `org/name`; pass a folder with config.json or a model id"
+    )]
+    NotAModel { spec: String },
+    #[error(
+        "`{file}` of `{repo}` (revision {revision}) is not in the local cache {cache} and HF_HUB_OFFLINE is set: download it once online, or unset HF_HUB_OFFLINE"
+    )]
+    NotCached {
+        repo: String,
+        revision: String,
+        file: String,
+        cache: PathBuf,
+    },
+    #[error("fetching `{file}` of `{repo}` (revision {revision}): {message}")]
+    Fetch {
+        repo: String,
+        revision: String,
+        file: String,
+        message: String,
+    },
+    #[error("`{repo}` has no model.safetensors nor model.safetensors.index.json")]
+    NoWeights { repo: String },
+    #[error("reading {path}: {message}")]
+    Index { path: PathBuf, message: String },
+}
+
+/// A model folder ready to load, and what to call it.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ModelSource {
+    pub dir: PathBuf,
+    /// The hub id, or the folder's name.
+    pub name: String,
+    /// The hub revision asked for (absent for a local folder).
+    pub revision: Option<String>,
+}
+
+/// Resolves `spec` (a folder or a hub id) at `revision` (default `main`).
+pub fn resolve(spec: &str, revision: Option<&str>) -> Result<ModelSource, HubError> {
+    let path = Path::new(spec);
+    if path.is_dir() {
+        let name = path
+            .canonicalize()
+            .ok()
+            .and_then(|p| p.file_name().map(|n| n.to_string_lossy().into_owned()))
+            .unwrap_or_else(|| spec.to_string());
+        return Ok(ModelSource {
+            dir: path.to_path_buf(),
+            name,
+            revision: None,
+        });
+    }
+    let looks_like_id = spec.split('/').count() == 2
+        && spec.split('/').all(|part| {
+            !part.is_empty()
+                && part
+                    .chars()
+                    .all(|c| c.is_ascii_alphanumeric() || "-_.".contains(c))
+        });
+    if !looks_like_id {
+        return Err(HubError::NotAModel {
+            spec: spec.to_string(),
+        });
+    }
+    let revision = revision.unwrap_or("main").to_string();
+    let offline = std::env::var("HF_HUB_OFFLINE").is_ok_and(|v| !v.is_empty() && v != "0");
+    let fetcher = Fetcher::new(spec, &revision, offline)?;
+    let config = fetcher.required("config.json")?;
+    for file in OPTIONAL_FILES {
+        if let Err(e) = fetcher.required(file) {
+            tracing::debug!(file, error = %e, "optional file not fetched");
+        }
+    }
+    if fetcher.required("model.safetensors").is_err() {
+        let index = fetcher
+            .required("model.safetensors.index.json")
+            .map_err(|_| HubError::NoWeights {
+                repo: spec.to_string(),
+            })?;
+        for shard in shard_names(&index)? {
+            fetcher.required(&shard)?;
+        }
+    }
+    let dir = config
+        .parent()
+        .map(Path::to_path_buf)
+        .unwrap_or_else(|| PathBuf::from("."));
+    Ok(ModelSource {
+        dir,
+        name: spec.to_string(),
+        revision: Some(revision),
+    })
+}
+
+/// The shard file names of a `model.safetensors.index.json`.
+fn shard_names(index: &Path) -> Result<Vec<String>, HubError> {
+    let err = |message: String| HubError::Index {
+        path: index.to_path_buf(),
+        message,
+    };
+    let text = std::fs::read_to_string(index).map_err(|e| err(e.to_string()))?;
+    let value: serde_json::Value = serde_json::from_str(&text).map_err(|e| err(e.to_string()))?;
+    let map = value
+        .get("weight_map")
+        .and_then(|m| m.as_object())
+        .ok_or_else(|| err("no `weight_map` object".into()))?;
+    let mut names: Vec<String> = map
+        .values()
+        .filter_map(|v| v.as_str().map(str::to_string))
+        .collect();
+    names.sort();
+    names.dedup();
+    Ok(names)
+}
+
+/// Gets files from the cache, downloading them unless offline.
+struct Fetcher {
+    repo: Repo,
+    cache: Cache,
+    api: Option<hf_hub::api::sync::Api>,
+    id: String,
+    revision: String,
+}
+
+impl Fetcher {
+    fn new(id: &str, revision: &str, offline: bool) -> Result<Self, HubError> {
+        let repo = Repo::with_revision(id.to_string(), RepoType::Model, revision.to_string());
+        let api = if offline {
+            None
+        } else {
+            Some(
+                hf_hub::api::sync::ApiBuilder::from_env()
+                    .with_progress(false)
+                    .build()
+                    .map_err(|e| HubError::Fetch {
+                        repo: id.to_string(),
+                        revision: revision.to_string(),
+                        file: String::new(),
+                        message: e.to_string(),
+                    })?,
+            )
+        };
+        Ok(Self {
+            repo,
+            cache: Cache::from_env(),
+            api,
+            id: id.to_string(),
+            revision: revision.to_string(),
+        })
+    }
+
+    /// A cached file: by the ref of a branch or tag, or, for a commit hash,
+    /// straight from its snapshot folder (the cache keeps no ref for those).
+    fn cached(&self, file: &str) -> Option<PathBuf> {
+        if let Some(path) = self.cache.repo(self.repo.clone()).get(file) {
+            return Some(path);
+        }
+        let snapshot = self
+            .cache
+            .path()
+            .join(self.repo.folder_name())
+            .join("snapshots")
+            .join(&self.revision)
+            .join(file);
+        snapshot.exists().then_some(snapshot)
+    }
+
+    fn required(&self, file: &str) -> Result<PathBuf, HubError> {
+        if let Some(path) = self.cached(file) {
+            return Ok(path);
+        }
+        let Some(api) = &self.api else {
+            return Err(HubError::NotCached {
+                repo: self.id.clone(),
+                revision: self.revision.clone(),
+                file: file.to_string(),
+                cache: self.cache.path().clone(),
+            });
+        };
+        api.repo(self.repo.clone())
+            .get(file)
+            .map_err(|e| HubError::Fetch {
+                repo: self.id.clone(),
+                revision: self.revision.clone(),
+                file: file.to_string(),
+                message: e.to_string(),
+            })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn local_folders_and_bad_specs() {
+        let dir = std::env::temp_dir().join(format!("hub-local-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let source = resolve(dir.to_str().unwrap(), None).unwrap();
+        assert_eq!(source.dir, dir);
+        assert_eq!(source.revision, None);
+        assert!(source.name.starts_with("hub-local-"));
+        for bad in ["no/such/three", "has space/x", "", "/definitely/not/here"] {
+            assert!(
+                matches!(resolve(bad, None), Err(HubError::NotAModel { .. })),
+                "{bad}"
+            );
+        }
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+}
