@@ -14,6 +14,7 @@
 pub mod clip;
 pub mod dinov2;
 mod layers;
+pub mod molmo;
 pub mod siglip;
 mod tokenizer;
 mod towers;
