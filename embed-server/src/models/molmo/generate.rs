@@ -28,6 +28,12 @@ impl Molmo {
     /// Decode up to `max_new_tokens` tokens greedily, stopping after EOS.
     pub fn generate(&self, inputs: &MolmoInputs, max_new_tokens: usize) -> Result<Generated> {
         let prompt_len = inputs.seq_len();
+        let max_len = self.config.llm.max_position_embeddings;
+        if prompt_len + max_new_tokens > max_len {
+            return Err(ModelError::InvalidInput(format!(
+                "{prompt_len} prompt tokens + {max_new_tokens} new tokens exceed the {max_len} positions"
+            )));
+        }
         let mut cache = KvCache::default();
         let prompt = self.prompt_forward(&[inputs], Some(&mut cache))?;
         let final_states = |hs: &[Tensor], at: usize| -> Result<Tensor> {

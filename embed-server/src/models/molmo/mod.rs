@@ -460,6 +460,9 @@ impl Molmo {
 
         // All crops of the batch in one pass; padding crops are not needed
         // (their features would be dropped by image_input_idx anyway).
+        if batch.iter().all(|i| i.num_crops() == 0) {
+            return Ok((x, keep, s));
+        }
         let crops: Vec<&Tensor> = batch.iter().map(|i| &i.images).collect();
         let masks: Vec<&Tensor> = batch.iter().map(|i| &i.image_masks).collect();
         let features = self.encode_images(&Tensor::cat(&crops, 0)?, &Tensor::cat(&masks, 0)?)?;
@@ -541,6 +544,65 @@ impl Molmo {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    const _: () = {
+        const fn shared<T: Send + Sync>() {}
+        shared::<Molmo>();
+        shared::<MolmoProcessor>();
+    };
+
+    /// `$PROMPTLAM_MOLMO_FIXTURES`, default `<repo>/../shared/fixtures/molmo`.
+    fn fixtures() -> std::path::PathBuf {
+        let dir = std::env::var_os("PROMPTLAM_MOLMO_FIXTURES")
+            .map(std::path::PathBuf::from)
+            .unwrap_or_else(|| {
+                Path::new(env!("CARGO_MANIFEST_DIR")).join("../../shared/fixtures/molmo")
+            });
+        assert!(
+            dir.join("README.md").is_file(),
+            "Molmo fixtures not found at {} (set PROMPTLAM_MOLMO_FIXTURES)",
+            dir.display()
+        );
+        dir
+    }
+
+    fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
+        assert_eq!(a.dims(), b.dims());
+        (a - b)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .max(0)
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap()
+    }
+
+    #[test]
+    fn vit_blocks_match_the_reference_intermediates() {
+        let dir = fixtures();
+        let m = Molmo::load(&dir.join("tiny-d"), &Device::Cpu, DType::F32).unwrap();
+        let p = candle_core::safetensors::load(
+            dir.join("expected/processor/synth_320x240.safetensors"),
+            &Device::Cpu,
+        )
+        .unwrap();
+        let want = candle_core::safetensors::load(
+            dir.join("expected/tiny-d/vision__synth_320x240.safetensors"),
+            &Device::Cpu,
+        )
+        .unwrap();
+        let (embed, blocks) = m.vit.forward(&p["images"]).unwrap();
+        assert!(max_diff(&embed, &want["vit_embed"]) < 1e-4);
+        // Only the blocks up to the deepest of vit_layers [-2, -4] are loaded.
+        assert_eq!(blocks.len(), 3);
+        for (i, b) in blocks.iter().enumerate() {
+            let err = max_diff(b, &want["vit_hidden"].get(i).unwrap());
+            assert!(err < 1e-4, "block {i}: {err}");
+        }
+    }
 
     #[test]
     fn config_defaults_are_molmo_7b() {
