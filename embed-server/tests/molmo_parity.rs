@@ -299,7 +299,22 @@ fn check_cases(model_name: &str) {
             TOL,
             TOL,
         );
+        // The states that produced each token: the prompt's last position,
+        // then the generated tokens but the last.
         let mut max_gen = 0f32;
+        for (layer, name) in [(l, "gen_step_hidden_last"), (l - 1, "gen_step_hidden_prev")] {
+            let s = inputs.seq_len();
+            let first = out.hidden_states[layer].i((0, s - 1..s)).unwrap();
+            let rest = g.hidden_states[layer].narrow(0, 0, n - 1).unwrap();
+            let steps = Tensor::cat(&[&first, &rest], 0).unwrap();
+            max_gen = max_gen.max(close(
+                &format!("{id} {name}"),
+                &steps,
+                &want[name],
+                TOL,
+                TOL,
+            ));
+        }
         for (layer, name, tag) in [
             (l, "gen_hidden_last", "L-1"),
             (l - 1, "gen_hidden_prev", "L-2"),

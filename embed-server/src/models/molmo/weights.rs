@@ -168,3 +168,32 @@ impl SimpleBackend for LazySafetensors {
         self.entries.contains_key(name)
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn tensors_are_read_one_by_one_and_converted() {
+        let dir = std::env::temp_dir().join(format!("molmo-weights-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let a = Tensor::new(&[[1.5f32, -2.0], [0.25, 3.0]], &Device::Cpu).unwrap();
+        let b = Tensor::new(&[7i64, 8, 9], &Device::Cpu).unwrap();
+        candle_core::safetensors::save(
+            &HashMap::from([("x.a".to_string(), a.clone()), ("b".to_string(), b)]),
+            dir.join("model.safetensors"),
+        )
+        .unwrap();
+        let vb = lazy_weights(&dir, &Device::Cpu, DType::BF16).unwrap();
+        let got = vb.pp("x").get((2, 2), "a").unwrap();
+        assert_eq!(got.dtype(), DType::BF16);
+        assert_eq!(
+            got.to_dtype(DType::F32).unwrap().to_vec2::<f32>().unwrap(),
+            a.to_vec2::<f32>().unwrap()
+        );
+        assert!(vb.contains_tensor("b"));
+        assert!(vb.pp("x").get((4, 1), "a").is_err());
+        assert!(vb.get(1, "missing").is_err());
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+}
