@@ -116,6 +116,17 @@ setup_venv() {
   stamp_write venv "$spec"
 }
 
+# Test clients, added to the venv without rebuilding it.
+setup_clients() {
+  local spec
+  spec="$(cat "$ROOT/scripts/requirements-clients.txt") venv=$(cat "$STAMPS/venv" 2>/dev/null)"
+  stamp_ok venv-clients "$spec" && return
+  log "installing the test clients into .venv"
+  pip_quiet "$VENV/bin/python" -m pip install -r "$ROOT/scripts/requirements-clients.txt"
+  "$VENV/bin/python" -c 'import openai, schemathesis'
+  stamp_write venv-clients "$spec"
+}
+
 main() {
   mkdir -p "$DEPS"
   setup_apt
@@ -123,6 +134,7 @@ main() {
   setup_mujoco
   setup_metaworld_assets
   setup_venv
+  setup_clients
   log "ready (.deps, .venv)"
 }
 

@@ -120,9 +120,15 @@ impl Server {
     /// Starts `embed-server --port 0 ARGS` and waits for its "listening on"
     /// log line, which names the port.
     pub fn start(args: &[&str]) -> Server {
+        Self::start_with_env(args, &[])
+    }
+
+    /// [`Server::start`] with extra environment variables.
+    pub fn start_with_env(args: &[&str], env: &[(&str, &str)]) -> Server {
         let mut child = Command::new(bin_path("embed-server"))
             .args(["--port", "0"])
             .args(args)
+            .envs(env.iter().copied())
             .env("RUST_LOG", "info")
             .env("NO_COLOR", "1")
             .stdout(Stdio::null())
