@@ -47,3 +47,37 @@ fn server_refuses_a_taken_port_with_a_clear_error() {
         "{stderr}"
     );
 }
+
+#[test]
+fn docker_files_only_set_variables_the_server_reads() {
+    let help = std::process::Command::new(promptlam_tests::bin_path("embed-server"))
+        .arg("--help")
+        .output()
+        .unwrap();
+    let help = String::from_utf8_lossy(&help.stdout);
+    let root = promptlam_tests::workspace_root();
+    let mut checked = 0;
+    for file in [
+        "docker/compose.yaml",
+        "docker/Dockerfile",
+        "docker/Dockerfile.cuda",
+    ] {
+        let text = std::fs::read_to_string(root.join(file)).unwrap();
+        for (i, _) in text.match_indices("EMBED_SERVER_") {
+            let name: String = text[i..]
+                .chars()
+                .take_while(|c| c.is_ascii_uppercase() || *c == '_')
+                .collect();
+            // The published host port is compose's own variable.
+            if name == "EMBED_SERVER_PORT" && text[i..].starts_with("EMBED_SERVER_PORT:-") {
+                continue;
+            }
+            assert!(
+                help.contains(&format!("[env: {name}")),
+                "{file} sets {name}, which `embed-server --help` does not list"
+            );
+            checked += 1;
+        }
+    }
+    assert!(checked > 10, "only {checked} variables found");
+}

@@ -1,0 +1,185 @@
+"""embed-server against transformers on the same weights, same machine, same run.
+
+Usage: embed_server_bench.py SERVER_BIN OUT_DIR [--requests N] [--threads T]
+
+Builds ViT-B/16-sized random-weight models with transformers (a CLIP vision
+tower: 768 wide, 12 layers, 224 px, patch 16; a DINOv2: 768 wide, 12 layers,
+224 px crop, patch 14, as dinov2-base), saves them with save_pretrained, and
+for batch sizes 1 and 32 measures images/s of
+
+  server:       POST /v1/embed on the release embed-server (PNG decode,
+                resize/crop/normalise, forward, mean-pool of layer -2), one
+                request in flight, as a client running one trajectory would;
+  transformers: PIL decode + the HF image processor + the model forward with
+                output_hidden_states=True + the same pooling, torch.no_grad,
+                torch.set_num_threads(T).
+
+Both sides see the same 320x240 PNG frames. Rounds alternate (server,
+transformers, server, ...) so a busy machine slows both alike; the median
+round is reported. Prints a table and writes OUT_DIR/embed_server_bench.json.
+"""
+
+import argparse
+import base64
+import io
+import json
+import statistics
+import subprocess
+import sys
+import time
+import urllib.request
+from pathlib import Path
+
+import torch
+from PIL import Image
+from transformers import (
+    BitImageProcessorPil,
+    CLIPImageProcessorPil,
+    CLIPVisionConfig,
+    CLIPVisionModel,
+    Dinov2Config,
+    Dinov2Model,
+)
+
+
+def make_models(out: Path) -> dict:
+    """The two ViT-B-sized checkpoints, built once."""
+    torch.manual_seed(0)
+    dirs = {"clip-vit-b16": out / "clip-vit-b16", "dinov2-vit-b14": out / "dinov2-vit-b14"}
+    if not (dirs["clip-vit-b16"] / "config.json").exists():
+        config = CLIPVisionConfig(
+            hidden_size=768,
+            intermediate_size=3072,
+            num_hidden_layers=12,
+            num_attention_heads=12,
+            image_size=224,
+            patch_size=16,
+            hidden_act="quick_gelu",
+        )
+        CLIPVisionModel(config).eval().save_pretrained(dirs["clip-vit-b16"])
+        CLIPImageProcessorPil(
+            size={"shortest_edge": 224}, crop_size={"height": 224, "width": 224}
+        ).save_pretrained(dirs["clip-vit-b16"])
+    if not (dirs["dinov2-vit-b14"] / "config.json").exists():
+        config = Dinov2Config(
+            hidden_size=768, num_hidden_layers=12, num_attention_heads=12, patch_size=14, image_size=518
+        )
+        Dinov2Model(config).eval().save_pretrained(dirs["dinov2-vit-b14"])
+        BitImageProcessorPil(
+            size={"shortest_edge": 256},
+            crop_size={"height": 224, "width": 224},
+            image_mean=[0.485, 0.456, 0.406],
+            image_std=[0.229, 0.224, 0.225],
+        ).save_pretrained(dirs["dinov2-vit-b14"])
+    return dirs
+
+
+def frames(n: int) -> list:
+    """Deterministic 320x240 PNG frames."""
+    gen = torch.Generator().manual_seed(1)
+    out = []
+    for _ in range(n):
+        pixels = (torch.rand((240, 320, 3), generator=gen) * 255).to(torch.uint8).numpy()
+        buf = io.BytesIO()
+        Image.fromarray(pixels).save(buf, format="PNG")
+        out.append(buf.getvalue())
+    return out
+
+
+class Server:
+    def __init__(self, binary: str, model: Path, threads: int):
+        self.proc = subprocess.Popen(
+            [binary, "--port", "0", "--model", str(model), "--max-batch-size", "32"],
+            stderr=subprocess.PIPE,
+            text=True,
+            env={"RUST_LOG": "info", "NO_COLOR": "1", "RAYON_NUM_THREADS": str(threads)},
+        )
+        for line in self.proc.stderr:
+            if "listening on " in line:
+                self.url = line.split("listening on ")[1].split()[0]
+                break
+        else:
+            raise SystemExit("embed-server exited before listening")
+
+    def embed(self, pngs: list) -> None:
+        items = [{"image": base64.b64encode(p).decode()} for p in pngs]
+        body = json.dumps({"items": items, "layer": -2, "reduce": "mean"}).encode()
+        req = urllib.request.Request(
+            self.url + "/v1/embed", data=body, headers={"Content-Type": "application/json"}
+        )
+        with urllib.request.urlopen(req) as r:
+            data = json.load(r)["data"]
+        assert len(data) == len(pngs)
+
+    def close(self) -> None:
+        self.proc.terminate()
+        self.proc.wait(timeout=30)
+
+
+def transformers_embed(model, processor, pngs: list) -> None:
+    images = [Image.open(io.BytesIO(p)).convert("RGB") for p in pngs]
+    pixels = processor(images=images, return_tensors="pt")["pixel_values"]
+    with torch.no_grad():
+        hidden = model(pixel_values=pixels, output_hidden_states=True).hidden_states[-2]
+    hidden.mean(dim=1).tolist()
+
+
+def images_per_s(fn, pngs: list, batch: int, requests: int) -> float:
+    fn(pngs[:batch])  # warm-up
+    start = time.perf_counter()
+    for r in range(requests):
+        fn([pngs[(r * batch + i) % len(pngs)] for i in range(batch)])
+    return requests * batch / (time.perf_counter() - start)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("server_bin")
+    parser.add_argument("out_dir", type=Path)
+    parser.add_argument("--requests", type=int, default=8, help="requests per round at batch 1")
+    parser.add_argument("--rounds", type=int, default=3)
+    parser.add_argument("--threads", type=int, default=torch.get_num_threads())
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    args.out_dir.mkdir(parents=True, exist_ok=True)
+    dirs = make_models(args.out_dir / "models")
+    pngs = frames(64)
+    results = []
+    for name, model_dir in dirs.items():
+        server = Server(args.server_bin, model_dir, args.threads)
+        if name.startswith("clip"):
+            model, processor = CLIPVisionModel.from_pretrained(model_dir), CLIPImageProcessorPil.from_pretrained(model_dir)
+        else:
+            model, processor = Dinov2Model.from_pretrained(model_dir), BitImageProcessorPil.from_pretrained(model_dir)
+        model.eval()
+        try:
+            for batch, requests in [(1, args.requests), (32, max(1, args.requests // 8))]:
+                rust, torch_side = [], []
+                for _ in range(args.rounds):
+                    rust.append(images_per_s(server.embed, pngs, batch, requests))
+                    torch_side.append(
+                        images_per_s(lambda p: transformers_embed(model, processor, p), pngs, batch, requests)
+                    )
+                row = {
+                    "model": name,
+                    "batch": batch,
+                    "server_images_per_s": statistics.median(rust),
+                    "transformers_images_per_s": statistics.median(torch_side),
+                }
+                row["ratio"] = row["server_images_per_s"] / row["transformers_images_per_s"]
+                results.append(row)
+                print(
+                    f"{name:16s} batch {batch:2d}: server {row['server_images_per_s']:7.2f} img/s, "
+                    f"transformers {row['transformers_images_per_s']:7.2f} img/s, ratio {row['ratio']:.2f}x",
+                    flush=True,
+                )
+        finally:
+            server.close()
+    report = {"threads": args.threads, "device": "cpu", "results": results}
+    tmp = args.out_dir / "embed_server_bench.json.tmp"
+    tmp.write_text(json.dumps(report, indent=2))
+    tmp.replace(args.out_dir / "embed_server_bench.json")
+
+
+if __name__ == "__main__":
+    sys.exit(main())
