@@ -103,6 +103,8 @@ fn embed_answers_in_order_batches_equal_singles_and_errors_name_the_field() {
     assert!((floats[0] as f64 - reference[0].as_f64().unwrap()).abs() < 1e-6);
 
     // Bad input: status, type and the field at fault.
+    let png = png_bytes(40, 30, 1);
+    let truncated = base64::engine::general_purpose::STANDARD.encode(&png[..png.len() / 2]);
     let cases = [
         (
             json!({"items": [{"image": images[0]}], "layer": 99}),
@@ -126,6 +128,17 @@ fn embed_answers_in_order_batches_equal_singles_and_errors_name_the_field() {
             "items[0].image",
         ),
         (json!({"items": []}), 400, "items"),
+        (
+            // A PNG cut in half: corrupt, not a crash.
+            json!({"items": [{"image": truncated}]}),
+            400,
+            "items[0].image",
+        ),
+        (
+            json!({"items": [{"image": format!("data:text/plain;base64,{}", images[0])}]}),
+            400,
+            "items[0].image",
+        ),
     ];
     for (body, want, param) in cases {
         let (status, err) = post(&client, &url, &body);

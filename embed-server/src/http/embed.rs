@@ -336,23 +336,19 @@ async fn embed_inner(
         image_tokens: 0,
         prompt_tokens: 0,
     };
-    let data = ids
-        .into_iter()
-        .zip(output.embeddings)
-        .enumerate()
-        .map(|(index, (id, e))| {
-            match e.tower {
-                crate::models::Tower::Vision => usage.image_tokens += e.n_tokens,
-                crate::models::Tower::Text => usage.prompt_tokens += e.n_tokens,
-            }
-            EmbedData {
-                id,
-                index,
-                embedding: encode(e.vector, request.encoding, request.dtype),
-                n_tokens: e.n_tokens,
-            }
-        })
-        .collect();
+    let mut data = Vec::with_capacity(ids.len());
+    for (index, (id, e)) in ids.into_iter().zip(output.embeddings).enumerate() {
+        match e.tower {
+            crate::models::Tower::Vision => usage.image_tokens += e.n_tokens,
+            crate::models::Tower::Text => usage.prompt_tokens += e.n_tokens,
+        }
+        data.push(EmbedData {
+            id,
+            index,
+            embedding: encode(e.vector, request.encoding, request.dtype)?,
+            n_tokens: e.n_tokens,
+        });
+    }
     let response = EmbedResponse {
         model: service.model_name().to_string(),
         revision: service.revision().map(str::to_string),

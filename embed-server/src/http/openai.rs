@@ -329,12 +329,14 @@ async fn embeddings_inner(
         .embeddings
         .into_iter()
         .enumerate()
-        .map(|(index, e)| EmbeddingObject {
-            object: "embedding".into(),
-            index,
-            embedding: encode(e.vector, encoding, OutputDtype::F32),
+        .map(|(index, e)| {
+            Ok(EmbeddingObject {
+                object: "embedding".into(),
+                index,
+                embedding: encode(e.vector, encoding, OutputDtype::F32)?,
+            })
         })
-        .collect();
+        .collect::<Result<_, ApiError>>()?;
     let response = EmbeddingsResponse {
         object: "list".into(),
         data,

@@ -42,18 +42,31 @@ pub enum EmbeddingValue {
     Base64(String),
 }
 
-pub fn encode(vector: Vec<f32>, encoding: Encoding, dtype: OutputDtype) -> EmbeddingValue {
+/// Writes a vector in the requested form; values beyond f16's range are
+/// refused rather than sent as infinities.
+pub fn encode(
+    vector: Vec<f32>,
+    encoding: Encoding,
+    dtype: OutputDtype,
+) -> Result<EmbeddingValue, ApiError> {
     let b64 = |bytes: Vec<u8>| base64::engine::general_purpose::STANDARD.encode(bytes);
-    match (encoding, dtype) {
+    Ok(match (encoding, dtype) {
         (Encoding::Float, _) => EmbeddingValue::Float(vector),
         (Encoding::Base64, OutputDtype::F32) => {
             EmbeddingValue::Base64(b64(vector.iter().flat_map(|v| v.to_le_bytes()).collect()))
         }
-        (Encoding::Base64, OutputDtype::F16) => EmbeddingValue::Base64(b64(vector
-            .iter()
-            .flat_map(|v| half::f16::from_f32(*v).to_le_bytes())
-            .collect())),
-    }
+        (Encoding::Base64, OutputDtype::F16) => {
+            let halves: Vec<half::f16> = vector.iter().map(|v| half::f16::from_f32(*v)).collect();
+            if halves.iter().any(|h| !h.is_finite()) {
+                return Err(ApiError::new(
+                    ErrorKind::Unprocessable,
+                    "the vector has values beyond f16's range (65504): use dtype f32 or normalize",
+                )
+                .with_param("dtype"));
+            }
+            EmbeddingValue::Base64(b64(halves.iter().flat_map(|h| h.to_le_bytes()).collect()))
+        }
+    })
 }
 
 /// The request's media type, lower-cased, without parameters.
@@ -132,7 +145,7 @@ mod tests {
     #[test]
     fn base64_vectors_are_little_endian_of_the_dtype() {
         let v = vec![1.0f32, -2.5];
-        let EmbeddingValue::Base64(s) = encode(v.clone(), Encoding::Base64, OutputDtype::F32)
+        let Ok(EmbeddingValue::Base64(s)) = encode(v.clone(), Encoding::Base64, OutputDtype::F32)
         else {
             panic!("expected base64");
         };
@@ -142,7 +155,7 @@ mod tests {
             .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
             .collect();
         assert_eq!(back, v);
-        let EmbeddingValue::Base64(s) = encode(v, Encoding::Base64, OutputDtype::F16) else {
+        let Ok(EmbeddingValue::Base64(s)) = encode(v, Encoding::Base64, OutputDtype::F16) else {
             panic!("expected base64");
         };
         let bytes = base64::engine::general_purpose::STANDARD.decode(s).unwrap();
