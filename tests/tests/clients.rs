@@ -93,6 +93,8 @@ fn schemathesis_finds_no_server_error_and_no_undocumented_response() {
             "off",
         ])
         .env("NO_COLOR", "1")
+        // It keeps a cache of what it found; not in the source tree.
+        .current_dir(std::env::temp_dir())
         .output()
         .expect("run schemathesis from the venv (make setup)");
     let stdout = String::from_utf8_lossy(&out.stdout);
