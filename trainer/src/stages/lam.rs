@@ -244,6 +244,108 @@ pub struct LamSummary {
 
 pub const CHECKPOINT: &str = "lam";
 
+/// The LAM and its action probe with their optimisers: what one training
+/// step updates. [`train`] drives it over a dataset; `trainer bench-lam`
+/// times the same [`LamLearner::step`] on synthetic frames.
+pub struct LamLearner {
+    vs: nn::VarStore,
+    model: LatentActionModel,
+    opt: AdamW,
+    probe_vs: nn::VarStore,
+    probe: ActionProbe,
+    probe_opt: AdamW,
+    grad_norm: Option<f64>,
+    probe_learning_rate: f64,
+}
+
+/// The losses of one step.
+#[derive(Debug, Clone, Copy)]
+pub struct StepLosses {
+    pub fdm_loss: f64,
+    pub probe_mse: f64,
+}
+
+/// Trainable scalars of each part.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub struct ParameterCounts {
+    pub idm: i64,
+    pub fdm: i64,
+    pub probe: i64,
+}
+
+impl LamLearner {
+    /// Seeds libtorch with `general.seed` and builds the nets on `device`.
+    pub fn new(
+        config: &Config,
+        img_size: usize,
+        action_dim: usize,
+        embedding_dim: Option<usize>,
+        device: Device,
+    ) -> Result<Self, TrainerError> {
+        let lam = &config.lam;
+        tch::manual_seed(config.general.seed as i64);
+        let vs = nn::VarStore::new(device);
+        let model = LatentActionModel::new(&vs.root(), config, img_size, embedding_dim)?;
+        let probe_vs = nn::VarStore::new(device);
+        let probe = ActionProbe::new(&probe_vs.root(), lam.latent_action_dim, action_dim as i64)?;
+        Ok(Self {
+            opt: AdamW::new(&vs, lam.weight_decay),
+            probe_opt: AdamW::new(&probe_vs, 0.0),
+            vs,
+            model,
+            probe_vs,
+            probe,
+            grad_norm: lam.grad_norm,
+            probe_learning_rate: config.general.probe_learning_rate,
+        })
+    }
+
+    /// One update of the LAM at learning rate `lr` and one of the probe on
+    /// the stop-gradient `z`. Reading the losses back waits for the device.
+    pub fn step(&mut self, t: &BatchTensors, lr: f64) -> Result<StepLosses, TrainerError> {
+        let z = self.model.latent_actions(t)?;
+        let loss = self.model.fdm_loss(t, &z)?;
+        self.opt.zero_grad();
+        loss.backward();
+        if let Some(max) = self.grad_norm {
+            self.opt.clip_grad_norm(max);
+        }
+        self.opt.step(lr);
+
+        let probe_loss = self
+            .probe
+            .forward(&z.detach())?
+            .mse_loss(&t.actions, tch::Reduction::Mean);
+        self.probe_opt.zero_grad();
+        probe_loss.backward();
+        self.probe_opt.step(self.probe_learning_rate);
+        Ok(StepLosses {
+            fdm_loss: loss.double_value(&[]),
+            probe_mse: probe_loss.double_value(&[]),
+        })
+    }
+
+    pub fn frame_stack(&self) -> usize {
+        self.model.frame_stack()
+    }
+
+    pub fn parameter_counts(&self) -> ParameterCounts {
+        let count = |prefix: &str| {
+            self.vs
+                .variables()
+                .iter()
+                .filter(|(name, t)| name.starts_with(prefix) && t.requires_grad())
+                .map(|(_, t)| t.numel() as i64)
+                .sum()
+        };
+        ParameterCounts {
+            idm: count("idm."),
+            fdm: count("fdm."),
+            probe: crate::nets::num_parameters(&self.probe_vs),
+        }
+    }
+}
+
 /// Trains the LAM on the unlabelled split of `dataset`, into `run`.
 pub fn train(
     config: &Config,
@@ -253,33 +355,25 @@ pub fn train(
     progress: &dyn StageProgress,
 ) -> Result<LamSummary, TrainerError> {
     let lam = &config.lam;
-    tch::manual_seed(config.general.seed as i64);
-    let mut vs = nn::VarStore::new(device);
-    let model = LatentActionModel::new(
-        &vs.root(),
+    let mut learner = LamLearner::new(
         config,
         data.img_size,
+        data.action_dim,
         data.embeddings.as_ref().map(|(d, _)| *d),
+        device,
     )?;
-    let mut probe_vs = nn::VarStore::new(device);
-    let probe = ActionProbe::new(
-        &probe_vs.root(),
-        lam.latent_action_dim,
-        data.action_dim as i64,
-    )?;
-    let mut opt = AdamW::new(&vs, lam.weight_decay);
-    let mut probe_opt = AdamW::new(&probe_vs, 0.0);
 
     let per_epoch = (data.num_transitions() / lam.batch_size.max(1)).max(1);
     let total = per_epoch * lam.num_epochs;
     let warmup = per_epoch * lam.warmup_epochs;
+    let l = &mut learner;
     let mut step = run.resume_step(
         CHECKPOINT,
-        &mut [(&mut vs, &mut opt), (&mut probe_vs, &mut probe_opt)],
+        &mut [(&mut l.vs, &mut l.opt), (&mut l.probe_vs, &mut l.probe_opt)],
     )?;
     let prefetch = Prefetcher::start(
         data.clone(),
-        model.frame_stack(),
+        learner.frame_stack(),
         lam.batch_size,
         config.general.seed,
         step / per_epoch,
@@ -293,45 +387,40 @@ pub fn train(
     let mut last_loss = f64::NAN;
     while let Some(batch) = prefetch.next_batch() {
         let t = BatchTensors::new(&batch, device);
-        let z = model.latent_actions(&t)?;
-        let loss = model.fdm_loss(&t, &z)?;
-        opt.zero_grad();
-        loss.backward();
-        if let Some(max) = lam.grad_norm {
-            opt.clip_grad_norm(max);
-        }
         let lr = learning_rate(lam.learning_rate, step, warmup, total);
-        opt.step(lr);
-
-        let probe_loss = probe
-            .forward(&z.detach())?
-            .mse_loss(&t.actions, tch::Reduction::Mean);
-        probe_opt.zero_grad();
-        probe_loss.backward();
-        probe_opt.step(config.general.probe_learning_rate);
-
+        let losses = learner.step(&t, lr)?;
         step += 1;
-        last_loss = loss.double_value(&[]);
-        let probe_mse = probe_loss.double_value(&[]);
-        progress.step(step, last_loss, probe_mse);
+        last_loss = losses.fdm_loss;
+        progress.step(step, last_loss, losses.probe_mse);
         run.log_metrics(
             "lam",
             step,
             &[
                 ("fdm_loss", last_loss),
-                ("probe_mse", probe_mse),
+                ("probe_mse", losses.probe_mse),
                 ("lr", lr),
             ],
         )?;
         if run.checkpoint_due(step) || step == total {
-            run.save_checkpoint(CHECKPOINT, step, &[(&vs, &opt), (&probe_vs, &probe_opt)])?;
+            let l = &learner;
+            run.save_checkpoint(
+                CHECKPOINT,
+                step,
+                &[(&l.vs, &l.opt), (&l.probe_vs, &l.probe_opt)],
+            )?;
         }
         if run.should_stop(step) {
             break;
         }
     }
     progress.finish();
-    let final_probe_mse = evaluate_probe(&model, &probe, &data, lam.batch_size, device)?;
+    let final_probe_mse = evaluate_probe(
+        &learner.model,
+        &learner.probe,
+        &data,
+        lam.batch_size,
+        device,
+    )?;
     let summary = LamSummary {
         task: data.task.clone(),
         distractors_enabled: data.distractors_enabled,
