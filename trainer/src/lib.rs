@@ -1,6 +1,7 @@
 //! The promptlam trainer: latent action models, latent behaviour cloning and
 //! action decoding on libtorch (tch), plus the device plumbing they share.
 
+pub mod bench;
 pub mod config;
 pub mod data;
 pub mod device;

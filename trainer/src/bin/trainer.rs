@@ -11,7 +11,7 @@ use promptlam_trainer::config::{Config, FdmTarget, Preset};
 use promptlam_trainer::data::Trajectories;
 use promptlam_trainer::progress::Bar;
 use promptlam_trainer::stages::{RunDir, bc, decoder, eval, lam};
-use promptlam_trainer::{DeviceChoice, doctor};
+use promptlam_trainer::{DeviceChoice, bench, doctor};
 
 #[derive(Parser)]
 #[command(
@@ -23,15 +23,9 @@ struct Cli {
     command: Command,
 }
 
-/// What every training stage takes.
+/// Where the configuration comes from.
 #[derive(clap::Args)]
-struct RunArgs {
-    /// Dataset written by `promptlam-env collect`.
-    #[arg(long)]
-    dataset: PathBuf,
-    /// Folder for the resolved config, metrics, checkpoints and results.
-    #[arg(long)]
-    run_dir: PathBuf,
+struct ConfigArgs {
     /// lapo-resnet, lapo-trans or lapo-vlm (the paper's tables).
     #[arg(long, default_value = "lapo-resnet")]
     preset: Preset,
@@ -41,6 +35,32 @@ struct RunArgs {
     /// Override one key, e.g. --set lam.learning_rate=3e-4 (repeatable).
     #[arg(long = "set", value_name = "SECTION.KEY=VALUE")]
     overrides: Vec<String>,
+}
+
+impl ConfigArgs {
+    fn resolve(&self) -> anyhow::Result<Config> {
+        let mut config = match &self.config {
+            Some(path) => Config::load(path)?,
+            None => Config::preset(self.preset),
+        };
+        for assignment in &self.overrides {
+            config.set(assignment)?;
+        }
+        Ok(config)
+    }
+}
+
+/// What every training stage takes.
+#[derive(clap::Args)]
+struct RunArgs {
+    /// Dataset written by `promptlam-env collect`.
+    #[arg(long)]
+    dataset: PathBuf,
+    /// Folder for the resolved config, metrics, checkpoints and results.
+    #[arg(long)]
+    run_dir: PathBuf,
+    #[command(flatten)]
+    config: ConfigArgs,
     /// cpu, cuda, cuda:N or auto.
     #[arg(long, default_value = "auto")]
     device: DeviceChoice,
@@ -56,19 +76,6 @@ struct RunArgs {
     /// Use only the first N trajectories of the split.
     #[arg(long)]
     limit_trajectories: Option<usize>,
-}
-
-impl RunArgs {
-    fn resolve_config(&self) -> anyhow::Result<Config> {
-        let mut config = match &self.config {
-            Some(path) => Config::load(path)?,
-            None => Config::preset(self.preset),
-        };
-        for assignment in &self.overrides {
-            config.set(assignment)?;
-        }
-        Ok(config)
-    }
 }
 
 #[derive(Subcommand)]
@@ -109,6 +116,27 @@ enum Command {
         #[arg(long)]
         out: PathBuf,
     },
+    /// Time LAM training steps (the train-lam step) on synthetic frames;
+    /// `benches/lam_step_bench.py` compares them with PyTorch.
+    BenchLam {
+        #[command(flatten)]
+        config: ConfigArgs,
+        /// cpu, cuda, cuda:N or auto.
+        #[arg(long, default_value = "auto")]
+        device: DeviceChoice,
+        /// Side of the square frames, in pixels.
+        #[arg(long, default_value_t = 128)]
+        img_size: usize,
+        /// Untimed steps first.
+        #[arg(long, default_value_t = 2)]
+        warmup: usize,
+        /// Timed steps.
+        #[arg(long, default_value_t = 5)]
+        steps: usize,
+        /// Also write the JSON result here (atomically).
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
     /// Print a preset's configuration as TOML (a starting point for --config).
     ShowConfig {
         #[arg(long, default_value = "lapo-resnet")]
@@ -137,7 +165,7 @@ struct Stages<'a> {
 
 impl<'a> Stages<'a> {
     fn open(args: &'a RunArgs) -> anyhow::Result<Self> {
-        let config = args.resolve_config()?;
+        let config = args.config.resolve()?;
         let device = args.device.resolve()?;
         let run = RunDir::open(
             &args.run_dir,
@@ -271,6 +299,27 @@ fn main() -> anyhow::Result<()> {
             let summary = promptlam_trainer::report::write_report(&results, &out)?;
             tracing::info!(runs = results.len(), out = %out.display(), "report written");
             println!("{}", serde_json::to_string_pretty(&summary)?);
+        }
+        Command::BenchLam {
+            config,
+            device,
+            img_size,
+            warmup,
+            steps,
+            out,
+        } => {
+            let options = bench::BenchOptions {
+                img_size,
+                warmup,
+                steps,
+            };
+            let result =
+                bench::bench_lam(&config.resolve()?, device.resolve()?, options, &Bar::new())?;
+            let json = serde_json::to_string_pretty(&result)?;
+            if let Some(path) = out {
+                promptlam_trainer::io::write_atomic(&path, json.as_bytes())?;
+            }
+            println!("{json}");
         }
         Command::ShowConfig { preset } => print!("{}", Config::preset(preset).to_toml()?),
         Command::Doctor {
