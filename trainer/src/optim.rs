@@ -73,9 +73,17 @@ impl AdamW {
         total
     }
 
-    /// One update with learning rate `lr`.
+    /// One update with learning rate `lr`, in place as PyTorch's AdamW does
+    /// it: the moments are updated without temporaries (`lerp_`,
+    /// `addcmul_`) and the parameter by one `addcdiv_`, so a step makes two
+    /// parameter-sized temporaries instead of eight (a step of the paper's
+    /// 63M-parameter LAM streams far less memory).
     pub fn step(&mut self, lr: f64) {
         self.step += 1;
+        if lr == 0.0 {
+            // Neither the decay nor the update would change a parameter.
+            return;
+        }
         let bias1 = 1.0 - BETA1.powi(self.step as i32);
         let bias2 = 1.0 - BETA2.powi(self.step as i32);
         tch::no_grad(|| {
@@ -88,14 +96,16 @@ impl AdamW {
                     let _ = p.g_mul_scalar_(1.0 - lr * self.weight_decay);
                 }
                 let m = &mut self.exp_avg[i];
-                let _ = m.g_mul_scalar_(BETA1);
-                let _ = m.g_add_(&(&g * (1.0 - BETA1)));
+                // m ← β1·m + (1 − β1)·g
+                let _ = m.lerp_(&g, 1.0 - BETA1);
+                // v ← β2·v + (1 − β2)·g²
                 let v = &mut self.exp_avg_sq[i];
-                let _ = v.g_mul_scalar_(BETA2);
-                let _ = v.g_add_(&(&g * &g * (1.0 - BETA2)));
-                let denom = (&*v / bias2).sqrt() + EPS;
-                let update = &*m / denom * (lr / bias1);
-                let _ = p.g_sub_(&update);
+                let _ = v.g_mul_scalar_(BETA2).addcmul_(&g, &(&g * (1.0 - BETA2)));
+                // p ← p − lr/bias1 · m / (√(v/bias2) + ε); addcdiv_ has no
+                // scale, so it goes into the denominator.
+                let mut denom = (&*v / bias2).sqrt_();
+                let _ = denom.g_add_scalar_(EPS).g_mul_scalar_(-bias1 / lr);
+                let _ = p.addcdiv_(m, &denom);
             }
         });
     }
