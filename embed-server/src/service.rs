@@ -37,13 +37,21 @@ pub struct EmbedOptions {
     pub max_new_tokens: Option<usize>,
 }
 
-/// Per-item pooling options, resolved against the item's tower.
+/// Answer length for `source=generated` when a request gives none: long
+/// enough for a short description, short enough to keep generation (one
+/// item at a time) cheap. The paper does not state its value.
+pub const DEFAULT_MAX_NEW_TOKENS: usize = 32;
+
+/// Per-item options, resolved against the item's tower.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct PoolOptions {
     /// Resolved (non-negative) index into the hidden-states tuple.
     pub layer: usize,
     pub reduce: Reduce,
     pub normalize: bool,
+    /// `source=generated`: pool the positions of a greedy answer of at most
+    /// this many tokens instead of the prompt pass.
+    pub generate: Option<usize>,
 }
 
 /// One item's result.
@@ -105,11 +113,18 @@ impl ServiceError {
 
     /// Sorts a model's complaint about item `index` into 400 or 422.
     fn from_item(index: usize, field: &str, e: ModelError) -> Self {
-        let param = Some(format!("items[{index}].{field}"));
         let message = format!("items[{index}]: {e}");
+        Self::from_model(Some(format!("items[{index}].{field}")), message, e)
+    }
+
+    /// 422 for input this model cannot serve, 400 for malformed input, 500
+    /// for the rest.
+    fn from_model(param: Option<String>, message: String, e: ModelError) -> Self {
         match e {
             ModelError::NotPromptable { .. }
             | ModelError::NoTextTower { .. }
+            | ModelError::NeedsImageAndPrompt { .. }
+            | ModelError::NotGenerative { .. }
             | ModelError::PromptTooLong { .. } => Self::Unprocessable { param, message },
             ModelError::InvalidInput(_) | ModelError::Preprocess(_) => {
                 Self::Invalid { param, message }
@@ -227,16 +242,28 @@ impl EmbeddingService {
                 ),
             ));
         }
-        if options.max_new_tokens.is_some() && options.source != Source::Generated {
-            return Err(ServiceError::unprocessable(
-                "max_new_tokens",
-                "max_new_tokens only applies to source=generated",
-            ));
-        }
+        let generate = match (options.source, options.max_new_tokens) {
+            (Source::Generated, Some(0)) => {
+                return Err(ServiceError::unprocessable(
+                    "max_new_tokens",
+                    "max_new_tokens must be at least 1",
+                ));
+            }
+            (Source::Generated, n) => Some(n.unwrap_or(DEFAULT_MAX_NEW_TOKENS)),
+            (_, Some(_)) => {
+                return Err(ServiceError::unprocessable(
+                    "max_new_tokens",
+                    "max_new_tokens only applies to source=generated",
+                ));
+            }
+            (_, None) => None,
+        };
         let mut resolved = Vec::with_capacity(items.len());
         let mut width = None;
         for (i, item) in items.iter().enumerate() {
-            // An item without an image goes to the text tower.
+            // An item without an image goes to the text tower; one with an
+            // image to the vision tower, or for promptable models (whose
+            // info describes the language model) to the language model.
             let (count, hidden_size) = match (&item.image, &info.text) {
                 (Some(_), _) => (info.num_hidden_states, info.hidden_size),
                 (None, Some(text)) => (text.num_hidden_states, text.hidden_size),
@@ -262,6 +289,7 @@ impl EmbeddingService {
                 layer,
                 reduce: options.reduce,
                 normalize: options.normalize,
+                generate,
             });
         }
         Ok((resolved, width.unwrap_or(info.hidden_size)))
@@ -370,16 +398,28 @@ async fn futures_join(
     out
 }
 
-/// The inference thread's work: one forward per tower present in the batch,
-/// then pooling per item. A failing forward fails its group's items.
+/// The inference thread's work: a greedy answer per `source=generated` item
+/// (answers differ in length and stop on their own, so one at a time), one
+/// forward per tower present among the other items, then pooling per item.
+/// A failing forward fails its group's items.
 fn run_batch(
     model: &dyn EmbedModel,
     items: Vec<(Prepared, PoolOptions)>,
 ) -> Vec<Result<Embedding, ServiceError>> {
     let mut results: Vec<Option<Result<Embedding, ServiceError>>> = vec![None; items.len()];
-    for tower in [Tower::Vision, Tower::Text] {
+    for (i, (item, options)) in items.iter().enumerate() {
+        if let Some(max_new_tokens) = options.generate {
+            let answer = model
+                .generated_hidden_states(item, max_new_tokens)
+                .map_err(|e| {
+                    ServiceError::from_model(Some("max_new_tokens".into()), e.to_string(), e)
+                });
+            results[i] = Some(answer.and_then(|h| pool_item(&h, 0, *options, item.tower())));
+        }
+    }
+    for tower in Tower::ALL {
         let group: Vec<usize> = (0..items.len())
-            .filter(|&i| items[i].0.tower() == tower)
+            .filter(|&i| items[i].1.generate.is_none() && items[i].0.tower() == tower)
             .collect();
         if group.is_empty() {
             continue;

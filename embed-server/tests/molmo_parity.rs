@@ -249,10 +249,10 @@ fn check_cases(model_name: &str) {
         let want = load_st(&dir.join(case["file"].as_str().unwrap()));
         let inputs = fixture_inputs(case);
         let out = m.hidden_states(&[&inputs]).unwrap();
-        assert_eq!(out.hidden_states.len(), l + 1);
-        assert_eq!(out.lengths, vec![inputs.seq_len()]);
+        assert_eq!(out.layers.len(), l + 1);
+        assert_eq!(out.lengths().unwrap(), vec![inputs.seq_len()]);
         let mut max_hidden = 0f32;
-        for (i, h) in out.hidden_states.iter().enumerate() {
+        for (i, h) in out.layers.iter().enumerate() {
             let e = close(
                 &format!("{id} hidden_states[{i}]"),
                 &h.squeeze(0).unwrap(),
@@ -263,11 +263,11 @@ fn check_cases(model_name: &str) {
             max_hidden = max_hidden.max(e);
         }
         // Pooled prompt vectors, through the server's pooling.
-        let mask = out.mask().unwrap();
+        let mask = out.mask.clone();
         let mut max_pooled = 0f32;
         for (layer, tag) in [(l, "L-1"), (l - 1, "L-2")] {
             for (reduce, r) in [(Reduce::Mean, "mean"), (Reduce::Last, "last")] {
-                let p = pool(&out.hidden_states[layer], &mask, reduce, false)
+                let p = pool(&out.layers[layer], &mask, reduce, false)
                     .unwrap()
                     .squeeze(0)
                     .unwrap();
@@ -304,7 +304,7 @@ fn check_cases(model_name: &str) {
         let mut max_gen = 0f32;
         for (layer, name) in [(l, "gen_step_hidden_last"), (l - 1, "gen_step_hidden_prev")] {
             let s = inputs.seq_len();
-            let first = out.hidden_states[layer].i((0, s - 1..s)).unwrap();
+            let first = out.layers[layer].i((0, s - 1..s)).unwrap();
             let rest = g.hidden_states[layer].narrow(0, 0, n - 1).unwrap();
             let steps = Tensor::cat(&[&first, &rest], 0).unwrap();
             max_gen = max_gen.max(close(
@@ -375,13 +375,13 @@ fn batches_equal_single_runs() {
         .into_iter()
         .map(|v| v as usize)
         .collect();
-    assert_eq!(out.lengths, valid);
+    assert_eq!(out.lengths().unwrap(), valid);
     let width = want["input_ids"].dim(1).unwrap();
-    assert_eq!(out.hidden_states[0].dims(), &[2, width, 64]);
+    assert_eq!(out.layers[0].dims(), &[2, width, 64]);
     // Batched rows equal the single-item fixtures on their valid positions.
     for (r, case) in rows.iter().enumerate() {
         let single = load_st(&dir.join(case["file"].as_str().unwrap()));
-        for (i, h) in out.hidden_states.iter().enumerate() {
+        for (i, h) in out.layers.iter().enumerate() {
             let got = h.i((r, 0..valid[r])).unwrap();
             let err = close(
                 &format!("batch row {r} [{i}]"),
@@ -421,8 +421,8 @@ fn batches_equal_single_runs() {
     let mut max = 0f32;
     for (r, item) in items.iter().enumerate() {
         let single = m.hidden_states(&[item]).unwrap();
-        assert_eq!(out.lengths[r], item.seq_len());
-        for (b, s) in out.hidden_states.iter().zip(&single.hidden_states) {
+        assert_eq!(out.lengths().unwrap()[r], item.seq_len());
+        for (b, s) in out.layers.iter().zip(&single.layers) {
             let got = b.i((r, 0..item.seq_len())).unwrap();
             max = max.max(close(
                 "mixed batch",
@@ -445,7 +445,7 @@ fn bf16_load_runs_close_to_f32() {
     let want = load_st(&dir.join(case["file"].as_str().unwrap()));
     let inputs = fixture_inputs(case);
     let out = m.hidden_states(&[&inputs]).unwrap();
-    for (i, h) in out.hidden_states.iter().enumerate() {
+    for (i, h) in out.layers.iter().enumerate() {
         assert_eq!(h.dtype(), DType::BF16);
         let got = f32s(h);
         assert!(got.iter().all(|v| v.is_finite()), "layer {i} not finite");

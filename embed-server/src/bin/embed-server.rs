@@ -7,9 +7,10 @@ use std::time::Duration;
 use std::sync::Arc;
 
 use anyhow::Context;
-use candle_core::{DType, Device, Tensor};
+use candle_core::{DType, Device};
 use clap::Parser;
 use embed_server::metrics::Metrics;
+use embed_server::models::EmbedModel;
 use embed_server::queue::BatchLimits;
 use embed_server::service::{EmbeddingService, ServiceLimits};
 use embed_server::{ServerState, http};
@@ -74,6 +75,39 @@ fn device(name: &str) -> anyhow::Result<Device> {
     }
 }
 
+/// The prompt the warm-up gives promptable models: the paper's best, filled
+/// with a MetaWorld object.
+const WARMUP_PROMPT: &str =
+    "Do not describe background features. Focus on the robot arm and the drawer.";
+
+/// Runs `batch` copies of a synthetic item (a grey image of the model's input
+/// size, with [`WARMUP_PROMPT`] for promptable models) through the same
+/// `prepare` + `forward` path requests take, so the first request does not
+/// pay for allocator and kernel set-up, and fails when the output is not
+/// finite (f16 overflow).
+fn warm_up(model: &dyn EmbedModel, batch: usize) -> anyhow::Result<()> {
+    let info = model.info();
+    let image = image::DynamicImage::ImageRgb8(image::RgbImage::from_pixel(
+        info.image_size.width as u32,
+        info.image_size.height as u32,
+        image::Rgb([128, 128, 128]),
+    ));
+    let prompt = info.promptable.then_some(WARMUP_PROMPT);
+    let item = model.prepare(Some(&image), prompt)?;
+    let hidden = model.forward(&vec![&item; batch])?;
+    let finite = match hidden.layers.last() {
+        Some(last) => last
+            .to_dtype(DType::F32)
+            .and_then(|t| t.abs())
+            .and_then(|t| t.max_all())
+            .and_then(|t| t.to_scalar::<f32>())?
+            .is_finite(),
+        None => false,
+    };
+    anyhow::ensure!(finite, "the model gives NaN or infinity");
+    Ok(())
+}
+
 /// Loads the model, warms it up at the largest batch, and starts the service.
 fn start_service(
     args: &Args,
@@ -94,34 +128,13 @@ fn start_service(
     let model = embed_server::models::load(&source.dir, &device, dtype)
         .with_context(|| format!("loading the model in {}", source.dir.display()))?;
     let info = model.info().clone();
-    let warmup = Tensor::zeros(
-        (
-            args.max_batch_size.max(1),
-            3,
-            info.image_size.height,
-            info.image_size.width,
-        ),
-        DType::F32,
-        &Device::Cpu,
-    )?;
     let started = std::time::Instant::now();
-    let warm = model
-        .vision_hidden_states(&warmup)
-        .context("warm-up forward at the largest batch")?;
-    if let Some(last) = warm.last() {
-        let finite = last
-            .to_dtype(DType::F32)
-            .and_then(|t| t.abs())
-            .and_then(|t| t.max_all())
-            .and_then(|t| t.to_scalar::<f32>())
-            .map(f32::is_finite)
-            .unwrap_or(false);
-        anyhow::ensure!(
-            finite,
-            "the model gives NaN or infinity at --dtype {}; use --dtype f32",
+    warm_up(model.as_ref(), args.max_batch_size.max(1)).with_context(|| {
+        format!(
+            "warm-up forward at the largest batch (--dtype {}; try --dtype f32 if it gives NaN)",
             args.dtype
-        );
-    }
+        )
+    })?;
     tracing::info!(model_type = %info.model_type, hidden_size = info.hidden_size, layers = info.num_hidden_states, warmup_s = started.elapsed().as_secs_f64(), "model loaded");
     let limits = ServiceLimits {
         batch: BatchLimits {

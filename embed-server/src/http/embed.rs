@@ -52,8 +52,9 @@ pub struct EmbedRequest {
     pub source: Source,
     #[serde(default)]
     pub reduce: Reduce,
-    /// Answer length for `source=generated`.
-    #[schema(minimum = 1)]
+    /// Most answer tokens for `source=generated` (greedy, stops after EOS);
+    /// default 32.
+    #[schema(minimum = 1, default = 32)]
     pub max_new_tokens: Option<usize>,
     /// L2-normalise each vector.
     #[serde(default)]
@@ -99,7 +100,8 @@ pub struct Usage {
     pub items: usize,
     /// Positions pooled over, from images.
     pub image_tokens: usize,
-    /// Positions pooled over, from prompts.
+    /// Positions pooled over, from prompts (for promptable models: the image
+    /// and prompt sequence, or the answer with `source=generated`).
     pub prompt_tokens: usize,
 }
 
@@ -343,7 +345,9 @@ async fn embed_inner(
         .map(|(index, (id, e))| {
             match e.tower {
                 crate::models::Tower::Vision => usage.image_tokens += e.n_tokens,
-                crate::models::Tower::Text => usage.prompt_tokens += e.n_tokens,
+                crate::models::Tower::Text | crate::models::Tower::Language => {
+                    usage.prompt_tokens += e.n_tokens
+                }
             }
             EmbedData {
                 id,

@@ -89,7 +89,8 @@ pub struct EmbeddingsRequest {
     pub source: Source,
     #[serde(default)]
     pub reduce: Reduce,
-    #[schema(minimum = 1)]
+    /// Most answer tokens for `source=generated`; default 32.
+    #[schema(minimum = 1, default = 32)]
     pub max_new_tokens: Option<usize>,
     #[serde(default)]
     pub normalize: bool,

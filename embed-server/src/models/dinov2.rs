@@ -315,6 +315,7 @@ impl Dinov2 {
             num_image_tokens: grid.0 * grid.1 + 1,
             has_text_tower: false,
             text: None,
+            promptable: false,
             can_generate: false,
         };
         let towers = Backbone {

@@ -19,8 +19,10 @@ pub mod siglip;
 mod tokenizer;
 mod towers;
 
+use std::any::Any;
 use std::collections::{BTreeSet, HashMap};
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 
 use candle_core::{DType, Device, Tensor};
 use candle_nn::VarBuilder;
@@ -40,6 +42,7 @@ pub const SUPPORTED_MODEL_TYPES: &[&str] = &[
     "siglip",
     "siglip_vision_model",
     "dinov2",
+    "molmo",
 ];
 
 #[derive(Debug, thiserror::Error)]
@@ -72,6 +75,10 @@ pub enum ModelError {
         "model `{model_type}` is not promptable: an item is an image or (for models with a text tower) a prompt, not both"
     )]
     NotPromptable { model_type: String },
+    #[error("model `{model_type}` is promptable: every item needs an image and a prompt together")]
+    NeedsImageAndPrompt { model_type: String },
+    #[error("model `{model_type}` is an encoder: it cannot generate (use source=prompt)")]
+    NotGenerative { model_type: String },
     #[error("the prompt has more than the {max_tokens} tokens this model takes; shorten it")]
     PromptTooLong { max_tokens: usize },
     #[error("invalid input: {0}")]
@@ -107,15 +114,21 @@ pub struct TextTowerInfo {
 pub struct ModelInfo {
     /// `model_type` from `config.json`, as written there.
     pub model_type: String,
-    /// Width of the vision tower's hidden states.
+    /// Width of the hidden states an image gives: the vision tower's, or for
+    /// promptable models the language model's.
     pub hidden_size: usize,
-    /// Length of the vision tower's `hidden_states` (layers + 1): valid
+    /// Length of the `hidden_states` an image gives (layers + 1): valid
     /// `layer` values are `-num_hidden_states..num_hidden_states`.
     pub num_hidden_states: usize,
-    /// Size of the pixel values [`EmbedModel::preprocess`] produces.
+    /// Size of the pixel values [`EmbedModel::preprocess`] produces; for
+    /// promptable models the size of one crop (an image gives several).
     pub image_size: ImageSize,
-    /// Tokens per image in the vision hidden states.
+    /// Tokens per image in the vision hidden states; for promptable models
+    /// per crop.
     pub num_image_tokens: usize,
+    /// Whether an item is an image and a prompt together, run through the
+    /// language model (Molmo), rather than an image or a prompt alone.
+    pub promptable: bool,
     pub has_text_tower: bool,
     /// Present exactly when `has_text_tower`.
     pub text: Option<TextTowerInfo>,
@@ -130,6 +143,13 @@ pub enum Prepared {
     Image(Tensor),
     /// A prompt for the text tower, known to fit it untruncated.
     Text { prompt: String, tokens: usize },
+    /// An image and a prompt processed by a promptable family (its own input
+    /// type, opaque here so the service stays family-agnostic); `tokens` is
+    /// the sequence length the language model runs over.
+    Prompted {
+        inputs: Arc<dyn Any + Send + Sync>,
+        tokens: usize,
+    },
 }
 
 impl Prepared {
@@ -137,7 +157,7 @@ impl Prepared {
     pub fn cost(&self, info: &ModelInfo) -> usize {
         match self {
             Self::Image(_) => info.num_image_tokens.max(1),
-            Self::Text { tokens, .. } => (*tokens).max(1),
+            Self::Text { tokens, .. } | Self::Prompted { tokens, .. } => (*tokens).max(1),
         }
     }
 
@@ -146,6 +166,7 @@ impl Prepared {
         match self {
             Self::Image(_) => Tower::Vision,
             Self::Text { .. } => Tower::Text,
+            Self::Prompted { .. } => Tower::Language,
         }
     }
 }
@@ -154,14 +175,42 @@ impl Prepared {
 pub enum Tower {
     Vision,
     Text,
+    /// The language model of a promptable model, over image + prompt.
+    Language,
+}
+
+impl Tower {
+    pub const ALL: [Tower; 3] = [Tower::Vision, Tower::Text, Tower::Language];
 }
 
 /// Every entry of a batch's `hidden_states` (`[B, T, D]` each) and which
-/// positions are real (`mask` `[B, T]`, 1 = token, 0 = padding).
+/// positions are real (`mask` `[B, T]` `u8`, 1 = token, 0 = padding).
 #[derive(Debug, Clone)]
 pub struct BatchHiddenStates {
     pub layers: Vec<Tensor>,
     pub mask: Tensor,
+}
+
+impl BatchHiddenStates {
+    /// Right-padded rows: row `b` is real on positions `0..lengths[b]`.
+    pub fn right_padded(layers: Vec<Tensor>, lengths: &[usize]) -> Result<Self> {
+        let t = match layers.first() {
+            Some(l) => l.dim(1)?,
+            None => return Err(ModelError::InvalidInput("no hidden states".into())),
+        };
+        let mut m = Vec::with_capacity(lengths.len() * t);
+        for &len in lengths {
+            m.extend((0..t).map(|i| u8::from(i < len)));
+        }
+        let mask = Tensor::from_vec(m, (lengths.len(), t), layers[0].device())?;
+        Ok(Self { layers, mask })
+    }
+
+    /// Real positions of each row.
+    pub fn lengths(&self) -> Result<Vec<usize>> {
+        let sums = self.mask.to_dtype(DType::U32)?.sum(1)?.to_vec1::<u32>()?;
+        Ok(sums.into_iter().map(|n| n as usize).collect())
+    }
 }
 
 /// One loaded model of any family. Shared between the preprocessing pool and
@@ -222,6 +271,20 @@ pub trait EmbedModel: Send + Sync {
         }
     }
 
+    /// The hidden states at the positions of a greedy answer of up to
+    /// `max_new_tokens` tokens to one item, as a batch of one with every
+    /// position real. Only models with `info().can_generate` answer.
+    fn generated_hidden_states(
+        &self,
+        item: &Prepared,
+        max_new_tokens: usize,
+    ) -> Result<BatchHiddenStates> {
+        let _ = (item, max_new_tokens);
+        Err(ModelError::NotGenerative {
+            model_type: self.info().model_type.clone(),
+        })
+    }
+
     /// The hidden states of a batch of prepared items of one [`Tower`].
     fn forward(&self, batch: &[&Prepared]) -> Result<BatchHiddenStates> {
         let mixed = || ModelError::InvalidInput("a batch must go to one tower".into());
@@ -232,23 +295,19 @@ pub trait EmbedModel: Send + Sync {
                     .iter()
                     .map(|p| match p {
                         Prepared::Image(t) => Ok(t),
-                        Prepared::Text { .. } => Err(mixed()),
+                        _ => Err(mixed()),
                     })
                     .collect::<Result<Vec<_>>>()?;
                 let layers = self.vision_hidden_states(&Tensor::stack(&pixels, 0)?)?;
-                let (b, t) = match layers.first() {
-                    Some(l) => (l.dim(0)?, l.dim(1)?),
-                    None => return Err(ModelError::InvalidInput("no hidden states".into())),
-                };
-                let mask = Tensor::ones((b, t), DType::U8, layers[0].device())?;
-                Ok(BatchHiddenStates { layers, mask })
+                let t = layers.first().map_or(Ok(0), |l| l.dim(1))?;
+                BatchHiddenStates::right_padded(layers, &vec![t; batch.len()])
             }
             Some(Tower::Text) => {
                 let prompts = batch
                     .iter()
                     .map(|p| match p {
                         Prepared::Text { prompt, .. } => Ok(prompt.as_str()),
-                        Prepared::Image(_) => Err(mixed()),
+                        _ => Err(mixed()),
                     })
                     .collect::<Result<Vec<_>>>()?;
                 let tokens = self.tokenize(&prompts)?;
@@ -257,6 +316,9 @@ pub trait EmbedModel: Send + Sync {
                 let mask = tokens.attention_mask.to_device(&device)?;
                 Ok(BatchHiddenStates { layers, mask })
             }
+            Some(Tower::Language) => Err(ModelError::NotPromptable {
+                model_type: self.info().model_type.clone(),
+            }),
         }
     }
 }
@@ -285,6 +347,7 @@ pub fn load(dir: &Path, device: &Device, dtype: DType) -> Result<Box<dyn EmbedMo
             Box::new(siglip::Siglip::load(dir, &config, device, dtype)?)
         }
         "dinov2" => Box::new(dinov2::Dinov2::load(dir, &config, device, dtype)?),
+        "molmo" => Box::new(molmo::Molmo::load(dir, device, dtype)?),
         other => {
             return Err(ModelError::UnknownModelType {
                 found: other.to_string(),

@@ -324,6 +324,7 @@ where
             num_image_tokens: grid * grid + F::EXTRA_IMAGE_TOKENS,
             has_text_tower: text.is_some(),
             text: text.as_ref().map(|t| t.info.clone()),
+            promptable: false,
             can_generate: false,
         };
         Ok(Self {

@@ -42,7 +42,7 @@ impl Molmo {
                 .ok_or_else(|| ModelError::InvalidInput("the model has no layers".into()))?;
             Ok(h.i((0, at..at + 1))?)
         };
-        let mut next = final_states(&prompt.hidden_states, prompt_len - 1)?;
+        let mut next = final_states(&prompt.layers, prompt_len - 1)?;
         let mut token_ids = Vec::new();
         let mut logits = Vec::new();
         let mut states: Vec<Vec<Tensor>> = vec![Vec::new(); self.num_hidden_states()];

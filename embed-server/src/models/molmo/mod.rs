@@ -31,7 +31,10 @@ pub use generate::Generated;
 pub use processor::{MolmoInputs, MolmoProcessor, ProcessorConfig, SpecialTokens, prompt_text};
 
 use super::layers::{Activation, additive_mask};
-use super::{ModelError, Result, parse_config, read_json};
+use super::{
+    BatchHiddenStates, EmbedModel, ImageSize, ModelError, ModelInfo, Prepared, Result,
+    parse_config, read_json,
+};
 use connector::Connector;
 use llm::{KvCache, Llm};
 use vision::VisionTransformer;
@@ -285,35 +288,6 @@ impl MolmoConfig {
     }
 }
 
-/// Every entry of the decoder's `hidden_states` for a right-padded batch.
-#[derive(Debug, Clone)]
-pub struct BatchHiddenStates {
-    /// `L + 1` tensors `[B, S, D]` (model dtype, model device); `S` is the
-    /// longest item. Entry 0 = embeddings with the image features added,
-    /// entry `i < L` = input of block `i`, entry `L` = `ln_f` of the last
-    /// block's output.
-    pub hidden_states: Vec<Tensor>,
-    /// Real tokens of each item: positions `0..lengths[b]` of row `b`.
-    pub lengths: Vec<usize>,
-}
-
-impl BatchHiddenStates {
-    /// `[B, S]` `u8`: 1 on each item's real positions, for
-    /// [`crate::pooling::pool`].
-    pub fn mask(&self) -> Result<Tensor> {
-        let s = self.lengths.iter().copied().max().unwrap_or(0);
-        let mut m = Vec::with_capacity(self.lengths.len() * s);
-        for &len in &self.lengths {
-            m.extend((0..s).map(|i| u8::from(i < len)));
-        }
-        let dev = self
-            .hidden_states
-            .first()
-            .map_or(Device::Cpu, |h| h.device().clone());
-        Ok(Tensor::from_vec(m, (self.lengths.len(), s), &dev)?)
-    }
-}
-
 pub struct Molmo {
     config: MolmoConfig,
     processor: MolmoProcessor,
@@ -321,6 +295,7 @@ pub struct Molmo {
     vit_blocks: Vec<usize>,
     connector: Connector,
     llm: Llm,
+    info: ModelInfo,
     device: Device,
     dtype: DType,
 }
@@ -350,6 +325,18 @@ impl Molmo {
             VisionTransformer::load(&config.vision_backbone, deepest, backbone.pp("image_vit"))?;
         let connector = Connector::load(&config, backbone)?;
         let llm = Llm::load(&config.llm, vb.pp("model.transformer"), device)?;
+        let [height, width] = config.vision_backbone.image_default_input_size;
+        let info = ModelInfo {
+            model_type: "molmo".into(),
+            hidden_size: config.llm.hidden_size,
+            num_hidden_states: llm.num_layers() + 1,
+            image_size: ImageSize { height, width },
+            num_image_tokens: processor.config().tokens_per_crop(),
+            promptable: true,
+            has_text_tower: false,
+            text: None,
+            can_generate: true,
+        };
         Ok(Self {
             config,
             processor,
@@ -357,6 +344,7 @@ impl Molmo {
             vit_blocks,
             connector,
             llm,
+            info,
             device: device.clone(),
             dtype,
         })
@@ -527,18 +515,94 @@ impl Molmo {
         let keep = Tensor::from_vec(keep, (b, s), &self.device)?;
         let mask = additive_mask(&keep, true)?;
         let hidden_states = self.llm.forward(x, &positions, Some(&mask), cache)?;
-        Ok(BatchHiddenStates {
-            hidden_states,
-            lengths: batch.iter().map(|i| i.seq_len()).collect(),
-        })
+        let lengths: Vec<usize> = batch.iter().map(|i| i.seq_len()).collect();
+        BatchHiddenStates::right_padded(hidden_states, &lengths)
     }
 
     /// Every decoder hidden state for a batch of items of any lengths and
-    /// image sizes, right-padded; row `b` equals the item run alone on its
-    /// first `lengths[b]` positions.
+    /// image sizes, right-padded: `L + 1` tensors `[B, S, D]` (model dtype and
+    /// device), `S` the longest item. Entry 0 = embeddings with the image
+    /// features added, entry `i < L` = input of block `i`, entry `L` = `ln_f`
+    /// of the last block's output. Row `b` equals the item run alone on its
+    /// real positions (`mask`).
     pub fn hidden_states(&self, batch: &[&MolmoInputs]) -> Result<BatchHiddenStates> {
         self.prompt_forward(batch, None)
     }
+}
+
+/// Molmo as a served model: every item is an image and a prompt, run through
+/// the decoder (`Tower::Language`); there is no standalone vision or text
+/// tower to embed with, so an image or a prompt alone is refused (422)
+/// rather than guessed at.
+impl EmbedModel for Molmo {
+    fn info(&self) -> &ModelInfo {
+        &self.info
+    }
+
+    fn preprocess(&self, _image: &DynamicImage) -> Result<Tensor> {
+        Err(self.needs_both())
+    }
+
+    fn vision_hidden_states(&self, _pixel_values: &Tensor) -> Result<Vec<Tensor>> {
+        Err(self.needs_both())
+    }
+
+    fn prepare(&self, image: Option<&DynamicImage>, prompt: Option<&str>) -> Result<Prepared> {
+        let (Some(image), Some(prompt)) = (image, prompt) else {
+            return Err(self.needs_both());
+        };
+        let inputs = self.process(image, prompt)?;
+        let max_tokens = self.config.llm.max_position_embeddings;
+        if inputs.seq_len() > max_tokens {
+            return Err(ModelError::PromptTooLong { max_tokens });
+        }
+        Ok(Prepared::Prompted {
+            tokens: inputs.seq_len(),
+            inputs: std::sync::Arc::new(inputs),
+        })
+    }
+
+    fn forward(&self, batch: &[&Prepared]) -> Result<BatchHiddenStates> {
+        let inputs = batch
+            .iter()
+            .map(|p| molmo_inputs(p))
+            .collect::<Result<Vec<_>>>()?;
+        self.hidden_states(&inputs)
+    }
+
+    /// The decoder's hidden states at the positions of the generated tokens
+    /// (EOS included when emitted).
+    fn generated_hidden_states(
+        &self,
+        item: &Prepared,
+        max_new_tokens: usize,
+    ) -> Result<BatchHiddenStates> {
+        let answer = Molmo::generate(self, molmo_inputs(item)?, max_new_tokens)?;
+        let n = answer.token_ids.len();
+        let layers = answer
+            .hidden_states
+            .iter()
+            .map(|h| h.unsqueeze(0))
+            .collect::<candle_core::Result<Vec<_>>>()?;
+        BatchHiddenStates::right_padded(layers, &[n])
+    }
+}
+
+impl Molmo {
+    fn needs_both(&self) -> ModelError {
+        ModelError::NeedsImageAndPrompt {
+            model_type: self.info.model_type.clone(),
+        }
+    }
+}
+
+/// The Molmo inputs inside a prepared item made by [`Molmo::prepare`].
+fn molmo_inputs(item: &Prepared) -> Result<&MolmoInputs> {
+    match item {
+        Prepared::Prompted { inputs, .. } => inputs.downcast_ref::<MolmoInputs>(),
+        _ => None,
+    }
+    .ok_or_else(|| ModelError::InvalidInput("not an item prepared by Molmo".into()))
 }
 
 #[cfg(test)]
