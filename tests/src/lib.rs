@@ -179,3 +179,36 @@ impl Server {
         }
     }
 }
+
+/// The Molmo golden fixtures (`$PROMPTLAM_MOLMO_FIXTURES`, default
+/// `<repo>/../shared/fixtures/molmo`); panics when they are missing, so a
+/// checkout without them fails loudly instead of skipping.
+pub fn molmo_fixtures() -> PathBuf {
+    let dir = std::env::var_os("PROMPTLAM_MOLMO_FIXTURES")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| workspace_root().join("../shared/fixtures/molmo"));
+    assert!(
+        dir.join("README.md").is_file() && dir.join("cases.json").is_file(),
+        "Molmo fixtures not found at {} (set PROMPTLAM_MOLMO_FIXTURES)",
+        dir.display()
+    );
+    dir
+}
+
+/// One float32 tensor of a `.safetensors` file, flattened: the format is an
+/// 8-byte little-endian header length, a JSON header giving each tensor's
+/// dtype and byte range, then the data (read by hand so the tests need no ML
+/// library).
+pub fn safetensors_f32(path: &std::path::Path, name: &str) -> Vec<f32> {
+    let bytes = std::fs::read(path).unwrap_or_else(|e| panic!("read {}: {e}", path.display()));
+    let header_len = u64::from_le_bytes(bytes[..8].try_into().expect("8 bytes")) as usize;
+    let header: serde_json::Value =
+        serde_json::from_slice(&bytes[8..8 + header_len]).expect("safetensors header");
+    let entry = &header[name];
+    assert_eq!(entry["dtype"], "F32", "{name} in {}", path.display());
+    let range = |i: usize| entry["data_offsets"][i].as_u64().expect("data_offsets") as usize;
+    bytes[8 + header_len + range(0)..8 + header_len + range(1)]
+        .chunks_exact(4)
+        .map(|c| f32::from_le_bytes(c.try_into().expect("4 bytes")))
+        .collect()
+}
