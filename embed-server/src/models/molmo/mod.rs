@@ -668,6 +668,82 @@ mod tests {
         }
     }
 
+    /// Parameters of a checkpoint with config `c`, from the shapes the
+    /// loaders ask for (every ViT block counted, as checkpoints store them).
+    fn parameter_count(c: &MolmoConfig) -> usize {
+        let l = &c.llm;
+        let d = l.hidden_size;
+        let kv = l.kv_heads() * l.head_dim();
+        let qkv = d + 2 * kv;
+        let ff = l.intermediate_size / 2;
+        let block = 2 * d
+            + qkv * d
+            + if l.qkv_bias { qkv } else { 0 }
+            + if l.attention_layer_norm { d + kv } else { 0 }
+            + d * d
+            + l.intermediate_size * d
+            + d * ff;
+        let lm_head = if l.weight_tying {
+            0
+        } else {
+            l.embedding_size() * d
+        };
+        let llm = (l.embedding_size() + l.additional_vocab_size) * d
+            + l.num_hidden_layers * block
+            + d
+            + lm_head;
+        let v = &c.vision_backbone;
+        let e = v.image_emb_dim;
+        let (q, k) = (
+            v.image_num_heads * v.image_head_dim,
+            v.image_num_key_value_heads * v.image_head_dim,
+        );
+        let attention = (q + 2 * k) * (e + 1) + e * q + e;
+        let mlp = v.image_mlp_dim * (e + 1) + e * v.image_mlp_dim + e;
+        let patch = v.image_patch_size * v.image_patch_size * 3;
+        let vit = patch * e
+            + e
+            + v.image_num_pos * e
+            + 2 * e
+            + v.image_num_layers * (4 * e + attention + mlp);
+        let input = c.vit_layers.len() * e;
+        let connector = 2 * input + 3 * (e * input + e) + (e * e + e) + 2 * ff * e + d * ff;
+        llm + vit + connector
+    }
+
+    #[test]
+    fn parameter_count_fits_the_fixtures_and_sizes_molmo_7b_d() {
+        let dir = fixtures();
+        for name in ["tiny-d", "tiny-o"] {
+            let path = dir.join(name).join("config.json");
+            let c: MolmoConfig = parse_config(read_json(&path).unwrap(), &path).unwrap();
+            let stored: usize = candle_core::safetensors::load(
+                dir.join(name).join("model.safetensors"),
+                &Device::Cpu,
+            )
+            .unwrap()
+            .values()
+            .map(Tensor::elem_count)
+            .sum();
+            assert_eq!(parameter_count(&c), stored, "{name}");
+        }
+        // allenai/Molmo-7B-D-0924's config.json (Qwen2-7B decoder); the
+        // vision side is the hard-coded default.
+        let c: MolmoConfig = serde_json::from_str(
+            r#"{"hidden_size": 3584, "intermediate_size": 37888, "num_attention_heads": 28,
+                "num_key_value_heads": 4, "num_hidden_layers": 28, "vocab_size": 152064,
+                "embedding_size": 152064, "additional_vocab_size": 128, "qkv_bias": true,
+                "weight_tying": false}"#,
+        )
+        .unwrap();
+        let n = parameter_count(&c);
+        assert_eq!(n, 8_021_025_280);
+        println!(
+            "Molmo-7B-D: {n} parameters, {:.2} GiB at bf16",
+            (2 * n) as f64 / (1u64 << 30) as f64
+        );
+    }
+
     #[test]
     fn config_defaults_are_molmo_7b() {
         let c: MolmoConfig = serde_json::from_str(r#"{"hidden_size": 3584}"#).unwrap();
