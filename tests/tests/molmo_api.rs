@@ -190,26 +190,42 @@ fn molmo_serves_the_fixture_vectors_through_both_apis() {
         );
     }
 
-    // Half an item, or an empty answer, is refused before any work.
-    for (item, extra, param) in [
+    // Half an item, an empty answer, or one past the model's 4096 positions
+    // is refused, not a 500.
+    let whole = json!({"image": case.image_b64, "prompt": case.prompt});
+    let cases = [
         (
             json!({"image": case.image_b64}),
             json!({}),
+            422,
             "items[0].image",
         ),
-        (json!({"prompt": case.prompt}), json!({}), "items[0].image"),
         (
-            json!({"image": case.image_b64, "prompt": case.prompt}),
+            json!({"prompt": case.prompt}),
+            json!({}),
+            422,
+            "items[0].image",
+        ),
+        (
+            whole.clone(),
             json!({"source": "generated", "max_new_tokens": 0}),
+            422,
             "max_new_tokens",
         ),
-    ] {
+        (
+            whole,
+            json!({"source": "generated", "max_new_tokens": 5000}),
+            400,
+            "max_new_tokens",
+        ),
+    ];
+    for (item, extra, status_want, param) in cases {
         let mut body = json!({"items": [item]});
         body.as_object_mut()
             .unwrap()
             .extend(extra.as_object().unwrap().clone());
         let (status, err) = post(&client, &url, &body);
-        assert_eq!(status, 422, "{err}");
+        assert_eq!(status, status_want, "{err}");
         assert_eq!(err["error"]["param"], param, "{err}");
     }
 }
