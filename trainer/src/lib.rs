@@ -10,6 +10,7 @@ pub mod io;
 pub mod nets;
 pub mod optim;
 pub mod progress;
+pub mod prompts;
 pub mod report;
 pub mod stages;
 
