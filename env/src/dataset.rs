@@ -101,7 +101,8 @@ fn text(s: &str) -> Result<VarLenUnicode, hdf5::Error> {
         .map_err(|e| hdf5::Error::from(e.to_string().as_str()))
 }
 
-fn write_text(loc: &hdf5::Location, name: &str, value: &str) -> hdf5::Result<()> {
+/// Writes a text attribute (variable-length UTF-8), as every text here is.
+pub fn write_text(loc: &hdf5::Location, name: &str, value: &str) -> hdf5::Result<()> {
     loc.new_attr::<VarLenUnicode>()
         .create(name)?
         .write_scalar(&text(value)?)

@@ -100,7 +100,7 @@ impl Trajectories {
             if let Some(key) = embedding_key {
                 let ds = group
                     .dataset(&format!("{EMBEDDINGS_GROUP}/{key}"))
-                    .map_err(|_| data_err(path, format!("{name} has no embeddings `{key}`; compute them first (e.g. `trainer embed`)")))?;
+                    .map_err(|_| data_err(path, format!("{name} has no embeddings `{key}`; compute them with `trainer encode --dataset FILE --server URL` (or `pipeline --server URL`)")))?;
                 let shape = ds.shape();
                 if shape.len() != 2 || shape[0] != ep.len() + 1 {
                     return Err(data_err(

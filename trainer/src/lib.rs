@@ -5,6 +5,7 @@ pub mod config;
 pub mod data;
 pub mod device;
 pub mod doctor;
+pub mod encode;
 pub mod error;
 pub mod io;
 pub mod nets;

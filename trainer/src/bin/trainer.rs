@@ -9,7 +9,9 @@ use promptlam_env::dataset::Split;
 use promptlam_env::distractors::DistractorSpec;
 use promptlam_trainer::config::{Config, FdmTarget, Preset};
 use promptlam_trainer::data::Trajectories;
+use promptlam_trainer::encode::{self, Client, EncodeOptions, Reduce, RetryPolicy, Source};
 use promptlam_trainer::progress::Bar;
+use promptlam_trainer::prompts::{self, PromptSpec};
 use promptlam_trainer::stages::{RunDir, bc, decoder, eval, lam};
 use promptlam_trainer::{DeviceChoice, doctor};
 
@@ -71,8 +73,133 @@ impl RunArgs {
     }
 }
 
+/// Where and how to compute embeddings with embed-server.
+#[derive(clap::Args)]
+struct EncodeArgs {
+    /// An embed-server URL; repeat to spread the work over replicas.
+    #[arg(long = "server", value_name = "URL")]
+    servers: Vec<String>,
+    /// A template of the paper's table by number (1-8) or name (`best`, see
+    /// `trainer prompts`), or a text with [task], [task-obj], [doing task].
+    /// Leave out for image encoders (CLIP, DINOv2).
+    #[arg(long)]
+    prompt: Option<PromptSpec>,
+    /// Index into the model's hidden states (-1 last, -2 next-to-last).
+    #[arg(long, default_value_t = -2, allow_negative_numbers = true)]
+    layer: i64,
+    /// prompt or generated.
+    #[arg(long, default_value = "prompt")]
+    source: Source,
+    /// mean or last.
+    #[arg(long, default_value = "mean")]
+    reduce: Reduce,
+    /// Frames per request.
+    #[arg(long, default_value_t = 32)]
+    batch_size: usize,
+    /// Requests in flight at once, over all servers.
+    #[arg(long, default_value_t = 4)]
+    concurrency: usize,
+    /// Tries per request before giving up (429, 5xx and lost connections
+    /// are retried with exponential backoff).
+    #[arg(long, default_value_t = RetryPolicy::default().max_attempts)]
+    max_attempts: u32,
+}
+
+impl EncodeArgs {
+    fn options(&self) -> EncodeOptions {
+        EncodeOptions {
+            prompt: self.prompt.clone(),
+            layer: self.layer,
+            source: self.source,
+            reduce: self.reduce,
+            batch_size: self.batch_size,
+            concurrency: self.concurrency,
+        }
+    }
+
+    /// The client and the key these options give on `dataset`.
+    fn plan(&self, dataset: &std::path::Path) -> anyhow::Result<(Client, encode::Plan)> {
+        let policy = RetryPolicy {
+            max_attempts: self.max_attempts,
+            ..RetryPolicy::default()
+        };
+        let client = Client::new(&self.servers, policy)?;
+        let task = encode::dataset_task(dataset)?;
+        let plan = encode::plan(&client, &self.options(), task)?;
+        Ok((client, plan))
+    }
+
+    /// Encodes what `dataset` lacks under `plan`'s key.
+    fn encode(
+        &self,
+        dataset: &std::path::Path,
+        client: &Client,
+        plan: &encode::Plan,
+    ) -> anyhow::Result<encode::EncodeSummary> {
+        let summary = encode::encode(dataset, client, plan, &self.options())
+            .with_context(|| format!("encoding {}", dataset.display()))?;
+        tracing::info!(
+            key = %summary.key,
+            encoded = summary.trajectories_encoded,
+            skipped = summary.trajectories_skipped,
+            frames_per_second = format!("{:.1}", summary.frames_per_second),
+            "encoded"
+        );
+        Ok(summary)
+    }
+
+    /// The stored key a pipeline trains on for `lam.target=embedding:KEY`:
+    /// `auto` stands for these options' key; vectors still missing are
+    /// encoded first when a server is given (else loading says they are
+    /// missing).
+    fn prepare(&self, dataset: &std::path::Path, key: &str) -> anyhow::Result<String> {
+        let auto = key == AUTO_KEY;
+        if self.servers.is_empty() {
+            anyhow::ensure!(
+                !auto,
+                "lam.target=embedding:{AUTO_KEY} needs --server to derive the key"
+            );
+            return Ok(key.to_string());
+        }
+        if !auto && encode::missing(dataset, key)?.is_empty() {
+            return Ok(key.to_string());
+        }
+        let (client, plan) = self.plan(dataset)?;
+        anyhow::ensure!(
+            auto || plan.key == key,
+            "{} lacks embeddings `{key}` and these encode options make `{}`; pass \
+             --target embedding:{AUTO_KEY}, or the options that made `{key}`",
+            dataset.display(),
+            plan.key
+        );
+        self.encode(dataset, &client, &plan)?;
+        Ok(plan.key)
+    }
+}
+
+/// `lam.target=embedding:auto`: the key of the pipeline's encode options.
+const AUTO_KEY: &str = "auto";
+
 #[derive(Subcommand)]
 enum Command {
+    /// Embed every frame of a dataset with embed-server and store the
+    /// vectors in it (`traj_N/embeddings/KEY`), the LAPO+VLM target.
+    /// Resumable: trajectories that have KEY are skipped.
+    Encode {
+        /// Dataset written by `promptlam-env collect` (changed in place).
+        #[arg(long, alias = "data")]
+        dataset: PathBuf,
+        #[command(flatten)]
+        encode: EncodeArgs,
+    },
+    /// The paper's prompt templates, filled for a task.
+    Prompts {
+        /// An MT10 task (default: the --dataset's).
+        #[arg(long)]
+        task: Option<promptlam_env::Task>,
+        #[arg(long)]
+        dataset: Option<PathBuf>,
+    },
     /// Stage 1: train the latent action model (IDM + FDM) and its action probe.
     TrainLam {
         #[command(flatten)]
@@ -94,11 +221,18 @@ enum Command {
         #[command(flatten)]
         run: RunArgs,
     },
-    /// All stages in order (each resumes or skips what is done): LAM, BC,
-    /// decoders, evaluation.
+    /// All stages in order (each resumes or skips what is done): encoding
+    /// (for an embedding target whose vectors are missing, with --server),
+    /// LAM, BC, decoders, evaluation, and a report of the run.
     Pipeline {
         #[command(flatten)]
         run: RunArgs,
+        /// lam.target: next, twin, embedding:KEY, or embedding:auto (the key
+        /// of the encode options; needs --server).
+        #[arg(long)]
+        target: Option<FdmTarget>,
+        #[command(flatten)]
+        encode: EncodeArgs,
     },
     /// IQM and 95% stratified-bootstrap CIs over tasks x seeds, as tables
     /// (report.md, report.json) and PNG plots.
@@ -137,7 +271,10 @@ struct Stages<'a> {
 
 impl<'a> Stages<'a> {
     fn open(args: &'a RunArgs) -> anyhow::Result<Self> {
-        let config = args.resolve_config()?;
+        Self::with_config(args, args.resolve_config()?)
+    }
+
+    fn with_config(args: &'a RunArgs, config: Config) -> anyhow::Result<Self> {
         let device = args.device.resolve()?;
         let run = RunDir::open(
             &args.run_dir,
@@ -259,12 +396,46 @@ fn main() -> anyhow::Result<()> {
         Command::TrainBc { run } => Stages::open(&run)?.bc()?,
         Command::TrainDecoder { run } => Stages::open(&run)?.decoders()?,
         Command::Eval { run } => Stages::open(&run)?.eval()?,
-        Command::Pipeline { run } => {
-            let stages = Stages::open(&run)?;
+        Command::Encode { dataset, encode } => {
+            let (client, plan) = encode.plan(&dataset)?;
+            let summary = encode.encode(&dataset, &client, &plan)?;
+            println!("{}", serde_json::to_string_pretty(&summary)?);
+            eprintln!(
+                "embeddings stored as `{key}`; train on them with --set lam.target=embedding:{key}",
+                key = summary.key
+            );
+        }
+        Command::Prompts { task, dataset } => {
+            let task = match (task, dataset) {
+                (Some(task), _) => task,
+                (None, Some(dataset)) => encode::dataset_task(&dataset)?,
+                (None, None) => anyhow::bail!("give --task TASK or --dataset FILE"),
+            };
+            for (i, t) in prompts::TEMPLATES.iter().enumerate() {
+                println!("{} {:<13} {}", i + 1, t.name, prompts::fill(t.text, task));
+            }
+        }
+        Command::Pipeline {
+            run,
+            target,
+            encode,
+        } => {
+            let mut config = run.resolve_config()?;
+            if let Some(target) = target {
+                config.lam.target = target;
+            }
+            if let FdmTarget::Embedding(key) = &config.lam.target {
+                config.lam.target = FdmTarget::Embedding(encode.prepare(&run.dataset, key)?);
+            }
+            let stages = Stages::with_config(&run, config)?;
             stages.lam()?;
             stages.bc()?;
             stages.decoders()?;
             stages.eval()?;
+            let results = promptlam_trainer::report::collect_runs(std::slice::from_ref(&run.run_dir))?;
+            let out = run.run_dir.join("report");
+            promptlam_trainer::report::write_report(&results, &out)?;
+            tracing::info!(out = %out.display(), "report written");
         }
         Command::Report { runs, out } => {
             let results = promptlam_trainer::report::collect_runs(&runs)?;

@@ -1,0 +1,566 @@
+//! `trainer encode`: every `obs` frame of a dataset through embed-server,
+//! stored beside the frames as `traj_N/embeddings/KEY` [T+1, D] f32, the
+//! LAPO+VLM target (`lam.target = "embedding:KEY"`).
+//!
+//! The main thread owns the HDF5 file: it reads a trajectory's frames, cuts
+//! them into batches for a pool of `concurrency` request threads, and writes
+//! a trajectory only once all its vectors are back and checked, under a
+//! temporary name that is then linked to KEY. A trajectory with KEY is
+//! therefore complete, and a rerun skips it.
+
+pub mod client;
+pub mod key;
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::mpsc::{Receiver, Sender, channel, sync_channel};
+use std::sync::{Arc, Mutex};
+use std::time::Instant;
+
+use base64::Engine;
+use image::ImageEncoder;
+use promptlam_env::Task;
+use promptlam_env::dataset::{self, Split, write_text};
+use serde::Serialize;
+
+pub use client::{Client, ClientError, RetryPolicy, ServedModel};
+pub use key::KeySpec;
+
+use crate::data::EMBEDDINGS_GROUP;
+use crate::prompts::PromptSpec;
+
+#[derive(Debug, thiserror::Error)]
+pub enum EncodeError {
+    #[error("dataset {path}: {message}")]
+    Data { path: PathBuf, message: String },
+    #[error(transparent)]
+    Client(#[from] ClientError),
+    #[error("{0}")]
+    Options(String),
+}
+
+fn data_err(path: &Path) -> impl Fn(String) -> EncodeError + '_ {
+    move |message| EncodeError::Data {
+        path: path.to_path_buf(),
+        message,
+    }
+}
+
+/// Which positions are pooled: the prompt's forward pass, or a greedy answer.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Source {
+    Prompt,
+    Generated,
+}
+
+/// How positions become one vector.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Reduce {
+    Mean,
+    Last,
+}
+
+/// `FromStr` and the wire name of the server's option enums.
+macro_rules! wire_enum {
+    ($ty:ident, $what:literal, $($variant:ident => $name:literal),+) => {
+        impl $ty {
+            pub fn as_str(self) -> &'static str {
+                match self { $(Self::$variant => $name),+ }
+            }
+        }
+        impl std::str::FromStr for $ty {
+            type Err = EncodeError;
+            fn from_str(s: &str) -> Result<Self, Self::Err> {
+                match s {
+                    $($name => Ok(Self::$variant),)+
+                    other => Err(EncodeError::Options(format!(
+                        concat!($what, " `{}`: expected ", $($name, " "),+), other
+                    ))),
+                }
+            }
+        }
+    };
+}
+wire_enum!(Source, "--source", Prompt => "prompt", Generated => "generated");
+wire_enum!(Reduce, "--reduce", Mean => "mean", Last => "last");
+
+/// What to ask the server for, and how hard to push it.
+#[derive(Debug, Clone)]
+pub struct EncodeOptions {
+    /// None for image encoders (CLIP, DINOv2), which take no prompt.
+    pub prompt: Option<PromptSpec>,
+    pub layer: i64,
+    pub source: Source,
+    pub reduce: Reduce,
+    /// Frames per request.
+    pub batch_size: usize,
+    /// Requests in flight at once (over all servers).
+    pub concurrency: usize,
+}
+
+/// The key and everything it stands for, for one dataset and server.
+#[derive(Debug, Clone)]
+pub struct Plan {
+    pub key: String,
+    pub spec: KeySpec,
+    pub model: ServedModel,
+}
+
+/// The dataset's task, from its attributes.
+pub fn dataset_task(path: &Path) -> Result<Task, EncodeError> {
+    let err = data_err(path);
+    let file = hdf5::File::open(path).map_err(|e| err(e.to_string()))?;
+    let info = dataset::read_info(path, &file).map_err(|e| err(e.to_string()))?;
+    info.task
+        .parse()
+        .map_err(|e: promptlam_env::EnvError| err(e.to_string()))
+}
+
+/// Asks the server(s) what they serve and derives the key for `options` on
+/// `task`'s dataset.
+pub fn plan(client: &Client, options: &EncodeOptions, task: Task) -> Result<Plan, EncodeError> {
+    let model = client.model()?;
+    let spec = KeySpec {
+        model: model.name.clone(),
+        revision: model.revision.clone(),
+        prompt_name: options.prompt.as_ref().map(|p| p.name.clone()),
+        prompt: options.prompt.as_ref().map(|p| p.fill(task)),
+        layer: options.layer,
+        source: options.source.as_str().into(),
+        reduce: options.reduce.as_str().into(),
+        image_size: (model.image_size.height, model.image_size.width),
+    };
+    Ok(Plan {
+        key: spec.key(),
+        spec,
+        model,
+    })
+}
+
+/// Trajectories (split, name) of the dataset that have no `key` embeddings.
+pub fn missing(path: &Path, key: &str) -> Result<Vec<(Split, String)>, EncodeError> {
+    let err = data_err(path);
+    let file = hdf5::File::open(path).map_err(|e| err(e.to_string()))?;
+    missing_in(path, &file, key)
+}
+
+fn missing_in(
+    path: &Path,
+    file: &hdf5::File,
+    key: &str,
+) -> Result<Vec<(Split, String)>, EncodeError> {
+    let err = data_err(path);
+    let mut out = Vec::new();
+    for split in Split::ALL {
+        for name in dataset::episode_names(path, file, split).map_err(|e| err(e.to_string()))? {
+            if !file.link_exists(&format!("{}/{name}/{EMBEDDINGS_GROUP}/{key}", split.name())) {
+                out.push((split, name));
+            }
+        }
+    }
+    Ok(out)
+}
+
+/// What one `encode` did.
+#[derive(Debug, Clone, Serialize)]
+pub struct EncodeSummary {
+    pub key: String,
+    /// What to pass to the trainer: `lam.target=embedding:KEY`.
+    pub target: String,
+    pub model: String,
+    pub revision: Option<String>,
+    pub prompt: Option<String>,
+    pub hidden_size: usize,
+    pub trajectories_encoded: usize,
+    pub trajectories_skipped: usize,
+    pub frames: usize,
+    pub seconds: f64,
+    pub frames_per_second: f64,
+}
+
+/// A batch of one trajectory's frames for a request thread.
+struct Job {
+    traj: usize,
+    offset: usize,
+    count: usize,
+    /// The whole trajectory's frames [T+1, H, W, 3], shared by its batches.
+    frames: Arc<Vec<u8>>,
+    height: usize,
+    width: usize,
+}
+
+/// A batch's vectors, or why it failed for good.
+struct Done {
+    traj: usize,
+    offset: usize,
+    count: usize,
+    vectors: Result<Vec<f32>, String>,
+}
+
+/// A trajectory whose vectors are coming back.
+struct Pending {
+    split: Split,
+    name: String,
+    rows: usize,
+    values: Vec<f32>,
+    received: usize,
+}
+
+#[derive(Serialize)]
+struct RequestItem<'a> {
+    image: String,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    prompt: Option<&'a str>,
+}
+
+#[derive(Serialize)]
+struct EmbedRequest<'a> {
+    items: Vec<RequestItem<'a>>,
+    layer: i64,
+    source: &'static str,
+    reduce: &'static str,
+    normalize: bool,
+    encoding: &'static str,
+    dtype: &'static str,
+}
+
+/// The JSON body for a job: PNG frames (lossless), vectors asked for as
+/// base64 f32 so they arrive bit-exact and a third of the size of text.
+fn request_body(job: &Job, plan: &Plan, options: &EncodeOptions) -> Result<Vec<u8>, String> {
+    let frame_len = job.height * job.width * 3;
+    let items = (job.offset..job.offset + job.count)
+        .map(|f| {
+            let mut png = Vec::new();
+            image::codecs::png::PngEncoder::new(&mut png)
+                .write_image(
+                    &job.frames[f * frame_len..(f + 1) * frame_len],
+                    job.width as u32,
+                    job.height as u32,
+                    image::ExtendedColorType::Rgb8,
+                )
+                .map_err(|e| format!("PNG-encoding frame {f}: {e}"))?;
+            Ok(RequestItem {
+                image: base64::engine::general_purpose::STANDARD.encode(png),
+                prompt: plan.spec.prompt.as_deref(),
+            })
+        })
+        .collect::<Result<Vec<_>, String>>()?;
+    serde_json::to_vec(&EmbedRequest {
+        items,
+        layer: options.layer,
+        source: options.source.as_str(),
+        reduce: options.reduce.as_str(),
+        normalize: false,
+        encoding: "base64",
+        dtype: "f32",
+    })
+    .map_err(|e| e.to_string())
+}
+
+/// A request thread: takes jobs until the channel closes; after any failure
+/// (`abort`) it drops the rest without sending them.
+fn worker(
+    jobs: &Mutex<Receiver<Job>>,
+    done: Sender<Done>,
+    client: &Client,
+    plan: &Plan,
+    options: &EncodeOptions,
+    abort: &AtomicBool,
+) {
+    loop {
+        let job = match jobs.lock() {
+            Ok(rx) => rx.recv(),
+            Err(_) => return,
+        };
+        let Ok(job) = job else { return };
+        if abort.load(Ordering::SeqCst) {
+            continue;
+        }
+        let vectors = request_body(&job, plan, options).and_then(|body| {
+            client
+                .embed(&body, job.count, plan.model.hidden_size)
+                .map_err(|e| e.to_string())
+        });
+        if vectors.is_err() {
+            abort.store(true, Ordering::SeqCst);
+        }
+        let sent = done.send(Done {
+            traj: job.traj,
+            offset: job.offset,
+            count: job.count,
+            vectors,
+        });
+        if sent.is_err() {
+            return;
+        }
+    }
+}
+
+/// Stores one trajectory's vectors under a temporary name, then links it to
+/// `key`, so a crash leaves either nothing or the whole set.
+fn write_embeddings(
+    group: &hdf5::Group,
+    plan: &Plan,
+    rows: usize,
+    values: &[f32],
+) -> hdf5::Result<()> {
+    let emb = if group.link_exists(EMBEDDINGS_GROUP) {
+        group.group(EMBEDDINGS_GROUP)?
+    } else {
+        group.create_group(EMBEDDINGS_GROUP)?
+    };
+    let tmp = format!("{}.partial", plan.key);
+    if emb.link_exists(&tmp) {
+        emb.unlink(&tmp)?;
+    }
+    let ds = emb
+        .new_dataset::<f32>()
+        .shape([rows, plan.model.hidden_size])
+        .create(tmp.as_str())?;
+    ds.write_raw(values)?;
+    let s = &plan.spec;
+    write_text(&ds, "model", &s.model)?;
+    write_text(&ds, "revision", s.revision.as_deref().unwrap_or(""))?;
+    write_text(&ds, "model_type", &plan.model.model_type)?;
+    write_text(&ds, "prompt_name", s.prompt_name.as_deref().unwrap_or(""))?;
+    write_text(&ds, "prompt", s.prompt.as_deref().unwrap_or(""))?;
+    write_text(&ds, "source", &s.source)?;
+    write_text(&ds, "reduce", &s.reduce)?;
+    ds.new_attr::<i64>()
+        .create("layer")?
+        .write_scalar(&s.layer)?;
+    ds.new_attr::<u64>()
+        .shape([2])
+        .create("image_size")?
+        .write_raw(&[s.image_size.0 as u64, s.image_size.1 as u64])?;
+    emb.relink(&tmp, &plan.key)
+}
+
+/// The main thread's side: the file, the trajectories in flight and the
+/// first failure (after which nothing more is written).
+struct Assembler<'a> {
+    path: &'a Path,
+    file: hdf5::File,
+    plan: &'a Plan,
+    pending: HashMap<usize, Pending>,
+    written: usize,
+    bar: indicatif::ProgressBar,
+    error: Option<EncodeError>,
+}
+
+impl Assembler<'_> {
+    fn err(&self, message: String) -> EncodeError {
+        data_err(self.path)(message)
+    }
+
+    fn fail(&mut self, e: EncodeError) {
+        self.error.get_or_insert(e);
+    }
+
+    /// Reads trajectory `name`'s frames: (rows, height, width, bytes).
+    fn frames(
+        &self,
+        split: Split,
+        name: &str,
+    ) -> Result<(usize, usize, usize, Vec<u8>), EncodeError> {
+        let ds = self
+            .file
+            .dataset(&format!("{}/{name}/obs", split.name()))
+            .map_err(|e| self.err(e.to_string()))?;
+        let shape = ds.shape();
+        match shape[..] {
+            [rows, height, width, 3] if rows > 0 => {
+                let bytes = ds.read_raw().map_err(|e| self.err(e.to_string()))?;
+                Ok((rows, height, width, bytes))
+            }
+            _ => Err(self.err(format!(
+                "{name}/obs has shape {shape:?}, expected [T+1, H, W, 3]"
+            ))),
+        }
+    }
+
+    /// Takes a finished batch; writes its trajectory once all are in.
+    fn receive(&mut self, done: Done) {
+        if self.error.is_none()
+            && let Err(e) = self.try_receive(done)
+        {
+            self.fail(e);
+        }
+    }
+
+    fn try_receive(&mut self, done: Done) -> Result<(), EncodeError> {
+        let hidden = self.plan.model.hidden_size;
+        let vectors = done.vectors.map_err(EncodeError::Options)?;
+        let Some(p) = self.pending.get_mut(&done.traj) else {
+            return Err(self.err(format!("a batch for unknown trajectory {}", done.traj)));
+        };
+        if vectors.len() != done.count * hidden || vectors.iter().any(|v| !v.is_finite()) {
+            let message = format!(
+                "{}: {} values for {} frames of {hidden}, or non-finite ones",
+                p.name,
+                vectors.len(),
+                done.count
+            );
+            return Err(self.err(message));
+        }
+        p.values[done.offset * hidden..(done.offset + done.count) * hidden]
+            .copy_from_slice(&vectors);
+        p.received += done.count;
+        self.bar.inc(done.count as u64);
+        if p.received < p.rows {
+            return Ok(());
+        }
+        let Some(p) = self.pending.remove(&done.traj) else {
+            return Ok(());
+        };
+        let at = format!("{}/{}", p.split.name(), p.name);
+        self.file
+            .group(&at)
+            .and_then(|group| write_embeddings(&group, self.plan, p.rows, &p.values))
+            .and_then(|()| self.file.flush())
+            .map_err(|e| self.err(format!("{at}: {e}")))?;
+        self.written += 1;
+        tracing::debug!(trajectory = %at, "written");
+        Ok(())
+    }
+}
+
+/// Encodes every trajectory of both splits that lacks `plan.key`.
+pub fn encode(
+    path: &Path,
+    client: &Client,
+    plan: &Plan,
+    options: &EncodeOptions,
+) -> Result<EncodeSummary, EncodeError> {
+    if options.batch_size == 0 || options.concurrency == 0 {
+        return Err(EncodeError::Options(
+            "--batch-size and --concurrency must be at least 1".into(),
+        ));
+    }
+    let err = data_err(path);
+    let h5 = |e: hdf5::Error| err(e.to_string());
+    let started = Instant::now();
+    let file = hdf5::File::open_rw(path).map_err(h5)?;
+    let todo = missing_in(path, &file, &plan.key)?;
+    let mut total_trajectories = 0;
+    for split in Split::ALL {
+        total_trajectories += dataset::episode_names(path, &file, split)
+            .map_err(|e| err(e.to_string()))?
+            .len();
+    }
+    let mut total_frames = 0;
+    for (split, name) in &todo {
+        let ds = file
+            .dataset(&format!("{}/{name}/obs", split.name()))
+            .map_err(h5)?;
+        total_frames += ds.shape().first().copied().unwrap_or(0);
+    }
+    tracing::info!(
+        key = %plan.key,
+        encode = todo.len(),
+        skip = total_trajectories - todo.len(),
+        frames = total_frames,
+        "encoding"
+    );
+    let bar = indicatif::ProgressBar::new(total_frames as u64);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template(
+            "encode [{bar:30}] {pos}/{len} frames {per_sec} eta {eta}",
+        )
+        .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar())
+        .progress_chars("=> "),
+    );
+    let mut asm = Assembler {
+        path,
+        file,
+        plan,
+        pending: HashMap::new(),
+        written: 0,
+        bar,
+        error: None,
+    };
+
+    let abort = AtomicBool::new(false);
+    let (job_tx, job_rx) = sync_channel::<Job>(options.concurrency * 2);
+    let job_rx = Mutex::new(job_rx);
+    let (done_tx, done_rx) = channel::<Done>();
+    std::thread::scope(|scope| {
+        for _ in 0..options.concurrency {
+            let done_tx = done_tx.clone();
+            let (job_rx, abort) = (&job_rx, &abort);
+            scope.spawn(move || worker(job_rx, done_tx, client, plan, options, abort));
+        }
+        drop(done_tx);
+        'read: for (traj, (split, name)) in todo.iter().enumerate() {
+            let (rows, height, width, frames) = match asm.frames(*split, name) {
+                Ok(v) => v,
+                Err(e) => {
+                    asm.fail(e);
+                    break;
+                }
+            };
+            asm.pending.insert(
+                traj,
+                Pending {
+                    split: *split,
+                    name: name.clone(),
+                    rows,
+                    values: vec![0.0; rows * plan.model.hidden_size],
+                    received: 0,
+                },
+            );
+            let frames = Arc::new(frames);
+            for offset in (0..rows).step_by(options.batch_size) {
+                let job = Job {
+                    traj,
+                    offset,
+                    count: options.batch_size.min(rows - offset),
+                    frames: frames.clone(),
+                    height,
+                    width,
+                };
+                if asm.error.is_some() || job_tx.send(job).is_err() {
+                    break 'read;
+                }
+                while let Ok(done) = done_rx.try_recv() {
+                    asm.receive(done);
+                }
+            }
+        }
+        if asm.error.is_some() {
+            abort.store(true, Ordering::SeqCst);
+        }
+        drop(job_tx);
+        for done in done_rx.iter() {
+            asm.receive(done);
+            if asm.error.is_some() {
+                abort.store(true, Ordering::SeqCst);
+            }
+        }
+    });
+    asm.bar.finish_and_clear();
+    if let Some(e) = asm.error {
+        return Err(e);
+    }
+    if !asm.pending.is_empty() {
+        return Err(err(format!(
+            "{} trajectories did not come back complete",
+            asm.pending.len()
+        )));
+    }
+    let seconds = started.elapsed().as_secs_f64();
+    Ok(EncodeSummary {
+        key: plan.key.clone(),
+        target: format!("embedding:{}", plan.key),
+        model: plan.spec.model.clone(),
+        revision: plan.spec.revision.clone(),
+        prompt: plan.spec.prompt.clone(),
+        hidden_size: plan.model.hidden_size,
+        trajectories_encoded: asm.written,
+        trajectories_skipped: total_trajectories - todo.len(),
+        frames: total_frames,
+        seconds,
+        frames_per_second: total_frames as f64 / seconds.max(1e-9),
+    })
+}
