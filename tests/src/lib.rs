@@ -120,8 +120,14 @@ impl Server {
     /// Starts `embed-server --port 0 ARGS` and waits for its "listening on"
     /// log line, which names the port.
     pub fn start(args: &[&str]) -> Server {
+        Self::start_on(0, args)
+    }
+
+    /// [`Server::start`] on `port` (0: a free one), e.g. to restart a
+    /// server where its clients expect it.
+    pub fn start_on(port: u16, args: &[&str]) -> Server {
         let mut child = Command::new(bin_path("embed-server"))
-            .args(["--port", "0"])
+            .args(["--port", &port.to_string()])
             .args(args)
             .env("RUST_LOG", "info")
             .env("NO_COLOR", "1")
@@ -155,6 +161,15 @@ impl Server {
                 };
             }
         }
+    }
+
+    /// The port it listens on.
+    pub fn port(&self) -> u16 {
+        self.base_url
+            .rsplit(':')
+            .next()
+            .and_then(|p| p.trim_end_matches('/').parse().ok())
+            .expect("base URL ends in :PORT")
     }
 
     pub fn url(&self, path: &str) -> String {
