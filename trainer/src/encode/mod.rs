@@ -227,19 +227,26 @@ struct EmbedRequest<'a> {
 
 /// The JSON body for a job: PNG frames (lossless), vectors asked for as
 /// base64 f32 so they arrive bit-exact and a third of the size of text.
+/// The PNGs are stored, not deflated: dataset frames are small, and
+/// compressing them was most of the client's CPU time, taken from a server
+/// that shares the machine.
 fn request_body(job: &Job, plan: &Plan, options: &EncodeOptions) -> Result<Vec<u8>, String> {
     let frame_len = job.height * job.width * 3;
     let items = (job.offset..job.offset + job.count)
         .map(|f| {
             let mut png = Vec::new();
-            image::codecs::png::PngEncoder::new(&mut png)
-                .write_image(
-                    &job.frames[f * frame_len..(f + 1) * frame_len],
-                    job.width as u32,
-                    job.height as u32,
-                    image::ExtendedColorType::Rgb8,
-                )
-                .map_err(|e| format!("PNG-encoding frame {f}: {e}"))?;
+            image::codecs::png::PngEncoder::new_with_quality(
+                &mut png,
+                image::codecs::png::CompressionType::Uncompressed,
+                image::codecs::png::FilterType::NoFilter,
+            )
+            .write_image(
+                &job.frames[f * frame_len..(f + 1) * frame_len],
+                job.width as u32,
+                job.height as u32,
+                image::ExtendedColorType::Rgb8,
+            )
+            .map_err(|e| format!("PNG-encoding frame {f}: {e}"))?;
             Ok(RequestItem {
                 image: base64::engine::general_purpose::STANDARD.encode(png),
                 prompt: plan.spec.prompt.as_deref(),
