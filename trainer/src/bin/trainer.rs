@@ -432,7 +432,8 @@ fn main() -> anyhow::Result<()> {
             stages.bc()?;
             stages.decoders()?;
             stages.eval()?;
-            let results = promptlam_trainer::report::collect_runs(std::slice::from_ref(&run.run_dir))?;
+            let results =
+                promptlam_trainer::report::collect_runs(std::slice::from_ref(&run.run_dir))?;
             let out = run.run_dir.join("report");
             promptlam_trainer::report::write_report(&results, &out)?;
             tracing::info!(out = %out.display(), "report written");
