@@ -6,11 +6,13 @@ pub mod config;
 pub mod data;
 pub mod device;
 pub mod doctor;
+pub mod encode;
 pub mod error;
 pub mod io;
 pub mod nets;
 pub mod optim;
 pub mod progress;
+pub mod prompts;
 pub mod report;
 pub mod stages;
 
