@@ -1,10 +1,14 @@
 #!/usr/bin/env bash
 # The main job, end to end, on the release binaries. Outputs go to runs/demo/.
 #
-# Today it checks each part of the system: it renders the ten MetaWorld
-# tasks with distractors, collects a small dataset, runs libtorch training
-# steps, and starts, queries and stops the embedding server. The full pipeline (collect -> embed -> train -> evaluate) replaces
-# these steps as it lands.
+# The paper's method at a small scale on one task: render the Distracting
+# MetaWorld tasks, collect a reach dataset, start embed-server, and run the
+# LAPO+VLM pipeline through it (encode every frame -> LAM with the latent
+# FDM -> latent BC -> action decoder -> success rate -> report), then stop
+# the server. Without a real checkpoint it serves a tiny random-weight model
+# made by tests/parity/make_tiny_models.py, and says its numbers mean
+# nothing. A real run: DEMO_MODEL=allenai/Molmo-7B-D-0924 DEMO_PROMPT=best
+# (on a GPU machine, see README "Serving Molmo").
 set -euo pipefail
 
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
@@ -13,11 +17,11 @@ OUT="$ROOT/runs/demo"
 mkdir -p "$OUT"
 log() { printf '[demo] %s\n' "$*"; }
 
-log "1/4 Distracting MetaWorld: all ten tasks, clean | distracted"
+log "1/5 Distracting MetaWorld: all ten tasks, clean | distracted"
 "$BIN/promptlam-env" render --task reach --img-size 128 --out "$OUT/frame.png"
 "$BIN/promptlam-env" grid --img-size 128 --distractors procedural --out "$OUT/tasks.png"
 
-log "2/4 collecting a small reach dataset (twin observations, HDF5)"
+log "2/5 collecting a small reach dataset (twin observations, HDF5)"
 if [[ -f "$OUT/reach.h5" ]]; then
   log "    $OUT/reach.h5 exists; keeping it"
 else
@@ -25,17 +29,33 @@ else
     --episode-steps 100 --distractors procedural --seed 0 --out "$OUT/reach.h5"
 fi
 
-log "3/4 libtorch: device check and a training step"
+log "3/5 libtorch: device check and a training step"
 "$BIN/trainer" doctor --device auto --steps 1 >"$OUT/doctor.json.tmp"
 mv "$OUT/doctor.json.tmp" "$OUT/doctor.json"
 
-log "4/4 embed-server: start, query, stop"
+model="${DEMO_MODEL:-}"
+prompt=()
+if [[ -z "$model" ]]; then
+  model="$OUT/models/dinov2"
+  if [[ ! -f "$model/config.json" ]]; then
+    log "    making a tiny random-weight DINOv2 (no checkpoint given: set DEMO_MODEL)"
+    rm -rf "$OUT/models.tmp"
+    "$ROOT/.venv/bin/python" "$ROOT/tests/parity/make_tiny_models.py" "$OUT/models.tmp" >/dev/null
+    rm -rf "$OUT/models" && mv "$OUT/models.tmp" "$OUT/models"
+  fi
+  random_weights=1
+else
+  random_weights=0
+  [[ -n "${DEMO_PROMPT:-}" ]] && prompt=(--prompt "$DEMO_PROMPT")
+fi
+
+log "4/5 embed-server: serving $model"
 server_log="$OUT/embed-server.log"
-NO_COLOR=1 "$BIN/embed-server" --port 0 2>"$server_log" &
+NO_COLOR=1 "$BIN/embed-server" --port 0 --model "$model" 2>"$server_log" &
 server_pid=$!
 trap 'kill "$server_pid" 2>/dev/null || true' EXIT
 url=""
-for _ in $(seq 1 100); do
+for _ in $(seq 1 600); do
   url="$(grep -o 'listening on http://[0-9.:]*' "$server_log" | head -n 1 | sed 's/listening on //')" || true
   [[ -n "$url" ]] && break
   kill -0 "$server_pid" 2>/dev/null || { cat "$server_log"; exit 1; }
@@ -44,8 +64,27 @@ done
 [[ -n "$url" ]] || { log "server did not start; see $server_log"; exit 1; }
 curl -fsS "$url/health/ready" >/dev/null
 curl -fsS "$url/info" >"$OUT/server-info.json"
+
+log "5/5 LAPO+VLM pipeline on reach: encode -> LAM -> BC -> decoder -> eval -> report"
+run="$OUT/lapo-vlm"
+resume=()
+[[ -f "$run/config.toml" ]] && resume=(--resume)
+# Reduced widths and budgets so the demo takes minutes on a laptop CPU.
+small=(
+  --set general.eval_episodes=4 --set general.eval_max_steps=100
+  --set lam.idm_encoder_scale=1 --set lam.num_epochs=2 --set lam.latent_action_dim=32
+  --set bc.encoder_scale=1 --set bc.num_epochs=2
+  --set "decoder.num_labeled_trajectories=[2]" --set decoder.total_updates=300
+)
+"$BIN/trainer" pipeline --preset lapo-vlm --device auto --dataset "$OUT/reach.h5" \
+  --run-dir "$run" --target embedding:auto --server "$url" "${prompt[@]}" \
+  "${small[@]}" "${resume[@]}"
 kill -TERM "$server_pid"
 wait "$server_pid"
 trap - EXIT
 
-log "done: $OUT/tasks.png, $OUT/reach.h5, $OUT/doctor.json, $OUT/server-info.json"
+if [[ "$random_weights" == 1 ]]; then
+  log "NOTE: the embeddings came from a tiny RANDOM-WEIGHT model, so these"
+  log "      probe MSEs and success rates mean nothing; set DEMO_MODEL to a real checkpoint."
+fi
+log "done: $OUT/tasks.png, $OUT/reach.h5, $run/report/report.md, $run/eval.json"

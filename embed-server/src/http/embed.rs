@@ -9,9 +9,9 @@ use utoipa::ToSchema;
 
 use super::output::{
     EmbeddingValue, Encoding, OutputDtype, body_error, encode, json_content_type, read_json,
-    with_timings,
+    respond,
 };
-use super::{ApiError, ErrorEnvelope, ErrorKind};
+use super::{ApiError, EmbeddingErrors, ErrorKind};
 use crate::ServerState;
 use crate::images::decode_base64_field;
 use crate::pooling::{Reduce, Source};
@@ -297,23 +297,13 @@ async fn read_multipart(
                 ("x-inference-time-ms" = String, description = "The model's batch"),
                 ("x-total-time-ms" = String, description = "The whole request"),
             )),
-        (status = 400, description = "Malformed request or image", body = ErrorEnvelope),
-        (status = 401, description = "Missing or wrong API key", body = ErrorEnvelope),
-        (status = 413, description = "Body or item count over the limit", body = ErrorEnvelope),
-        (status = 422, description = "An option this model cannot serve", body = ErrorEnvelope),
-        (status = 429, description = "At capacity; retry after `Retry-After` seconds", body = ErrorEnvelope),
-        (status = 503, description = "No model loaded, or shutting down", body = ErrorEnvelope),
-        (status = 504, description = "The request's deadline passed", body = ErrorEnvelope),
-        (status = 500, description = "The model failed", body = ErrorEnvelope),
+        EmbeddingErrors,
     ),
     security((), ("bearer" = []))
 )]
 pub async fn embed(State(state): State<ServerState>, request: Request) -> Response {
     let started = std::time::Instant::now();
-    match embed_inner(&state, request).await {
-        Ok(response) => with_timings(response, started),
-        Err(e) => e.into_response(),
-    }
+    respond(embed_inner(&state, request).await, started)
 }
 
 async fn embed_inner(

@@ -100,6 +100,39 @@ impl ApiError {
     }
 }
 
+/// The failures an embedding route can answer, for the OpenAPI document
+/// (each has the envelope as its body).
+#[derive(utoipa::IntoResponses)]
+pub enum EmbeddingErrors {
+    /// Malformed request or image
+    #[response(status = 400)]
+    BadRequest(ErrorEnvelope),
+    /// Missing or wrong API key
+    #[response(status = 401)]
+    Unauthorized(ErrorEnvelope),
+    /// Another model was asked for (`/v1/embeddings`)
+    #[response(status = 404)]
+    NotFound(ErrorEnvelope),
+    /// Body or item count over the limit
+    #[response(status = 413)]
+    PayloadTooLarge(ErrorEnvelope),
+    /// An option this model cannot serve
+    #[response(status = 422)]
+    Unprocessable(ErrorEnvelope),
+    /// At capacity; retry after `Retry-After` seconds
+    #[response(status = 429, headers(("retry-after" = String, description = "Seconds to wait")))]
+    Overloaded(ErrorEnvelope),
+    /// The model failed
+    #[response(status = 500)]
+    Internal(ErrorEnvelope),
+    /// No model loaded, or shutting down
+    #[response(status = 503)]
+    Unavailable(ErrorEnvelope),
+    /// The request's deadline passed
+    #[response(status = 504)]
+    Timeout(ErrorEnvelope),
+}
+
 /// Every failing response's body.
 #[derive(Serialize, ToSchema)]
 pub struct ErrorEnvelope {

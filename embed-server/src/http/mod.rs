@@ -9,7 +9,7 @@ mod openai;
 mod output;
 
 pub use embed::{EmbedData, EmbedResponse, MAX_ITEMS_PER_REQUEST};
-pub use error::{ApiError, ErrorEnvelope, ErrorKind};
+pub use error::{ApiError, EmbeddingErrors, ErrorEnvelope, ErrorKind};
 
 use axum::Router;
 use axum::extract::DefaultBodyLimit;

@@ -14,8 +14,8 @@ use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 
 use super::embed::{MAX_ITEMS_PER_REQUEST, service};
-use super::output::{EmbeddingValue, Encoding, OutputDtype, encode, read_json, with_timings};
-use super::{ApiError, ErrorEnvelope, ErrorKind};
+use super::output::{EmbeddingValue, Encoding, OutputDtype, encode, read_json, respond};
+use super::{ApiError, EmbeddingErrors, ErrorEnvelope, ErrorKind};
 use crate::ServerState;
 use crate::images::decode_base64_field;
 use crate::pooling::{Reduce, Source};
@@ -259,24 +259,13 @@ impl EmbeddingsRequest {
     request_body(content = EmbeddingsRequest, content_type = "application/json"),
     responses(
         (status = 200, description = "One vector per input, or one for `messages`", body = EmbeddingsResponse),
-        (status = 400, description = "Malformed request or image", body = ErrorEnvelope),
-        (status = 401, description = "Missing or wrong API key", body = ErrorEnvelope),
-        (status = 404, description = "Another model was asked for", body = ErrorEnvelope),
-        (status = 413, description = "Body or input count over the limit", body = ErrorEnvelope),
-        (status = 422, description = "An option this model cannot serve", body = ErrorEnvelope),
-        (status = 429, description = "At capacity; retry after `Retry-After` seconds", body = ErrorEnvelope),
-        (status = 503, description = "No model loaded, or shutting down", body = ErrorEnvelope),
-        (status = 504, description = "The request's deadline passed", body = ErrorEnvelope),
-        (status = 500, description = "The model failed", body = ErrorEnvelope),
+        EmbeddingErrors,
     ),
     security((), ("bearer" = []))
 )]
 pub async fn embeddings(State(state): State<ServerState>, request: Request) -> Response {
     let started = std::time::Instant::now();
-    match embeddings_inner(&state, request).await {
-        Ok(response) => with_timings(response, started),
-        Err(e) => e.into_response(),
-    }
+    respond(embeddings_inner(&state, request).await, started)
 }
 
 async fn embeddings_inner(

@@ -4,7 +4,7 @@
 use axum::body::Bytes;
 use axum::extract::{FromRequest, Request};
 use axum::http::{HeaderMap, HeaderValue, StatusCode, header};
-use axum::response::Response;
+use axum::response::{IntoResponse, Response};
 use base64::Engine;
 use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
@@ -119,11 +119,15 @@ fn millis(d: std::time::Duration) -> Option<HeaderValue> {
     HeaderValue::from_str(&format!("{:.3}", d.as_secs_f64() * 1e3)).ok()
 }
 
-/// Adds where the time went to a successful response.
-pub fn with_timings(
-    (mut response, timings): (Response, Timings),
+/// The response of an embedding route: on success, with where the time went.
+pub fn respond(
+    result: Result<(Response, Timings), ApiError>,
     started: std::time::Instant,
 ) -> Response {
+    let (mut response, timings) = match result {
+        Ok(ok) => ok,
+        Err(e) => return e.into_response(),
+    };
     let headers = response.headers_mut();
     for (name, d) in [
         ("x-preprocess-time-ms", timings.preprocess),
