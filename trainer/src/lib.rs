@@ -15,6 +15,7 @@ pub mod progress;
 pub mod prompts;
 pub mod report;
 pub mod stages;
+pub mod sweep;
 
 pub use device::DeviceChoice;
 pub use error::TrainerError;

@@ -121,6 +121,7 @@ impl EncodeArgs {
             reduce: self.reduce,
             batch_size: self.batch_size,
             concurrency: self.concurrency,
+            limit_trajectories: None,
         }
     }
 

@@ -117,6 +117,11 @@ pub struct ServedModel {
     pub model_type: String,
     pub hidden_size: usize,
     pub image_size: ImageSize,
+    /// Takes an image and a prompt together (Molmo); image encoders (CLIP,
+    /// DINOv2) do not, so prompts mean nothing to them.
+    pub promptable: bool,
+    /// Can pool a greedy answer (`source: generated`).
+    pub can_generate: bool,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]

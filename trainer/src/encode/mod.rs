@@ -97,6 +97,10 @@ pub struct EncodeOptions {
     pub batch_size: usize,
     /// Requests in flight at once (over all servers).
     pub concurrency: usize,
+    /// Encode only the first N unlabeled trajectories (what a LAM run with
+    /// the same limit reads), e.g. the benchmark's 64-trajectory subsets;
+    /// None encodes both splits whole.
+    pub limit_trajectories: Option<usize>,
 }
 
 /// The key and everything it stands for, for one dataset and server.
@@ -158,6 +162,31 @@ fn missing_in(
                 out.push((split, name));
             }
         }
+    }
+    Ok(out)
+}
+
+/// The trajectories an encode covers: both splits, or with `limit` the
+/// first `limit` unlabeled ones (in the order `Trajectories::load` takes).
+fn selection(
+    path: &Path,
+    file: &hdf5::File,
+    limit: Option<usize>,
+) -> Result<Vec<(Split, String)>, EncodeError> {
+    let err = data_err(path);
+    let splits: &[Split] = match limit {
+        Some(_) => &[Split::Unlabeled],
+        None => &Split::ALL,
+    };
+    let mut out = Vec::new();
+    for &split in splits {
+        let names = dataset::episode_names(path, file, split).map_err(|e| err(e.to_string()))?;
+        out.extend(
+            names
+                .into_iter()
+                .take(limit.unwrap_or(usize::MAX))
+                .map(|name| (split, name)),
+        );
     }
     Ok(out)
 }
@@ -449,13 +478,13 @@ pub fn encode(
     let h5 = |e: hdf5::Error| err(e.to_string());
     let started = Instant::now();
     let file = hdf5::File::open_rw(path).map_err(h5)?;
-    let todo = missing_in(path, &file, &plan.key)?;
-    let mut total_trajectories = 0;
-    for split in Split::ALL {
-        total_trajectories += dataset::episode_names(path, &file, split)
-            .map_err(|e| err(e.to_string()))?
-            .len();
-    }
+    let selected = selection(path, &file, options.limit_trajectories)?;
+    let wanted: std::collections::HashSet<&(Split, String)> = selected.iter().collect();
+    let todo: Vec<(Split, String)> = missing_in(path, &file, &plan.key)?
+        .into_iter()
+        .filter(|t| wanted.contains(t))
+        .collect();
+    let total_trajectories = selected.len();
     let mut total_frames = 0;
     for (split, name) in &todo {
         let ds = file

@@ -847,7 +847,7 @@ fn probe_curves(runs: &[&RunResult], colour_of: &BTreeMap<&str, usize>) -> Vec<p
 }
 
 /// A number to four significant digits.
-fn num(x: f64) -> String {
+pub(crate) fn num(x: f64) -> String {
     let a = x.abs();
     if a == 0.0 {
         "0".into()
@@ -859,7 +859,7 @@ fn num(x: f64) -> String {
     }
 }
 
-fn cell(text: &str) -> String {
+pub(crate) fn cell(text: &str) -> String {
     text.replace('|', "\\|")
 }
 

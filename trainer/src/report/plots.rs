@@ -135,6 +135,22 @@ pub struct Point {
     pub estimate: Estimate,
 }
 
+/// One group's scores, drawn as a box over a strip of dots (Fig. 5).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Group {
+    pub label: String,
+    pub colour: usize,
+    pub values: Vec<f64>,
+}
+
+/// One bar of a ranking (Fig. 11): a combination and its score.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Ranked {
+    pub label: String,
+    pub colour: usize,
+    pub value: f64,
+}
+
 /// Names x ticks.
 type Names<'a> = &'a dyn Fn(&f64) -> String;
 type DrawResult = Result<(), Box<dyn Error>>;
@@ -310,14 +326,8 @@ pub fn estimates(
         );
         let x = -0.5..n as f64 - 0.5;
         let mut chart = builder(root, text, title).build_cartesian_2d(x, padded(y_lo, y_hi))?;
-        let name = |x: &f64| {
-            let i = x.round();
-            points
-                .get(i as usize)
-                .filter(|_| i >= 0.0 && (x - i).abs() < 1e-6)
-                .map(|p| p.label.clone())
-                .unwrap_or_default()
-        };
+        let labels: Vec<&str> = points.iter().map(|p| p.label.as_str()).collect();
+        let name = category(&labels);
         mesh(&mut chart, text, ("method", y_desc), Some((&name, n)))?;
         for (i, p) in points.iter().enumerate() {
             draw_estimate(&mut chart, i as f64, &p.estimate, colour(p.colour))?;
@@ -344,14 +354,9 @@ pub fn by_count(
         let n = counts.len().max(1);
         let x = -0.5..n as f64 - 0.5;
         let mut chart = builder(root, text, title).build_cartesian_2d(x, -0.02..1.02)?;
-        let name = |x: &f64| {
-            let i = x.round();
-            counts
-                .get(i as usize)
-                .filter(|_| i >= 0.0 && (x - i).abs() < 1e-6)
-                .map(usize::to_string)
-                .unwrap_or_default()
-        };
+        let count_labels: Vec<String> = counts.iter().map(usize::to_string).collect();
+        let labels: Vec<&str> = count_labels.iter().map(String::as_str).collect();
+        let name = category(&labels);
         mesh(
             &mut chart,
             text,
@@ -376,6 +381,141 @@ pub fn by_count(
             }
             for (k, e) in &s.points {
                 draw_estimate(&mut chart, at(*k), e, c)?;
+            }
+        }
+        legend(&mut chart, text)
+    })
+}
+
+/// The label of category `x` (an integer x) among `labels`, else empty.
+fn category<'a>(labels: &'a [&'a str]) -> impl Fn(&f64) -> String + 'a {
+    move |x: &f64| {
+        let i = x.round();
+        labels
+            .get(i as usize)
+            .filter(|_| i >= 0.0 && (x - i).abs() < 1e-6)
+            .map(|l| l.to_string())
+            .unwrap_or_default()
+    }
+}
+
+/// Each group's distribution: a box from the first to the third quartile
+/// with the median, whiskers to the extremes, and every score as a dot
+/// (spread sideways so equal scores stay visible).
+pub fn distributions(
+    path: &Path,
+    text: Text,
+    title: &str,
+    y_desc: &str,
+    groups: &[Group],
+) -> Result<(), ReportError> {
+    render(path, |root| {
+        let n = groups.len().max(1);
+        let (y_lo, y_hi) = extent(groups.iter().flat_map(|g| g.values.iter().copied()));
+        let mut chart = builder(root, text, title)
+            .build_cartesian_2d(-0.5..n as f64 - 0.5, padded(y_lo, y_hi))?;
+        let labels: Vec<&str> = groups.iter().map(|g| g.label.as_str()).collect();
+        let name = category(&labels);
+        mesh(&mut chart, text, ("", y_desc), Some((&name, n)))?;
+        for (i, g) in groups.iter().enumerate() {
+            let c = colour(g.colour);
+            let x = i as f64;
+            let mut sorted: Vec<f64> = g.values.iter().copied().filter(|v| v.is_finite()).collect();
+            sorted.sort_unstable_by(f64::total_cmp);
+            let q = |p: f64| super::stats::quantile_sorted(&sorted, p);
+            if let (Some(lo), Some(q1), Some(med), Some(q3), Some(hi)) =
+                (q(0.0), q(0.25), q(0.5), q(0.75), q(1.0))
+            {
+                let w = 0.3;
+                chart.draw_series([Rectangle::new(
+                    [(x - w, q1), (x + w, q3)],
+                    c.mix(0.25).filled(),
+                )])?;
+                let line = c.stroke_width(2);
+                chart.draw_series([
+                    PathElement::new(
+                        vec![
+                            (x - w, q1),
+                            (x + w, q1),
+                            (x + w, q3),
+                            (x - w, q3),
+                            (x - w, q1),
+                        ],
+                        line,
+                    ),
+                    PathElement::new(vec![(x - w, med), (x + w, med)], BLACK.stroke_width(2)),
+                    PathElement::new(vec![(x, lo), (x, q1)], line),
+                    PathElement::new(vec![(x, q3), (x, hi)], line),
+                ])?;
+            }
+            let spread = 0.25;
+            let count = g.values.len().max(2) as f64 - 1.0;
+            chart.draw_series(g.values.iter().enumerate().map(|(j, &v)| {
+                let dx = if g.values.len() > 1 {
+                    spread * (2.0 * j as f64 / count - 1.0)
+                } else {
+                    0.0
+                };
+                Circle::new((x + dx, v), 4, c.filled())
+            }))?;
+        }
+        Ok(())
+    })
+}
+
+/// Combinations as bars in the given order (best first), with reference
+/// scores as labelled horizontal lines across the chart. Bars are named
+/// when there are few enough to read; otherwise x is the rank.
+pub fn ranking(
+    path: &Path,
+    text: Text,
+    title: &str,
+    y_desc: &str,
+    bars: &[Ranked],
+    lines: &[Ranked],
+) -> Result<(), ReportError> {
+    /// Most bar names that fit under a chart of [`WIDTH`] pixels.
+    const NAMED_BARS: usize = 12;
+    render(path, |root| {
+        let n = bars.len().max(1);
+        let (_, y_hi) = extent(bars.iter().chain(lines).map(|b| b.value));
+        let mut chart = builder(root, text, title)
+            .build_cartesian_2d(-0.5..n as f64 - 0.5, padded(0.0, y_hi))?;
+        let labels: Vec<String> = if bars.len() <= NAMED_BARS {
+            bars.iter().map(|b| b.label.clone()).collect()
+        } else {
+            (1..=bars.len()).map(|r| r.to_string()).collect()
+        };
+        let labels: Vec<&str> = labels.iter().map(String::as_str).collect();
+        let name = category(&labels);
+        let x_desc = if bars.len() <= NAMED_BARS {
+            "combination"
+        } else {
+            "rank"
+        };
+        mesh(
+            &mut chart,
+            text,
+            (x_desc, y_desc),
+            Some((&name, n.min(NAMED_BARS))),
+        )?;
+        chart.draw_series(bars.iter().enumerate().map(|(i, b)| {
+            let x = i as f64;
+            Rectangle::new(
+                [(x - 0.4, 0.0), (x + 0.4, b.value)],
+                colour(b.colour).filled(),
+            )
+        }))?;
+        for line in lines {
+            let c = colour(line.colour);
+            let drawn = chart.draw_series(std::iter::once(PathElement::new(
+                vec![(-0.5, line.value), (n as f64 - 0.5, line.value)],
+                c.stroke_width(3),
+            )))?;
+            if text.is_on() {
+                drawn.label(line.label.as_str()).legend(move |(x, y)| {
+                    PathElement::new(vec![(x, y), (x + 24, y)], c.stroke_width(3))
+                });
             }
         }
         legend(&mut chart, text)
