@@ -12,8 +12,8 @@ use promptlam_trainer::data::Trajectories;
 use promptlam_trainer::encode::{self, Client, EncodeOptions, Reduce, RetryPolicy, Source};
 use promptlam_trainer::progress::Bar;
 use promptlam_trainer::prompts::{self, PromptSpec};
-use promptlam_trainer::stages::{RunDir, bc, decoder, eval, lam};
-use promptlam_trainer::{DeviceChoice, bench, doctor};
+use promptlam_trainer::stages::{Quiet, RunDir, bc, decoder, eval, lam};
+use promptlam_trainer::{DeviceChoice, bench, doctor, sweep};
 
 #[derive(Parser)]
 #[command(
@@ -242,6 +242,13 @@ enum Command {
         #[command(flatten)]
         encode: EncodeArgs,
     },
+    /// The paper's VLM benchmark on small subsets: for the served model,
+    /// every prompt x layer x source x reduce combination is encoded and a
+    /// LAPO+VLM LAM trained per task, plus LAPO references with and without
+    /// distractors; writes a ranked table (sweep.csv, sweep.md) and plots
+    /// (probe_by_model.png, ranking.png). Finished runs are skipped on
+    /// restart, partial ones resumed.
+    Sweep(Box<SweepArgs>),
     /// IQM and 95% stratified-bootstrap CIs over tasks x seeds, as tables
     /// (report.md, report.json) and PNG plots.
     Report {
@@ -288,6 +295,287 @@ enum Command {
         #[arg(long, default_value_t = 0)]
         seed: i64,
     },
+}
+
+/// `trainer sweep`'s options.
+#[derive(clap::Args)]
+struct SweepArgs {
+    /// A task's dataset with distractors (repeat, one per task).
+    #[arg(long = "dataset", required = true)]
+    datasets: Vec<PathBuf>,
+    /// The same task collected without distractors, for the LAPO
+    /// without-distractors reference (repeat; matched by task).
+    #[arg(long = "clean-dataset")]
+    clean_datasets: Vec<PathBuf>,
+    /// An embed-server URL; repeat to spread the encoding over replicas.
+    #[arg(long = "server", value_name = "URL", required = true)]
+    servers: Vec<String>,
+    /// Folder for runs/<task>/<key>/ and the table and plots.
+    #[arg(long)]
+    out: PathBuf,
+    /// `all` (the paper's eight templates) or template numbers/names, e.g. 1,3,best.
+    #[arg(long, default_value = "all")]
+    prompts: String,
+    #[arg(long, default_value = "-1,-2", allow_hyphen_values = true)]
+    layers: String,
+    #[arg(long, default_value = "prompt,generated")]
+    sources: String,
+    #[arg(long, default_value = "mean,last")]
+    reduces: String,
+    /// Trajectories per task (the paper's benchmark uses 64).
+    #[arg(long, default_value_t = 64)]
+    limit_trajectories: usize,
+    /// Config of the LAPO+VLM runs (default preset lapo-vlm); the LAPO
+    /// references take the lapo-resnet preset with the same --set keys.
+    #[arg(long, default_value = "lapo-vlm")]
+    preset: Preset,
+    /// Override one key in every run, e.g. --set lam.num_epochs=10 (repeatable).
+    #[arg(long = "set", value_name = "SECTION.KEY=VALUE")]
+    overrides: Vec<String>,
+    /// cpu, cuda, cuda:N or auto.
+    #[arg(long, default_value = "auto")]
+    device: DeviceChoice,
+    /// Steps between checkpoints of each run.
+    #[arg(long, default_value_t = 500)]
+    checkpoint_every: usize,
+    /// Frames per encode request.
+    #[arg(long, default_value_t = 32)]
+    batch_size: usize,
+    /// Encode requests in flight at once, over all servers.
+    #[arg(long, default_value_t = 4)]
+    concurrency: usize,
+    /// The served model has random weights (a test model): the output then
+    /// says its numbers mean nothing.
+    #[arg(long)]
+    random_weights: bool,
+}
+
+/// One LAM run of a sweep.
+struct SweepRun {
+    task: String,
+    dataset: PathBuf,
+    row: usize,
+    target: SweepTarget,
+}
+
+enum SweepTarget {
+    Combination(sweep::Combination),
+    /// LAPO, predicting the next frame.
+    Lapo,
+}
+
+fn preset_with(preset: Preset, overrides: &[String]) -> anyhow::Result<Config> {
+    let mut config = Config::preset(preset);
+    for assignment in overrides {
+        config.set(assignment)?;
+    }
+    Ok(config)
+}
+
+/// `trainer sweep`.
+fn run_sweep(args: &SweepArgs) -> anyhow::Result<()> {
+    let spec = sweep::GridSpec {
+        prompts: sweep::parse_prompts(&args.prompts)?,
+        layers: sweep::parse_list("layers", &args.layers)?,
+        sources: sweep::parse_list("sources", &args.sources)?,
+        reduces: sweep::parse_list("reduces", &args.reduces)?,
+    };
+    let vlm_config = preset_with(args.preset, &args.overrides)?;
+    let mut lapo_config = preset_with(Preset::LapoResnet, &args.overrides)?;
+    lapo_config.lam.target = FdmTarget::Next;
+    let device = args.device.resolve()?;
+    let client = Client::new(&args.servers, RetryPolicy::default())?;
+    let model = client.model()?;
+    let mut notes = vec![format!(
+        "Model `{}` (revision {}, {}), {} trajectories per task.",
+        model.name,
+        model.revision.as_deref().unwrap_or("none"),
+        model.model_type,
+        args.limit_trajectories
+    )];
+    if args.random_weights {
+        notes.push(format!(
+            "**The model `{}` has random weights: these numbers come from random weights and mean nothing.**",
+            model.name
+        ));
+    }
+    let grid = sweep::expand(&spec, model.promptable, model.can_generate);
+    notes.extend(grid.notes.iter().cloned());
+
+    // Tasks from the datasets' attributes; clean datasets matched to them.
+    let mut tasks: Vec<(String, PathBuf, Option<PathBuf>)> = Vec::new();
+    for path in &args.datasets {
+        let task = encode::dataset_task(path)?.to_string();
+        anyhow::ensure!(
+            tasks.iter().all(|t| t.0 != task),
+            "two --dataset files hold task {task}"
+        );
+        tasks.push((task, path.clone(), None));
+    }
+    for path in &args.clean_datasets {
+        let task = encode::dataset_task(path)?.to_string();
+        let Some(entry) = tasks.iter_mut().find(|t| t.0 == task) else {
+            anyhow::bail!(
+                "--clean-dataset {} is task {task}, which no --dataset has",
+                path.display()
+            );
+        };
+        anyhow::ensure!(
+            entry.2.is_none(),
+            "two --clean-dataset files hold task {task}"
+        );
+        entry.2 = Some(path.clone());
+    }
+    if args.clean_datasets.is_empty() {
+        notes.push(
+            "No --clean-dataset given: the LAPO reference without distractors is left out.".into(),
+        );
+    }
+
+    let mut rows: Vec<sweep::Row> = grid
+        .combinations
+        .iter()
+        .map(|c| sweep::Row {
+            kind: sweep::RowKind::Combination {
+                model: model.name.clone(),
+                combination: c.clone(),
+            },
+            probe: Default::default(),
+        })
+        .collect();
+    let lapo_row = rows.len();
+    rows.push(sweep::Row {
+        kind: sweep::RowKind::Reference { distractors: true },
+        probe: Default::default(),
+    });
+    let clean_row = (!args.clean_datasets.is_empty()).then(|| {
+        rows.push(sweep::Row {
+            kind: sweep::RowKind::Reference { distractors: false },
+            probe: Default::default(),
+        });
+        rows.len() - 1
+    });
+    let mut runs = Vec::new();
+    for (task, dataset, clean) in &tasks {
+        for (row, c) in grid.combinations.iter().enumerate() {
+            runs.push(SweepRun {
+                task: task.clone(),
+                dataset: dataset.clone(),
+                row,
+                target: SweepTarget::Combination(c.clone()),
+            });
+        }
+        runs.push(SweepRun {
+            task: task.clone(),
+            dataset: dataset.clone(),
+            row: lapo_row,
+            target: SweepTarget::Lapo,
+        });
+        if let (Some(clean), Some(row)) = (clean, clean_row) {
+            runs.push(SweepRun {
+                task: task.clone(),
+                dataset: clean.clone(),
+                row,
+                target: SweepTarget::Lapo,
+            });
+        }
+    }
+    for note in &notes {
+        println!("{}", note.replace("**", ""));
+    }
+    tracing::info!(
+        model = %model.name,
+        combinations = grid.combinations.len(),
+        tasks = tasks.len(),
+        runs = runs.len(),
+        "sweep"
+    );
+
+    let bar = indicatif::ProgressBar::new(runs.len() as u64);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template(
+            "sweep [{bar:30}] {pos}/{len} runs eta {eta} {msg}",
+        )
+        .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar())
+        .progress_chars("=> "),
+    );
+    let (mut trained, mut skipped) = (0usize, 0usize);
+    for run in &runs {
+        let row = &rows[run.row];
+        bar.set_message(format!("{} {}", run.task, row.label()));
+        let (name, config, key) = match &run.target {
+            SweepTarget::Combination(c) => {
+                let options = EncodeOptions {
+                    prompt: c.prompt.clone(),
+                    layer: c.layer,
+                    source: c.source,
+                    reduce: c.reduce,
+                    batch_size: args.batch_size,
+                    concurrency: args.concurrency,
+                    limit_trajectories: Some(args.limit_trajectories),
+                };
+                let task = run.task.parse()?;
+                let plan = encode::plan(&client, &options, task)?;
+                let dir = args.out.join("runs").join(&run.task).join(&plan.key);
+                if !dir.join("lam_summary.json").exists() {
+                    let summary = encode::encode(&run.dataset, &client, &plan, &options)
+                        .with_context(|| format!("encoding {}", run.dataset.display()))?;
+                    tracing::info!(key = %summary.key, encoded = summary.trajectories_encoded, skipped = summary.trajectories_skipped, "encoded");
+                }
+                let mut config = vlm_config.clone();
+                config.lam.target = FdmTarget::Embedding(plan.key.clone());
+                (plan.key.clone(), config, Some(plan.key))
+            }
+            SweepTarget::Lapo => {
+                let name = if Some(run.row) == clean_row {
+                    "lapo-clean"
+                } else {
+                    "lapo"
+                };
+                (name.to_string(), lapo_config.clone(), None)
+            }
+        };
+        let dir = args.out.join("runs").join(&run.task).join(&name);
+        let summary_path = dir.join("lam_summary.json");
+        let summary: lam::LamSummary = if summary_path.exists() {
+            skipped += 1;
+            serde_json::from_str(&std::fs::read_to_string(&summary_path)?)
+                .with_context(|| format!("reading {}", summary_path.display()))?
+        } else {
+            let run_dir = RunDir::open(&dir, &config, true, args.checkpoint_every, None)?;
+            let data = Trajectories::load(
+                &run.dataset,
+                Split::Unlabeled,
+                Some(args.limit_trajectories),
+                key.as_deref(),
+            )?;
+            let summary = lam::train(&config, Arc::new(data), &run_dir, device, &Quiet)
+                .with_context(|| format!("train-lam in {}", dir.display()))?;
+            trained += 1;
+            summary
+        };
+        tracing::info!(task = %run.task, run = %name, probe_mse = summary.final_probe_mse, "run done");
+        rows[run.row]
+            .probe
+            .insert(run.task.clone(), summary.final_probe_mse);
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+
+    sweep::rank(&mut rows);
+    let task_names: Vec<String> = tasks.iter().map(|t| t.0.clone()).collect();
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("creating {}", args.out.display()))?;
+    sweep::write_outputs(&args.out, &rows, &task_names, &notes)?;
+    println!(
+        "{} runs: {trained} trained, {skipped} skipped (finished before); table in {}",
+        runs.len(),
+        args.out.join("sweep.md").display()
+    );
+    if args.random_weights {
+        println!("numbers come from random weights and mean nothing");
+    }
+    Ok(())
 }
 
 /// A run's resolved config, device and folder, shared by the stages.
@@ -467,6 +755,7 @@ fn main() -> anyhow::Result<()> {
             promptlam_trainer::report::write_report(&results, &out)?;
             tracing::info!(out = %out.display(), "report written");
         }
+        Command::Sweep(args) => run_sweep(&args)?,
         Command::Report { runs, out } => {
             let results = promptlam_trainer::report::collect_runs(&runs)?;
             let summary = promptlam_trainer::report::write_report(&results, &out)?;
