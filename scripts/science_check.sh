@@ -27,7 +27,7 @@ for d in procedural none; do
 done
 
 # Reduced widths so the three runs fit in well under an hour on 2 cores.
-EPOCHS="${EPOCHS:-10}"
+EPOCHS="${EPOCHS:-6}"
 IDM_SCALE="${IDM_SCALE:-1}"
 RUNS="$OUT/epochs-$EPOCHS-scale-$IDM_SCALE"
 common=(--device auto --set "lam.idm_encoder_scale=$IDM_SCALE" --set "lam.num_epochs=$EPOCHS" --checkpoint-every 100)
