@@ -30,6 +30,6 @@ test: setup fmt clippy build
 demo: build-release
 	@bash scripts/demo.sh
 
-# The paper's Fig. 4a trend at small scale (not part of CI; ~30-60 min on 2 cores).
+# The paper's Fig. 4a trend at small scale (not part of CI; ~1-2 h on 2 cores).
 science: build-release
 	@bash scripts/science_check.sh
