@@ -182,6 +182,13 @@ impl Server {
         format!("{}{path}", self.base_url)
     }
 
+    /// `GET path` as JSON (panics on a transport or JSON error: tests only).
+    pub fn get_json(&self, path: &str) -> serde_json::Value {
+        reqwest::blocking::get(self.url(path))
+            .and_then(|r| r.json())
+            .unwrap_or_else(|e| panic!("GET {path}: {e}"))
+    }
+
     /// Sends SIGTERM and waits for the exit status.
     pub fn terminate(mut self, within: Duration) -> std::process::ExitStatus {
         let pid = self.process.0.id() as libc::pid_t;

@@ -26,12 +26,7 @@ fn embed_answers_in_order_batches_equal_singles_and_errors_name_the_field() {
     let url = server.url("/v1/embed");
     let images = [png_b64(40, 30, 1), png_b64(23, 57, 2), png_b64(64, 64, 3)];
 
-    let info: Value = client
-        .get(server.url("/info"))
-        .send()
-        .unwrap()
-        .json()
-        .unwrap();
+    let info = server.get_json("/info");
     let hidden = info["model"]["hidden_size"].as_u64().unwrap() as usize;
     assert_eq!(info["model"]["model_type"], "dinov2");
 
@@ -290,12 +285,7 @@ fn clip_text_tower_pads_invariantly_and_refuses_long_prompts() {
     let server = Server::start(&["--model", models.join("clip").to_str().unwrap()]);
     let client = reqwest::blocking::Client::new();
     let url = server.url("/v1/embed");
-    let info: Value = client
-        .get(server.url("/info"))
-        .send()
-        .unwrap()
-        .json()
-        .unwrap();
+    let info = server.get_json("/info");
     let text_width = info["model"]["text"]["hidden_size"].as_u64().unwrap();
     let short = "the robot arm";
     let long = "focus on the robot arm and the drawer handle";

@@ -64,12 +64,7 @@ fn encode_survives_a_server_restart_and_feeds_the_pipeline() {
     let server_args = ["--model", dinov2.to_str().unwrap(), "--max-batch-size", "8"];
     let mut server = Server::start(&server_args);
     let port = server.port();
-    let info = json(
-        &reqwest::blocking::get(server.url("/info"))
-            .unwrap()
-            .text()
-            .unwrap(),
-    );
+    let info = server.get_json("/info");
     let hidden = info["model"]["hidden_size"].as_u64().unwrap() as usize;
 
     let data = dir.join("reach.h5");

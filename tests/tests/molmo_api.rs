@@ -87,12 +87,7 @@ fn molmo_serves_the_fixture_vectors_through_both_apis() {
     ]);
     let client = reqwest::blocking::Client::new();
     let url = server.url("/v1/embed");
-    let info: Value = client
-        .get(server.url("/info"))
-        .send()
-        .unwrap()
-        .json()
-        .unwrap();
+    let info = server.get_json("/info");
     assert_eq!(info["model"]["model_type"], "molmo");
     assert_eq!(info["model"]["promptable"], true);
     assert_eq!(info["model"]["can_generate"], true);

@@ -14,12 +14,7 @@ fn server_answers_health_and_info_then_stops_on_sigterm() {
     let ready = client.get(server.url("/health/ready")).send().unwrap();
     assert_eq!(ready.status(), 200);
 
-    let info: serde_json::Value = client
-        .get(server.url("/info"))
-        .send()
-        .unwrap()
-        .json()
-        .unwrap();
+    let info = server.get_json("/info");
     assert_eq!(info["name"], "embed-server");
     assert_eq!(info["backend"]["name"], "candle");
 

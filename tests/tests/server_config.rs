@@ -85,12 +85,7 @@ fn hub_ids_load_from_the_cache_offline_at_a_branch_or_a_commit() {
             args.extend(["--revision", r]);
         }
         let server = Server::start_with_env(&args, &env);
-        let info: Value = client
-            .get(server.url("/info"))
-            .send()
-            .unwrap()
-            .json()
-            .unwrap();
+        let info = server.get_json("/info");
         assert_eq!(info["model"]["name"], "promptlam/tiny-dinov2");
         assert_eq!(info["model"]["revision"], revision.unwrap_or("main"));
         let r: Value = client
