@@ -98,6 +98,25 @@ pub fn png_b64(width: u32, height: u32, seed: u8) -> String {
     base64::engine::general_purpose::STANDARD.encode(png_bytes(width, height, seed))
 }
 
+/// A JSON array of numbers (an embedding) as floats.
+pub fn json_vector(v: &serde_json::Value) -> Vec<f64> {
+    v.as_array()
+        .expect("a JSON array")
+        .iter()
+        .map(|x| x.as_f64().expect("a number"))
+        .collect()
+}
+
+/// The largest element-wise difference of two equally long JSON vectors.
+pub fn max_abs_diff(a: &serde_json::Value, b: &serde_json::Value) -> f64 {
+    let (a, b) = (json_vector(a), json_vector(b));
+    assert_eq!(a.len(), b.len(), "vector lengths");
+    a.iter()
+        .zip(&b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0, f64::max)
+}
+
 /// A child process killed when dropped, so a failing test leaves nothing behind.
 pub struct ChildGuard(pub Child);
 

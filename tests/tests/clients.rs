@@ -4,17 +4,8 @@
 
 use std::process::Command;
 
-use promptlam_tests::{Server, png_b64, png_bytes, tiny_models, workspace_root};
+use promptlam_tests::{Server, max_abs_diff, png_b64, png_bytes, tiny_models, workspace_root};
 use serde_json::{Value, json};
-
-fn max_abs_diff(a: &Value, b: &Value) -> f64 {
-    let (a, b) = (a.as_array().unwrap(), b.as_array().unwrap());
-    assert_eq!(a.len(), b.len());
-    a.iter()
-        .zip(b)
-        .map(|(x, y)| (x.as_f64().unwrap() - y.as_f64().unwrap()).abs())
-        .fold(0.0, f64::max)
-}
 
 #[test]
 fn openai_python_client_gets_the_native_vectors() {

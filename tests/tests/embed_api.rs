@@ -4,6 +4,7 @@
 //! envelope with the field at fault.
 
 use base64::Engine;
+use promptlam_tests::json_vector as vector;
 use promptlam_tests::{Server, png_b64, png_bytes, tiny_models};
 use serde_json::{Value, json};
 
@@ -158,14 +159,6 @@ fn embed_answers_in_order_batches_equal_singles_and_errors_name_the_field() {
         .send()
         .unwrap();
     assert_eq!(plain.status(), 400);
-}
-
-fn vector(v: &Value) -> Vec<f64> {
-    v.as_array()
-        .unwrap()
-        .iter()
-        .map(|x| x.as_f64().unwrap())
-        .collect()
 }
 
 fn assert_close(a: &[f64], b: &[f64], tol: f64, what: &str) {

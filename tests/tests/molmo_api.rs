@@ -5,6 +5,7 @@
 //! vLLM-style `messages` equals `/v1/embed`, and half an item gets 422.
 
 use base64::Engine;
+use promptlam_tests::json_vector as vector;
 use promptlam_tests::{Server, molmo_fixtures, safetensors_f32};
 use serde_json::{Value, json};
 
@@ -19,14 +20,6 @@ fn post(client: &reqwest::blocking::Client, url: &str, body: &Value) -> (u16, Va
     let r = client.post(url).json(body).send().unwrap();
     let status = r.status().as_u16();
     (status, r.json().unwrap())
-}
-
-fn vector(v: &Value) -> Vec<f64> {
-    v.as_array()
-        .unwrap()
-        .iter()
-        .map(|x| x.as_f64().unwrap())
-        .collect()
 }
 
 /// Max `|got - want|`, asserting the fixture tolerance everywhere.

@@ -6,7 +6,7 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::time::{Duration, Instant};
 
-use promptlam_tests::{Server, png_b64, tiny_models};
+use promptlam_tests::{Server, max_abs_diff, png_b64, tiny_models};
 use serde_json::{Value, json};
 
 fn embed(client: &reqwest::blocking::Client, url: &str, images: &[&str]) -> (u16, Value) {
@@ -64,13 +64,7 @@ fn sixteen_clients_times_fifty_requests_all_correct_none_lost() {
                     let (status, body) = embed(&client, &url, &batch);
                     assert_eq!(status, 200, "thread {t} request {r}: {body}");
                     for (k, &i) in pick.iter().enumerate() {
-                        let got = body["data"][k]["embedding"].as_array().unwrap();
-                        let want = reference[i].as_array().unwrap();
-                        let worst = got
-                            .iter()
-                            .zip(want)
-                            .map(|(x, y)| (x.as_f64().unwrap() - y.as_f64().unwrap()).abs())
-                            .fold(0.0, f64::max);
+                        let worst = max_abs_diff(&body["data"][k]["embedding"], &reference[i]);
                         assert!(worst < 1e-5, "thread {t} request {r} item {k}: {worst}");
                     }
                     ok.fetch_add(1, Ordering::Relaxed);
