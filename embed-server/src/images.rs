@@ -3,7 +3,7 @@
 //! small file cannot expand into gigabytes (decompression bombs).
 
 use base64::Engine;
-use image::{DynamicImage, ImageReader, Limits};
+use image::{DynamicImage, ImageFormat, ImageReader, Limits};
 
 /// Bounds on one image.
 #[derive(Debug, Clone, Copy)]
@@ -53,11 +53,15 @@ pub fn decode_base64_field(field: &str) -> Result<Vec<u8>, ImageError> {
             let (meta, data) = rest
                 .split_once(',')
                 .ok_or_else(|| ImageError::Base64("data URI without a comma".into()))?;
-            let media_type = meta.split(';').next().unwrap_or_default();
-            if !media_type.starts_with("image/") {
+            // Media types and their parameters are case-insensitive (RFC 2045).
+            let media_type = meta.split(';').next().unwrap_or_default().trim();
+            if !media_type.to_ascii_lowercase().starts_with("image/") {
                 return Err(ImageError::MediaType(media_type.to_string()));
             }
-            if !meta.split(';').any(|p| p == "base64") {
+            if !meta
+                .split(';')
+                .any(|p| p.trim().eq_ignore_ascii_case("base64"))
+            {
                 return Err(ImageError::Base64("data URI is not base64-encoded".into()));
             }
             data
@@ -80,6 +84,11 @@ pub fn decode_image(bytes: &[u8], limits: &ImageLimits) -> Result<DynamicImage, 
     let reader = ImageReader::new(std::io::Cursor::new(bytes))
         .with_guessed_format()
         .map_err(|e| ImageError::Decode(e.to_string()))?;
+    if reader.format() == Some(ImageFormat::Jpeg) && !jpeg_is_complete(bytes) {
+        return Err(ImageError::Decode(
+            "the JPEG ends before its end-of-image marker (truncated upload?)".into(),
+        ));
+    }
     let (width, height) = reader
         .into_dimensions()
         .map_err(|e| ImageError::Decode(e.to_string()))?;
@@ -104,6 +113,18 @@ pub fn decode_image(bytes: &[u8], limits: &ImageLimits) -> Result<DynamicImage, 
     reader
         .decode()
         .map_err(|e| ImageError::Decode(e.to_string()))
+}
+
+/// Whether a JPEG has its end-of-image marker (`FF D9`) after its first
+/// start-of-scan (`FF DA`). The decoder fills a truncated scan with grey
+/// instead of failing; a whole file always ends its scans with EOI (inside
+/// entropy-coded data `FF` is always followed by `00` or a restart marker).
+fn jpeg_is_complete(bytes: &[u8]) -> bool {
+    let marker = |m: u8| bytes.windows(2).position(|w| w == [0xFF, m]);
+    match marker(0xDA) {
+        Some(sos) => bytes[sos..].windows(2).any(|w| w == [0xFF, 0xD9]),
+        None => false,
+    }
 }
 
 #[cfg(test)]
@@ -161,6 +182,43 @@ mod tests {
             decode_image(&bytes, &tiny),
             Err(ImageError::TooLarge { .. })
         ));
+    }
+
+    fn jpeg(width: u32, height: u32) -> Vec<u8> {
+        let img = image::RgbImage::from_fn(width, height, |x, y| {
+            image::Rgb([(x * 9) as u8, (y * 5) as u8, 200])
+        });
+        let mut out = Vec::new();
+        img.write_to(&mut std::io::Cursor::new(&mut out), ImageFormat::Jpeg)
+            .unwrap();
+        out
+    }
+
+    #[test]
+    fn truncated_jpegs_are_refused_whole_ones_decode() {
+        let bytes = jpeg(32, 24);
+        let img = decode_image(&bytes, &ImageLimits::default()).unwrap();
+        assert_eq!((img.width(), img.height()), (32, 24));
+        for cut in [bytes.len() - 2, bytes.len() * 3 / 4, bytes.len() / 2] {
+            let err = decode_image(&bytes[..cut], &ImageLimits::default()).unwrap_err();
+            assert!(matches!(err, ImageError::Decode(_)), "cut at {cut}: {err}");
+        }
+        // Trailing bytes after EOI (camera trailers) are fine.
+        let mut trailer = bytes.clone();
+        trailer.extend_from_slice(b"trailer");
+        assert!(decode_image(&trailer, &ImageLimits::default()).is_ok());
+    }
+
+    #[test]
+    fn data_uri_media_types_are_case_insensitive() {
+        let bytes = png(2, 2);
+        let b64 = base64::engine::general_purpose::STANDARD.encode(&bytes);
+        for uri in [
+            format!("data:IMAGE/PNG;BASE64,{b64}"),
+            format!("data:Image/Png; base64,{b64}"),
+        ] {
+            assert_eq!(decode_base64_field(&uri).unwrap(), bytes, "{uri}");
+        }
     }
 
     /// A PNG header claiming 100k x 100k pixels is refused before decoding.

@@ -6,8 +6,9 @@
 //! envelope), `queue` (admission, batching, the inference thread), `models`
 //! (one file per family) with `preprocess` (the HF image processors), and
 //! `pooling` (layer selection and reduction, shared by all families),
-//! `service` (validation, the preprocessing pool, one model behind the queue)
-//! and `metrics` (Prometheus series).
+//! `service` (validation, the preprocessing pool, one model behind the queue),
+//! `serve` (connections: read timeouts, draining) and `metrics` (Prometheus
+//! series).
 
 pub mod http;
 pub mod hub;
@@ -17,6 +18,7 @@ pub mod models;
 pub mod pooling;
 pub mod preprocess;
 pub mod queue;
+pub mod serve;
 pub mod service;
 pub mod state;
 

@@ -88,6 +88,10 @@ pub struct Metrics {
     batch_size: Histogram,
     batch_seconds: Histogram,
     items: AtomicU64,
+    /// Items decoded and preprocessed, and items whose preprocessing never
+    /// started because their request had failed, gone or passed its deadline.
+    items_preprocessed: AtomicU64,
+    items_abandoned: AtomicU64,
 }
 
 impl Default for Metrics {
@@ -99,6 +103,8 @@ impl Default for Metrics {
             batch_size: Histogram::new(BATCH_SIZES),
             batch_seconds: Histogram::new(SECONDS),
             items: AtomicU64::new(0),
+            items_preprocessed: AtomicU64::new(0),
+            items_abandoned: AtomicU64::new(0),
         }
     }
 }
@@ -121,6 +127,14 @@ impl Metrics {
         self.batch_size.observe(items as f64);
         self.batch_seconds.observe(elapsed.as_secs_f64());
         self.items.fetch_add(items as u64, Relaxed);
+    }
+
+    pub fn record_preprocessed(&self) {
+        self.items_preprocessed.fetch_add(1, Relaxed);
+    }
+
+    pub fn record_abandoned(&self) {
+        self.items_abandoned.fetch_add(1, Relaxed);
     }
 
     /// The text exposition format; `queued` is the current queue length.
@@ -164,6 +178,22 @@ impl Metrics {
         out.push_str("# HELP embed_server_items_total Items embedded.\n");
         out.push_str("# TYPE embed_server_items_total counter\n");
         let _ = writeln!(out, "embed_server_items_total {}", self.items.load(Relaxed));
+        out.push_str(
+            "# HELP embed_server_items_preprocessed_total Items decoded and preprocessed.\n",
+        );
+        out.push_str("# TYPE embed_server_items_preprocessed_total counter\n");
+        let _ = writeln!(
+            out,
+            "embed_server_items_preprocessed_total {}",
+            self.items_preprocessed.load(Relaxed)
+        );
+        out.push_str("# HELP embed_server_items_abandoned_total Items never preprocessed: their request had failed, gone or timed out.\n");
+        out.push_str("# TYPE embed_server_items_abandoned_total counter\n");
+        let _ = writeln!(
+            out,
+            "embed_server_items_abandoned_total {}",
+            self.items_abandoned.load(Relaxed)
+        );
         out
     }
 }

@@ -21,6 +21,10 @@ use tokio::sync::{OwnedSemaphorePermit, Semaphore, oneshot};
 pub enum QueueError {
     #[error("the server is at capacity ({capacity} queued items); retry later")]
     Full { capacity: usize },
+    #[error(
+        "{items} items can never fit: this server admits at most {capacity} at once (--max-queued-items; GET /info lists the limits); send smaller requests"
+    )]
+    NeverFits { items: usize, capacity: usize },
     #[error("the request's deadline passed while it waited")]
     DeadlineExceeded,
     #[error("the server is shutting down")]
@@ -85,8 +89,22 @@ impl<I, O> Clone for Queue<I, O> {
     }
 }
 
-/// Permits for `n` items, taken before any work is done for them.
+/// Permits for `n` items, taken before any work is done for them and held
+/// until the items leave the queue (or their work is abandoned), so
+/// admission bounds what preprocessing holds as well as what is queued.
 pub struct Admission(OwnedSemaphorePermit);
+
+impl Admission {
+    /// Takes one item's permit out, for the job that prepares that item.
+    pub fn split_one(&mut self) -> Option<Admission> {
+        self.0.split(1).map(Admission)
+    }
+
+    /// Puts a split-off permit back.
+    pub fn merge(&mut self, other: Admission) {
+        self.0.merge(other.0);
+    }
+}
 
 /// Statistics of one batch, for metrics.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -158,6 +176,12 @@ impl<I: Send + 'static, O: Send + 'static> Queue<I, O> {
 
     /// Reserves room for `n` items or says the server is full.
     pub fn try_admit(&self, n: usize) -> Result<Admission, QueueError> {
+        if n > self.capacity {
+            return Err(QueueError::NeverFits {
+                items: n,
+                capacity: self.capacity,
+            });
+        }
         let full = QueueError::Full {
             capacity: self.capacity,
         };
@@ -332,6 +356,14 @@ mod tests {
         let (q, _h) = Queue::start(2, limits(8), |xs: Vec<u32>| xs, |_| {}).unwrap();
         let admitted = q.try_admit(2).unwrap();
         assert_eq!(q.try_admit(1).err(), Some(QueueError::Full { capacity: 2 }));
+        assert_eq!(
+            q.try_admit(3).err(),
+            Some(QueueError::NeverFits {
+                items: 3,
+                capacity: 2
+            }),
+            "a request larger than the whole queue is not a retryable 429"
+        );
         let rx = q.push(
             admitted,
             vec![(1, 1), (2, 1)],

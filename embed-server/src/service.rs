@@ -7,12 +7,13 @@
 //! own options.
 
 use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
 use candle_core::{DType, Tensor};
 use tokio::sync::Semaphore;
 
-use crate::images::{ImageLimits, decode_image};
+use crate::images::{ImageError, ImageLimits, decode_image};
 use crate::metrics::Metrics;
 use crate::models::{BatchHiddenStates, EmbedModel, ModelError, ModelInfo, Prepared, Tower};
 use crate::pooling::{self, Reduce, Source, layer_index};
@@ -41,6 +42,11 @@ pub struct EmbedOptions {
 /// enough for a short description, short enough to keep generation (one
 /// item at a time) cheap. The paper does not state its value.
 pub const DEFAULT_MAX_NEW_TOKENS: usize = 32;
+
+/// The server's default bound on `max_new_tokens` (`--max-new-tokens-limit`):
+/// a generation holds the inference thread, so one request must not be able
+/// to ask for thousands of tokens.
+pub const DEFAULT_MAX_NEW_TOKENS_LIMIT: usize = 256;
 
 /// Per-item options, resolved against the item's tower.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -89,6 +95,12 @@ pub enum ServiceError {
         param: Option<String>,
         message: String,
     },
+    /// An input over a size limit (an image's encoded bytes): 413.
+    #[error("{message}")]
+    TooLarge {
+        param: Option<String>,
+        message: String,
+    },
     /// Well-formed input this model cannot serve: 422.
     #[error("{message}")]
     Unprocessable {
@@ -113,6 +125,10 @@ impl ServiceError {
 
     /// Sorts a model's complaint about item `index` into 400 or 422.
     fn from_item(index: usize, field: &str, e: ModelError) -> Self {
+        let field = match e {
+            ModelError::UnservableImage(_) => "image",
+            _ => field,
+        };
         let message = format!("items[{index}]: {e}");
         Self::from_model(Some(format!("items[{index}].{field}")), message, e)
     }
@@ -125,10 +141,12 @@ impl ServiceError {
             | ModelError::NoTextTower { .. }
             | ModelError::NeedsImageAndPrompt { .. }
             | ModelError::NotGenerative { .. }
-            | ModelError::PromptTooLong { .. } => Self::Unprocessable { param, message },
-            ModelError::InvalidInput(_) | ModelError::Preprocess(_) => {
-                Self::Invalid { param, message }
-            }
+            | ModelError::PromptTooLong { .. }
+            | ModelError::TooManyNewTokens { .. } => Self::Unprocessable { param, message },
+            ModelError::Cancelled => Self::Timeout,
+            ModelError::InvalidInput(_)
+            | ModelError::UnservableImage(_)
+            | ModelError::Preprocess(_) => Self::Invalid { param, message },
             _ => Self::Model(message),
         }
     }
@@ -144,6 +162,8 @@ pub struct ServiceLimits {
     pub preprocess_workers: usize,
     pub request_timeout: Duration,
     pub image: ImageLimits,
+    /// Most answer tokens a `source=generated` request may ask for.
+    pub max_new_tokens: usize,
 }
 
 impl Default for ServiceLimits {
@@ -157,6 +177,7 @@ impl Default for ServiceLimits {
             preprocess_workers: std::thread::available_parallelism().map_or(2, |n| n.get()),
             request_timeout: Duration::from_secs(60),
             image: ImageLimits::default(),
+            max_new_tokens: DEFAULT_MAX_NEW_TOKENS_LIMIT,
         }
     }
 }
@@ -165,9 +186,10 @@ pub struct EmbeddingService {
     info: ModelInfo,
     model_name: String,
     revision: Option<String>,
-    queue: Queue<(Prepared, PoolOptions), Result<Embedding, ServiceError>>,
+    queue: Queue<(Prepared, PoolOptions, Ticket), Result<Embedding, ServiceError>>,
     preprocess: Arc<Semaphore>,
     model: Arc<dyn EmbedModel>,
+    metrics: Arc<Metrics>,
     pub limits: ServiceLimits,
 }
 
@@ -184,11 +206,16 @@ impl EmbeddingService {
         let model: Arc<dyn EmbedModel> = Arc::from(model);
         let info = model.info().clone();
         let worker_model = model.clone();
+        let batch_metrics = metrics.clone();
         let (queue, handle) = Queue::start(
             limits.max_queued_items,
             limits.batch,
-            move |items: Vec<(Prepared, PoolOptions)>| run_batch(worker_model.as_ref(), items),
-            move |stats| metrics.record_batch(stats.items, Duration::from_secs_f64(stats.seconds)),
+            move |items: Vec<(Prepared, PoolOptions, Ticket)>| {
+                run_batch(worker_model.as_ref(), items)
+            },
+            move |stats| {
+                batch_metrics.record_batch(stats.items, Duration::from_secs_f64(stats.seconds))
+            },
         )?;
         Ok((
             Self {
@@ -198,6 +225,7 @@ impl EmbeddingService {
                 queue,
                 preprocess: Arc::new(Semaphore::new(limits.preprocess_workers.max(1))),
                 model,
+                metrics,
                 limits,
             },
             handle,
@@ -249,7 +277,18 @@ impl EmbeddingService {
                     "max_new_tokens must be at least 1",
                 ));
             }
-            (Source::Generated, n) => Some(n.unwrap_or(DEFAULT_MAX_NEW_TOKENS)),
+            (Source::Generated, Some(n)) if n > self.limits.max_new_tokens => {
+                return Err(ServiceError::unprocessable(
+                    "max_new_tokens",
+                    format!(
+                        "max_new_tokens is {n}; this server allows at most {} (--max-new-tokens-limit)",
+                        self.limits.max_new_tokens
+                    ),
+                ));
+            }
+            (Source::Generated, n) => {
+                Some(n.unwrap_or(DEFAULT_MAX_NEW_TOKENS.min(self.limits.max_new_tokens)))
+            }
             (_, Some(_)) => {
                 return Err(ServiceError::unprocessable(
                     "max_new_tokens",
@@ -296,6 +335,11 @@ impl EmbeddingService {
     }
 
     /// Validates, decodes, preprocesses, queues and awaits `items`.
+    ///
+    /// Every job of the request carries its [`Ticket`]: when the request
+    /// fails, its client hangs up (this future is dropped) or its deadline
+    /// passes, jobs not yet started never start and a generation in progress
+    /// stops at its next token.
     pub async fn embed(
         &self,
         items: Vec<ItemInput>,
@@ -304,38 +348,57 @@ impl EmbeddingService {
         let started = Instant::now();
         let deadline = started + self.limits.request_timeout;
         let (pool_options, hidden_size) = self.resolve(&items, options)?;
-        let admission = self.queue.try_admit(items.len())?;
-        // All items of the request are prepared in parallel on the pool.
+        let mut admission = self.queue.try_admit(items.len())?;
+        let (ticket, _cancel_on_drop) = Ticket::new(deadline);
+        // All items of the request are prepared in parallel on the pool; each
+        // job holds its item's admission permit until it is done.
         let mut jobs = Vec::with_capacity(items.len());
         for (index, item) in items.into_iter().enumerate() {
             let pool = self.preprocess.clone();
             let model = self.model.clone();
             let limits = self.limits.image;
+            let ticket = ticket.clone();
+            let metrics = self.metrics.clone();
+            let permit = admission.split_one();
             jobs.push(tokio::spawn(async move {
-                let permit = pool
+                let worker = pool
                     .acquire_owned()
                     .await
                     .map_err(|_| ServiceError::Queue(QueueError::ShuttingDown))?;
-                tokio::task::spawn_blocking(move || {
-                    let _permit = permit;
+                let prepared = tokio::task::spawn_blocking(move || {
+                    let _worker = worker;
+                    if let Err(e) = ticket.check() {
+                        metrics.record_abandoned();
+                        return Err(e);
+                    }
+                    metrics.record_preprocessed();
                     prepare_item(model.as_ref(), index, item, &limits)
                 })
                 .await
-                .map_err(|e| ServiceError::Model(format!("preprocessing task failed: {e}")))?
+                .map_err(|e| ServiceError::Model(format!("preprocessing task failed: {e}")))??;
+                Ok::<_, ServiceError>((prepared, permit))
             }));
         }
-        let mut prepared = Vec::with_capacity(jobs.len());
-        for (job, options) in jobs.into_iter().zip(pool_options) {
-            let item = job
-                .await
-                .map_err(|e| ServiceError::Model(format!("preprocessing task failed: {e}")))??;
-            let cost = item.cost(&self.info);
-            prepared.push(((item, options), cost));
-        }
+        let collect = async {
+            let mut prepared = Vec::with_capacity(jobs.len());
+            for (job, options) in jobs.into_iter().zip(pool_options) {
+                let (item, permit) = job.await.map_err(|e| {
+                    ServiceError::Model(format!("preprocessing task failed: {e}"))
+                })??;
+                if let Some(permit) = permit {
+                    admission.merge(permit);
+                }
+                let cost = item.cost(&self.info);
+                prepared.push(((item, options, ticket.clone()), cost));
+            }
+            Ok::<_, ServiceError>(prepared)
+        };
+        let prepared = tokio::time::timeout_at(deadline.into(), collect)
+            .await
+            .map_err(|_| ServiceError::Timeout)??;
         let preprocess = started.elapsed();
         let receivers = self.queue.push(admission, prepared, deadline);
-        let left = deadline.saturating_duration_since(Instant::now());
-        let answers = tokio::time::timeout(left, futures_join(receivers))
+        let answers = tokio::time::timeout_at(deadline.into(), futures_join(receivers))
             .await
             .map_err(|_| ServiceError::Timeout)?;
         let mut timings = Timings {
@@ -357,6 +420,49 @@ impl EmbeddingService {
     }
 }
 
+/// Whether a request still wants its work: not cancelled (failed, or its
+/// client gone) and not past its deadline. Shared by its jobs and items.
+#[derive(Debug, Clone)]
+pub struct Ticket {
+    deadline: Instant,
+    cancelled: Arc<AtomicBool>,
+}
+
+/// Cancels its request's [`Ticket`] when the request's future ends, however
+/// it ends.
+struct CancelOnDrop(Arc<AtomicBool>);
+
+impl Drop for CancelOnDrop {
+    fn drop(&mut self) {
+        self.0.store(true, Ordering::SeqCst);
+    }
+}
+
+impl Ticket {
+    fn new(deadline: Instant) -> (Self, CancelOnDrop) {
+        let cancelled = Arc::new(AtomicBool::new(false));
+        (
+            Self {
+                deadline,
+                cancelled: cancelled.clone(),
+            },
+            CancelOnDrop(cancelled),
+        )
+    }
+
+    pub fn is_live(&self) -> bool {
+        !self.cancelled.load(Ordering::SeqCst) && Instant::now() < self.deadline
+    }
+
+    fn check(&self) -> Result<(), ServiceError> {
+        if self.is_live() {
+            Ok(())
+        } else {
+            Err(ServiceError::Timeout)
+        }
+    }
+}
+
 /// Decodes one item's image and lets the model prepare it.
 fn prepare_item(
     model: &dyn EmbedModel,
@@ -365,12 +471,14 @@ fn prepare_item(
     limits: &ImageLimits,
 ) -> Result<Prepared, ServiceError> {
     let image = match &item.image {
-        Some(bytes) => Some(
-            decode_image(bytes, limits).map_err(|e| ServiceError::Invalid {
-                param: Some(format!("items[{index}].image")),
-                message: format!("items[{index}].image: {e}"),
-            })?,
-        ),
+        Some(bytes) => Some(decode_image(bytes, limits).map_err(|e| {
+            let param = Some(format!("items[{index}].image"));
+            let message = format!("items[{index}].image: {e}");
+            match e {
+                ImageError::TooLarge { .. } => ServiceError::TooLarge { param, message },
+                _ => ServiceError::Invalid { param, message },
+            }
+        })?),
         None => None,
     };
     let field = if item.prompt.is_some() {
@@ -399,18 +507,19 @@ async fn futures_join(
 }
 
 /// The inference thread's work: a greedy answer per `source=generated` item
-/// (answers differ in length and stop on their own, so one at a time), one
-/// forward per tower present among the other items, then pooling per item.
-/// A failing forward fails its group's items.
+/// (answers differ in length and stop on their own, so one at a time; each
+/// stops early once its request is gone or late), one forward per tower
+/// present among the other items, then pooling per item. A failing forward
+/// fails its group's items.
 fn run_batch(
     model: &dyn EmbedModel,
-    items: Vec<(Prepared, PoolOptions)>,
+    items: Vec<(Prepared, PoolOptions, Ticket)>,
 ) -> Vec<Result<Embedding, ServiceError>> {
     let mut results: Vec<Option<Result<Embedding, ServiceError>>> = vec![None; items.len()];
-    for (i, (item, options)) in items.iter().enumerate() {
+    for (i, (item, options, ticket)) in items.iter().enumerate() {
         if let Some(max_new_tokens) = options.generate {
             let answer = model
-                .generated_hidden_states(item, max_new_tokens)
+                .generated_hidden_states(item, max_new_tokens, &|| ticket.is_live())
                 .map_err(|e| {
                     ServiceError::from_model(Some("max_new_tokens".into()), e.to_string(), e)
                 });

@@ -19,6 +19,46 @@ pub struct ServerInfo {
     pub backend: BackendInfo,
     /// The loaded model (absent when started without `--model`).
     pub model: Option<LoadedModel>,
+    /// What one request may ask for (absent without a model); clients size
+    /// their batches by these.
+    pub limits: Option<ServingLimits>,
+}
+
+/// The serving limits, as `GET /info` states them.
+#[derive(Debug, Clone, Serialize, ToSchema)]
+pub struct ServingLimits {
+    /// Items in one request.
+    pub max_items_per_request: usize,
+    /// Items admitted at once over all requests (`--max-queued-items`); a
+    /// request with more can never be served (413).
+    pub max_queued_items: usize,
+    /// Items per forward on the model (`--max-batch-size`).
+    pub max_batch_size: usize,
+    /// Largest `max_new_tokens` (`--max-new-tokens-limit`).
+    pub max_new_tokens: usize,
+    /// Time a request may take before 504 (`--request-timeout-secs`).
+    pub request_timeout_secs: f64,
+    pub max_body_bytes: usize,
+    /// Encoded bytes of one image.
+    pub max_image_bytes: usize,
+    /// Decoded pixels of one image.
+    pub max_image_pixels: u64,
+}
+
+impl ServingLimits {
+    fn of(service: &EmbeddingService) -> Self {
+        let limits = &service.limits;
+        Self {
+            max_items_per_request: crate::http::MAX_ITEMS_PER_REQUEST.min(limits.max_queued_items),
+            max_queued_items: limits.max_queued_items,
+            max_batch_size: limits.batch.max_items,
+            max_new_tokens: limits.max_new_tokens,
+            request_timeout_secs: limits.request_timeout.as_secs_f64(),
+            max_body_bytes: crate::http::MAX_BODY_BYTES,
+            max_image_bytes: limits.image.max_encoded_bytes,
+            max_image_pixels: limits.image.max_pixels,
+        }
+    }
 }
 
 #[derive(Debug, Clone, Serialize, ToSchema)]
@@ -90,6 +130,7 @@ impl ServerState {
                     version: env!("CARGO_PKG_VERSION"),
                     backend: BackendInfo::detect(),
                     model,
+                    limits: service.as_deref().map(ServingLimits::of),
                 },
                 ready: AtomicBool::new(false),
                 service,

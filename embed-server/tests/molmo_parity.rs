@@ -278,7 +278,7 @@ fn check_cases(model_name: &str) {
         }
 
         let n = want["gen_ids"].dim(0).unwrap();
-        let g = m.generate(&inputs, n).unwrap();
+        let g = m.generate(&inputs, n, &|| true).unwrap();
         let want_ids: Vec<u32> = i64s(&want["gen_ids"])
             .into_iter()
             .map(|i| i as u32)
@@ -392,7 +392,7 @@ fn batches_equal_single_runs() {
             );
             assert!(err <= TOL);
         }
-        let answer = m.generate(&inputs[r], 8).unwrap();
+        let answer = m.generate(&inputs[r], 8, &|| true).unwrap();
         let want_ids: Vec<u32> = i64s(&want["gen_ids"].get(r).unwrap())
             .into_iter()
             .map(|i| i as u32)
@@ -458,6 +458,6 @@ fn bf16_load_runs_close_to_f32() {
         println!("bf16 hidden_states[{i}]: max |diff| {err:e} (max |x| {scale})");
         assert!(err <= 0.1 * scale, "layer {i}: {err} vs scale {scale}");
     }
-    let g = m.generate(&inputs, 2).unwrap();
+    let g = m.generate(&inputs, 2, &|| true).unwrap();
     assert_eq!(g.token_ids.len(), 2);
 }

@@ -1,6 +1,5 @@
 //! `embed-server`: serve promptable embeddings over HTTP.
 
-use std::future::IntoFuture;
 use std::net::SocketAddr;
 use std::time::Duration;
 
@@ -12,6 +11,7 @@ use clap::Parser;
 use embed_server::metrics::Metrics;
 use embed_server::models::EmbedModel;
 use embed_server::queue::BatchLimits;
+use embed_server::serve::{Drained, ServeOptions, serve};
 use embed_server::service::{EmbeddingService, ServiceLimits};
 use embed_server::{ServerState, http};
 use tokio::net::TcpListener;
@@ -62,6 +62,14 @@ struct Args {
     /// Seconds a request may take before it gets 504.
     #[arg(long, env = "EMBED_SERVER_REQUEST_TIMEOUT_SECS", default_value_t = 60)]
     request_timeout_secs: u64,
+    /// Seconds a client has to send its request head, and again its body
+    /// (then 408); idle and half-sent connections close at shutdown.
+    #[arg(long, env = "EMBED_SERVER_CLIENT_TIMEOUT_SECS", default_value_t = 30)]
+    client_timeout_secs: u64,
+    /// Largest `max_new_tokens` a request may ask for (`source=generated`
+    /// holds the inference thread while it answers).
+    #[arg(long, env = "EMBED_SERVER_MAX_NEW_TOKENS_LIMIT", default_value_t = embed_server::service::DEFAULT_MAX_NEW_TOKENS_LIMIT)]
+    max_new_tokens_limit: usize,
 }
 
 fn device(name: &str) -> anyhow::Result<Device> {
@@ -143,6 +151,7 @@ fn start_service(
         },
         max_queued_items: args.max_queued_items.max(1),
         request_timeout: Duration::from_secs(args.request_timeout_secs.max(1)),
+        max_new_tokens: args.max_new_tokens_limit.max(1),
         ..ServiceLimits::default()
     };
     let (service, _inference_thread) =
@@ -175,30 +184,24 @@ async fn main() -> anyhow::Result<()> {
     tracing::info!(addr = %bound, "listening on http://{bound}");
 
     // On SIGTERM/SIGINT: readiness goes 503, the listener stops accepting,
-    // and in-flight requests get `drain_secs` to finish.
-    let (signalled_tx, signalled_rx) = tokio::sync::oneshot::channel::<()>();
+    // idle connections close, and requests in progress get `drain_secs`.
     let drain_state = state.clone();
     let shutdown = async move {
         shutdown_signal().await;
         tracing::info!("shutting down: readiness off, draining in-flight requests");
         drain_state.set_ready(false);
-        let _ = signalled_tx.send(());
     };
-    let mut server = tokio::spawn(
-        axum::serve(listener, http::router(state))
-            .with_graceful_shutdown(shutdown)
-            .into_future(),
-    );
-    let drain = Duration::from_secs(args.drain_secs);
-    let drain_deadline = async move {
-        match signalled_rx.await {
-            Ok(()) => tokio::time::sleep(drain).await,
-            Err(_) => std::future::pending().await,
-        }
+    let options = ServeOptions {
+        client_timeout: Duration::from_secs(args.client_timeout_secs.max(1)),
+        drain: Duration::from_secs(args.drain_secs),
     };
-    tokio::select! {
-        joined = &mut server => joined.context("server task panicked")?.context("server failed")?,
-        () = drain_deadline => tracing::warn!(?drain, "drain deadline passed; exiting with requests in flight"),
+    match serve(listener, http::router(state), options, shutdown).await {
+        Drained::Clean => {}
+        Drained::TimedOut { requests_in_flight } => tracing::warn!(
+            drain_secs = args.drain_secs,
+            requests_in_flight,
+            "drain deadline passed; exiting with requests in flight"
+        ),
     }
     if let Some(service) = &service {
         service.close();

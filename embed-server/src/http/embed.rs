@@ -200,26 +200,13 @@ async fn read_multipart(
     let mut prompts = Vec::new();
     let mut ids = Vec::new();
     let mut options = serde_json::Map::new();
-    while let Some(field) = form
-        .next_field()
-        .await
-        .map_err(|e| body_error(e.status(), e.body_text()))?
-    {
+    while let Some(field) = form.next_field().await.map_err(|e| body_error(&e))? {
         let name = field.name().unwrap_or_default().to_string();
         match name.as_str() {
-            "image" => images.push(
-                field
-                    .bytes()
-                    .await
-                    .map_err(|e| body_error(e.status(), e.body_text()))?
-                    .to_vec(),
-            ),
+            "image" => images.push(field.bytes().await.map_err(|e| body_error(&e))?.to_vec()),
             "prompt" | "id" | "layer" | "source" | "reduce" | "max_new_tokens" | "normalize"
             | "encoding" | "dtype" => {
-                let text = field
-                    .text()
-                    .await
-                    .map_err(|e| body_error(e.status(), e.body_text()))?;
+                let text = field.text().await.map_err(|e| body_error(&e))?;
                 match name.as_str() {
                     "prompt" => prompts.push(text),
                     "id" => ids.push(text),
@@ -314,7 +301,7 @@ async fn embed_inner(
     let (request, inputs, ids) = if content_type.starts_with("multipart/form-data") {
         let form = Multipart::from_request(request, state)
             .await
-            .map_err(|e| body_error(e.status(), e.body_text()))?;
+            .map_err(|e| body_error(&e))?;
         read_multipart(form).await?
     } else {
         let mut parsed: EmbedRequest = read_json(request, state).await?;

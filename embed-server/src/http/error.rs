@@ -17,23 +17,47 @@ pub enum ErrorKind {
     InvalidRequest,
     Unauthorized,
     NotFound,
+    MethodNotAllowed,
+    RequestTimeout,
     PayloadTooLarge,
+    UriTooLong,
     Unprocessable,
     Overloaded,
+    HeadersTooLarge,
     Unavailable,
     Timeout,
     Internal,
 }
 
 impl ErrorKind {
+    pub const ALL: [ErrorKind; 13] = [
+        Self::InvalidRequest,
+        Self::Unauthorized,
+        Self::NotFound,
+        Self::MethodNotAllowed,
+        Self::RequestTimeout,
+        Self::PayloadTooLarge,
+        Self::UriTooLong,
+        Self::Unprocessable,
+        Self::Overloaded,
+        Self::HeadersTooLarge,
+        Self::Unavailable,
+        Self::Timeout,
+        Self::Internal,
+    ];
+
     pub fn status(self) -> StatusCode {
         match self {
             Self::InvalidRequest => StatusCode::BAD_REQUEST,
             Self::Unauthorized => StatusCode::UNAUTHORIZED,
             Self::NotFound => StatusCode::NOT_FOUND,
+            Self::MethodNotAllowed => StatusCode::METHOD_NOT_ALLOWED,
+            Self::RequestTimeout => StatusCode::REQUEST_TIMEOUT,
             Self::PayloadTooLarge => StatusCode::PAYLOAD_TOO_LARGE,
+            Self::UriTooLong => StatusCode::URI_TOO_LONG,
             Self::Unprocessable => StatusCode::UNPROCESSABLE_ENTITY,
             Self::Overloaded => StatusCode::TOO_MANY_REQUESTS,
+            Self::HeadersTooLarge => StatusCode::REQUEST_HEADER_FIELDS_TOO_LARGE,
             Self::Unavailable => StatusCode::SERVICE_UNAVAILABLE,
             Self::Timeout => StatusCode::GATEWAY_TIMEOUT,
             Self::Internal => StatusCode::INTERNAL_SERVER_ERROR,
@@ -46,9 +70,13 @@ impl ErrorKind {
             Self::InvalidRequest => "invalid_request",
             Self::Unauthorized => "unauthorized",
             Self::NotFound => "not_found",
+            Self::MethodNotAllowed => "method_not_allowed",
+            Self::RequestTimeout => "request_timeout",
             Self::PayloadTooLarge => "payload_too_large",
+            Self::UriTooLong => "uri_too_long",
             Self::Unprocessable => "unprocessable",
             Self::Overloaded => "overloaded",
+            Self::HeadersTooLarge => "headers_too_large",
             Self::Unavailable => "unavailable",
             Self::Timeout => "timeout",
             Self::Internal => "internal",
@@ -57,19 +85,7 @@ impl ErrorKind {
 
     /// The kind a status code stands for (for responses built elsewhere).
     pub fn from_status(status: StatusCode) -> Option<Self> {
-        [
-            Self::InvalidRequest,
-            Self::Unauthorized,
-            Self::NotFound,
-            Self::PayloadTooLarge,
-            Self::Unprocessable,
-            Self::Overloaded,
-            Self::Unavailable,
-            Self::Timeout,
-            Self::Internal,
-        ]
-        .into_iter()
-        .find(|k| k.status() == status)
+        Self::ALL.into_iter().find(|k| k.status() == status)
     }
 }
 
@@ -113,7 +129,10 @@ pub enum EmbeddingErrors {
     /// Another model was asked for (`/v1/embeddings`)
     #[response(status = 404)]
     NotFound(ErrorEnvelope),
-    /// Body or item count over the limit
+    /// The body did not arrive within `--client-timeout-secs`
+    #[response(status = 408)]
+    RequestTimeout(ErrorEnvelope),
+    /// Body, image or item count over a limit (`GET /info` lists them)
     #[response(status = 413)]
     PayloadTooLarge(ErrorEnvelope),
     /// An option this model cannot serve
@@ -146,13 +165,30 @@ impl From<ServiceError> for ApiError {
                 param,
                 ..Self::new(ErrorKind::InvalidRequest, message)
             },
+            ServiceError::TooLarge { param, message } => Self {
+                param,
+                ..Self::new(ErrorKind::PayloadTooLarge, message)
+            },
             ServiceError::Unprocessable { param, message } => Self {
                 param,
                 ..Self::new(ErrorKind::Unprocessable, message)
             },
-            ServiceError::Model(message) => Self::new(ErrorKind::Internal, message),
+            ServiceError::Model(message) => {
+                // The whole error (with a backtrace when RUST_BACKTRACE is set)
+                // goes to the log; the client gets its first line.
+                tracing::error!(error = %message, "the model failed on a request");
+                let first = message.lines().next().unwrap_or("internal error");
+                let first: String = first.chars().take(300).collect();
+                Self::new(
+                    ErrorKind::Internal,
+                    format!("the model failed: {first} (details in the server log)"),
+                )
+            }
             ServiceError::Queue(QueueError::Full { .. }) => {
                 Self::new(ErrorKind::Overloaded, e.to_string())
+            }
+            ServiceError::Queue(QueueError::NeverFits { .. }) => {
+                Self::new(ErrorKind::PayloadTooLarge, e.to_string()).with_param("items")
             }
             ServiceError::Queue(QueueError::DeadlineExceeded) | ServiceError::Timeout => {
                 Self::new(ErrorKind::Timeout, e.to_string())

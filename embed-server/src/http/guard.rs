@@ -2,7 +2,7 @@
 
 use std::time::Instant;
 
-use axum::extract::{MatchedPath, Request, State};
+use axum::extract::{Request, State};
 use axum::http::header;
 use axum::middleware::Next;
 use axum::response::{IntoResponse, Response};
@@ -32,8 +32,7 @@ pub async fn require_key(
         .headers()
         .get(header::AUTHORIZATION)
         .and_then(|v| v.to_str().ok())
-        .and_then(|v| v.strip_prefix("Bearer "))
-        .map(str::trim);
+        .and_then(bearer_token);
     if given.is_some_and(|g| constant_time_eq(g.as_bytes(), key.as_bytes())) {
         return next.run(request).await;
     }
@@ -50,27 +49,152 @@ pub async fn require_key(
     response
 }
 
+/// The token of an `Authorization: Bearer TOKEN` value; the scheme is
+/// case-insensitive (RFC 9110 §11.1).
+fn bearer_token(value: &str) -> Option<&str> {
+    let (scheme, token) = value.trim().split_once(char::is_whitespace)?;
+    scheme.eq_ignore_ascii_case("bearer").then(|| token.trim())
+}
+
 /// Compares without an early exit, so timing does not leak the key.
 fn constant_time_eq(a: &[u8], b: &[u8]) -> bool {
     a.len() == b.len() && a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
 }
 
-/// Counts every request by route and status, failures by error type, and
-/// observes its duration.
+/// The routes metrics are labelled with; anything else is `unmatched`.
+const ROUTES: [&str; 8] = [
+    "/v1/embed",
+    "/v1/embeddings",
+    "/v1/models",
+    "/health/live",
+    "/health/ready",
+    "/info",
+    "/metrics",
+    super::OPENAPI_PATH,
+];
+
+fn route_label(path: &str) -> &'static str {
+    if path == "/docs" || path.starts_with("/docs/") {
+        return "/docs";
+    }
+    ROUTES
+        .into_iter()
+        .find(|r| *r == path)
+        .unwrap_or("unmatched")
+}
+
+/// The status recorded for a request whose client hung up before the
+/// answer (nginx's "client closed request").
+pub const CLIENT_CLOSED: u16 = 499;
+
+/// One request being counted; dropped unfinished, it counts as
+/// [`CLIENT_CLOSED`].
+struct Counted {
+    state: ServerState,
+    route: &'static str,
+    started: Instant,
+    finished: bool,
+}
+
+impl Counted {
+    fn finish(mut self, status: axum::http::StatusCode) {
+        self.finished = true;
+        let metrics = self.state.metrics();
+        metrics.record_request(self.route, status.as_u16(), self.started.elapsed());
+        if let Some(kind) = ErrorKind::from_status(status) {
+            metrics.record_failure(kind.name());
+        }
+    }
+}
+
+impl Drop for Counted {
+    fn drop(&mut self) {
+        if !self.finished {
+            let metrics = self.state.metrics();
+            metrics.record_request(self.route, CLIENT_CLOSED, self.started.elapsed());
+            metrics.record_failure("client_closed");
+        }
+    }
+}
+
+/// Counts every request by route and status (401s, unknown routes and
+/// hung-up clients included), failures by error type, and observes its
+/// duration. The outermost layer.
 pub async fn record(State(state): State<ServerState>, request: Request, next: Next) -> Response {
-    let route = request
-        .extensions()
-        .get::<MatchedPath>()
-        .map_or_else(|| "unmatched".to_string(), |p| p.as_str().to_string());
-    let started = Instant::now();
+    let counted = Counted {
+        route: route_label(request.uri().path()),
+        state,
+        started: Instant::now(),
+        finished: false,
+    };
+    let response = next.run(request).await;
+    counted.finish(response.status());
+    response
+}
+
+/// Longest request target accepted (414 beyond).
+pub const MAX_URI_BYTES: usize = 8 << 10;
+/// Most header fields, and their total size, accepted (431 beyond).
+pub const MAX_HEADERS: usize = 100;
+pub const MAX_HEADER_BYTES: usize = 64 << 10;
+
+/// Refuses over-long targets and header sections with the envelope (hyper's
+/// own, much higher, limits answer with an empty body).
+pub async fn head_limits(request: Request, next: Next) -> Response {
+    let uri_len = request.uri().to_string().len();
+    if uri_len > MAX_URI_BYTES {
+        return ApiError::new(
+            ErrorKind::UriTooLong,
+            format!("the request target is {uri_len} bytes; at most {MAX_URI_BYTES}"),
+        )
+        .into_response();
+    }
+    let headers = request.headers();
+    let bytes: usize = headers
+        .iter()
+        .map(|(k, v)| k.as_str().len() + v.len() + 4)
+        .sum();
+    if headers.len() > MAX_HEADERS || bytes > MAX_HEADER_BYTES {
+        return ApiError::new(
+            ErrorKind::HeadersTooLarge,
+            format!(
+                "{} header fields, {bytes} bytes; at most {MAX_HEADERS} fields and {MAX_HEADER_BYTES} bytes",
+                headers.len()
+            ),
+        )
+        .into_response();
+    }
+    next.run(request).await
+}
+
+/// Gives error responses made without a body (axum's 405, a bare status
+/// from a library layer) the JSON envelope.
+pub async fn envelope_bare_errors(request: Request, next: Next) -> Response {
+    let method = request.method().clone();
+    let path = request.uri().path().to_string();
     let response = next.run(request).await;
     let status = response.status();
-    let metrics = state.metrics();
-    metrics.record_request(&route, status.as_u16(), started.elapsed());
-    if let Some(kind) = ErrorKind::from_status(status) {
-        metrics.record_failure(kind.name());
+    let bare = !response.headers().contains_key(header::CONTENT_TYPE);
+    if !(status.is_client_error() || status.is_server_error()) || !bare {
+        return response;
     }
-    response
+    let Some(kind) = ErrorKind::from_status(status) else {
+        return response;
+    };
+    let message = match kind {
+        ErrorKind::MethodNotAllowed => {
+            format!("{method} is not allowed on {path}; see /docs for each route's method")
+        }
+        _ => status
+            .canonical_reason()
+            .unwrap_or("request failed")
+            .to_string(),
+    };
+    let mut enveloped = ApiError::new(kind, message).into_response();
+    for (name, value) in response.headers() {
+        enveloped.headers_mut().entry(name).or_insert(value.clone());
+    }
+    enveloped
 }
 
 #[cfg(test)]
@@ -83,5 +207,21 @@ mod tests {
         assert!(!constant_time_eq(b"secret", b"secreT"));
         assert!(!constant_time_eq(b"secret", b"secret2"));
         assert!(is_open("/health/ready") && is_open("/metrics") && !is_open("/v1/embed"));
+    }
+
+    #[test]
+    fn the_bearer_scheme_is_case_insensitive() {
+        assert_eq!(bearer_token("Bearer abc"), Some("abc"));
+        assert_eq!(bearer_token("bearer abc"), Some("abc"));
+        assert_eq!(bearer_token("BEARER   abc "), Some("abc"));
+        assert_eq!(bearer_token("Basic abc"), None);
+        assert_eq!(bearer_token("Bearer"), None);
+    }
+
+    #[test]
+    fn routes_are_labelled_and_the_rest_is_unmatched() {
+        assert_eq!(route_label("/v1/embed"), "/v1/embed");
+        assert_eq!(route_label("/docs/index.html"), "/docs");
+        assert_eq!(route_label("/v1/embed/extra"), "unmatched");
     }
 }

@@ -10,10 +10,11 @@ mod output;
 
 pub use embed::{EmbedData, EmbedResponse, MAX_ITEMS_PER_REQUEST};
 pub use error::{ApiError, EmbeddingErrors, ErrorEnvelope, ErrorKind};
+pub use guard::{CLIENT_CLOSED, MAX_HEADER_BYTES, MAX_HEADERS, MAX_URI_BYTES};
 
 use axum::Router;
 use axum::extract::DefaultBodyLimit;
-use axum::middleware::from_fn_with_state;
+use axum::middleware::{from_fn, from_fn_with_state};
 use axum::routing::{get, post};
 use utoipa::openapi::security::{HttpAuthScheme, HttpBuilder, SecurityScheme};
 use utoipa::{Modify, OpenApi};
@@ -82,7 +83,6 @@ pub fn router(state: ServerState) -> Router {
         .route("/health/ready", get(health::ready))
         .route("/info", get(health::info))
         .route("/metrics", get(health::metrics))
-        .route_layer(from_fn_with_state(state.clone(), guard::record))
         .merge(SwaggerUi::new("/docs").url(OPENAPI_PATH, ApiDoc::openapi()))
         .layer(DefaultBodyLimit::max(MAX_BODY_BYTES))
         .fallback(|uri: axum::http::Uri| async move {
@@ -92,6 +92,9 @@ pub fn router(state: ServerState) -> Router {
             )
         })
         .layer(from_fn_with_state(state.clone(), guard::require_key))
+        .layer(from_fn(guard::envelope_bare_errors))
+        .layer(from_fn(guard::head_limits))
+        .layer(from_fn_with_state(state.clone(), guard::record))
         .with_state(state)
 }
 

@@ -12,6 +12,7 @@ use utoipa::ToSchema;
 
 use super::{ApiError, ErrorKind};
 use crate::ServerState;
+use crate::serve::BodyTimedOut;
 use crate::service::Timings;
 
 /// How vectors are written in the response.
@@ -79,14 +80,46 @@ pub fn json_content_type(headers: &HeaderMap) -> String {
         .to_ascii_lowercase()
 }
 
-/// A body that could not be read: 413 when over the limit, 400 otherwise.
-pub fn body_error(status: StatusCode, detail: String) -> ApiError {
-    let kind = if status == StatusCode::PAYLOAD_TOO_LARGE {
+/// axum's rejections of a body that could not be read.
+pub trait BodyRejection: std::error::Error + 'static {
+    fn status(&self) -> StatusCode;
+    fn body_text(&self) -> String;
+}
+
+macro_rules! body_rejection {
+    ($($t:ty),*) => {$(
+        impl BodyRejection for $t {
+            fn status(&self) -> StatusCode {
+                <$t>::status(self)
+            }
+            fn body_text(&self) -> String {
+                <$t>::body_text(self)
+            }
+        }
+    )*};
+}
+body_rejection!(
+    axum::extract::rejection::BytesRejection,
+    axum::extract::multipart::MultipartRejection,
+    axum::extract::multipart::MultipartError
+);
+
+/// A body that could not be read: 408 when it arrived too slowly
+/// ([`BodyTimedOut`]), 413 when over the limit, 400 otherwise.
+pub fn body_error(e: &impl BodyRejection) -> ApiError {
+    let mut source: Option<&(dyn std::error::Error + 'static)> = Some(e);
+    while let Some(err) = source {
+        if let Some(late) = err.downcast_ref::<BodyTimedOut>() {
+            return ApiError::new(ErrorKind::RequestTimeout, late.to_string());
+        }
+        source = err.source();
+    }
+    let kind = if e.status() == StatusCode::PAYLOAD_TOO_LARGE {
         ErrorKind::PayloadTooLarge
     } else {
         ErrorKind::InvalidRequest
     };
-    ApiError::new(kind, format!("could not read the body: {detail}"))
+    ApiError::new(kind, format!("could not read the body: {}", e.body_text()))
 }
 
 /// Reads a JSON body (Content-Type `application/json`) into `T`.
@@ -106,7 +139,7 @@ pub async fn read_json<T: DeserializeOwned>(
     }
     let body = Bytes::from_request(request, state)
         .await
-        .map_err(|e| body_error(e.status(), e.body_text()))?;
+        .map_err(|e| body_error(&e))?;
     serde_json::from_slice(&body).map_err(|e| {
         ApiError::new(
             ErrorKind::InvalidRequest,

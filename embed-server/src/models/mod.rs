@@ -81,8 +81,24 @@ pub enum ModelError {
     NotGenerative { model_type: String },
     #[error("the prompt has more than the {max_tokens} tokens this model takes; shorten it")]
     PromptTooLong { max_tokens: usize },
+    #[error(
+        "{prompt_tokens} prompt tokens + max_new_tokens {max_new_tokens} exceed the model's {max_positions} positions: ask for at most {}",
+        max_positions.saturating_sub(*prompt_tokens)
+    )]
+    TooManyNewTokens {
+        prompt_tokens: usize,
+        max_new_tokens: usize,
+        max_positions: usize,
+    },
+    /// The request was abandoned (its client left or its deadline passed)
+    /// while the model worked on it.
+    #[error("the request was abandoned while the model ran it")]
+    Cancelled,
     #[error("invalid input: {0}")]
     InvalidInput(String),
+    /// An image this family's processor cannot take (e.g. too thin).
+    #[error("{0}")]
+    UnservableImage(String),
     #[error(transparent)]
     Preprocess(#[from] PreprocessError),
     #[error(transparent)]
@@ -274,12 +290,15 @@ pub trait EmbedModel: Send + Sync {
     /// The hidden states at the positions of a greedy answer of up to
     /// `max_new_tokens` tokens to one item, as a batch of one with every
     /// position real. Only models with `info().can_generate` answer.
+    /// `keep_going` is asked before every decoding step; once it says no the
+    /// answer stops with [`ModelError::Cancelled`].
     fn generated_hidden_states(
         &self,
         item: &Prepared,
         max_new_tokens: usize,
+        keep_going: &dyn Fn() -> bool,
     ) -> Result<BatchHiddenStates> {
-        let _ = (item, max_new_tokens);
+        let _ = (item, max_new_tokens, keep_going);
         Err(ModelError::NotGenerative {
             model_type: self.info().model_type.clone(),
         })

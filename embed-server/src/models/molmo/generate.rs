@@ -25,14 +25,26 @@ pub struct Generated {
 }
 
 impl Molmo {
-    /// Decode up to `max_new_tokens` tokens greedily, stopping after EOS.
-    pub fn generate(&self, inputs: &MolmoInputs, max_new_tokens: usize) -> Result<Generated> {
+    /// Decode up to `max_new_tokens` tokens greedily, stopping after EOS, or
+    /// with [`ModelError::Cancelled`] once `keep_going` says no (it is asked
+    /// before every step).
+    pub fn generate(
+        &self,
+        inputs: &MolmoInputs,
+        max_new_tokens: usize,
+        keep_going: &dyn Fn() -> bool,
+    ) -> Result<Generated> {
         let prompt_len = inputs.seq_len();
         let max_len = self.config.llm.max_position_embeddings;
-        if prompt_len + max_new_tokens > max_len {
-            return Err(ModelError::InvalidInput(format!(
-                "{prompt_len} prompt tokens + {max_new_tokens} new tokens exceed the {max_len} positions"
-            )));
+        if prompt_len
+            .checked_add(max_new_tokens)
+            .is_none_or(|total| total > max_len)
+        {
+            return Err(ModelError::TooManyNewTokens {
+                prompt_tokens: prompt_len,
+                max_new_tokens,
+                max_positions: max_len,
+            });
         }
         let mut cache = KvCache::default();
         let prompt = self.prompt_forward(&[inputs], Some(&mut cache))?;
@@ -47,6 +59,9 @@ impl Molmo {
         let mut logits = Vec::new();
         let mut states: Vec<Vec<Tensor>> = vec![Vec::new(); self.num_hidden_states()];
         while token_ids.len() < max_new_tokens {
+            if !keep_going() {
+                return Err(ModelError::Cancelled);
+            }
             let step_logits = self.llm.logits(&next)?.to_dtype(DType::F32)?.squeeze(0)?;
             let token = step_logits.argmax(0)?.to_scalar::<u32>()?;
             token_ids.push(token);

@@ -576,8 +576,9 @@ impl EmbedModel for Molmo {
         &self,
         item: &Prepared,
         max_new_tokens: usize,
+        keep_going: &dyn Fn() -> bool,
     ) -> Result<BatchHiddenStates> {
-        let answer = Molmo::generate(self, molmo_inputs(item)?, max_new_tokens)?;
+        let answer = Molmo::generate(self, molmo_inputs(item)?, max_new_tokens, keep_going)?;
         let n = answer.token_ids.len();
         let layers = answer
             .hidden_states

@@ -274,13 +274,13 @@ impl MolmoProcessor {
             &src,
             (h, w),
             (rows * window + margin_px, cols * window + margin_px),
-        );
+        )?;
 
         let n_tiled = rows * cols;
         let crop = c.crop_size();
         let patch_dim = c.image_patch_size * c.image_patch_size * 3;
         let mut crops = Vec::with_capacity((n_tiled + 1) * patches * patches * patch_dim);
-        let global = self.resize_and_pad(&src, (h, w), (crop, crop));
+        let global = self.resize_and_pad(&src, (h, w), (crop, crop))?;
         self.push_patches(&global, 0, 0, &mut crops);
         let mut masks = Vec::with_capacity((n_tiled + 1) * patches * patches);
         let mut order = vec![-1i64; n_tiled * per_crop];
@@ -367,15 +367,23 @@ impl MolmoProcessor {
 
     /// `resize_and_pad`: keep the aspect ratio (an `f32` scale, truncated
     /// sizes), resize, clip to `[0, 1]`, centre on a zero canvas, normalise.
+    /// An image so thin that one side truncates to zero pixels is refused:
+    /// the reference cannot resize to an empty size either, and padding it
+    /// would silently drop its content.
     fn resize_and_pad(
         &self,
         src: &[f32],
         (h, w): (usize, usize),
         (out_h, out_w): (usize, usize),
-    ) -> Canvas {
+    ) -> Result<Canvas> {
         let scale = (out_h as f32 / h as f32).min(out_w as f32 / w as f32);
         let sh = ((h as f32 * scale) as usize).min(out_h);
         let sw = ((w as f32 * scale) as usize).min(out_w);
+        if sh == 0 || sw == 0 {
+            return Err(ModelError::UnservableImage(format!(
+                "the image is {w}x{h} (width x height): too thin for Molmo's processor, which scales it to {sw}x{sh} inside a {out_w}x{out_h} canvas; pad or crop it to a less extreme aspect ratio"
+            )));
+        }
         let mut resized = resize(src, (h, w, 3), (sh, sw));
         for v in &mut resized {
             *v = v.clamp(0.0, 1.0);
@@ -392,11 +400,11 @@ impl MolmoProcessor {
                 *v = (*v - m) / s;
             }
         }
-        Canvas {
+        Ok(Canvas {
             pixels,
             w: out_w,
             content: (top, left, sh, sw),
-        }
+        })
     }
 
     /// The crop at `(y0, x0)` as patches `(h w) (dh dw c)`.
