@@ -7,7 +7,7 @@ use std::sync::Arc;
 use tch::{Device, nn};
 
 use super::lam::{BatchTensors, InverseModel};
-use super::{RunDir, StageProgress};
+use super::{RunDir, StageProgress, StageState};
 use crate::TrainerError;
 use crate::config::Config;
 use crate::data::{Prefetcher, Trajectories};
@@ -68,7 +68,8 @@ pub fn train(
     let per_epoch = (data.num_transitions() / bc.batch_size.max(1)).max(1);
     let total = per_epoch * bc.num_epochs;
     let warmup = per_epoch * bc.warmup_epochs;
-    let mut step = run.resume_step(CHECKPOINT, &mut [(&mut vs, &mut opt)])?;
+    let resumed = run.resume_step(CHECKPOINT, &mut [(&mut vs, &mut opt)])?;
+    let mut step = resumed.step;
     let prefetch = Prefetcher::start(
         data.clone(),
         config.general.frame_stack,
@@ -82,7 +83,9 @@ pub fn train(
         prefetch.next_batch();
     }
     progress.start("train-bc", total, step);
-    let mut last_loss = f64::NAN;
+    // A resumed run that is already done trains nothing and reports the
+    // loss its last step had.
+    let mut last_loss = resumed.state.last_loss();
     while let Some(batch) = prefetch.next_batch() {
         let t = BatchTensors::new(&batch, device);
         let target = tch::no_grad(|| idm.latent_actions(&t))?;
@@ -98,7 +101,12 @@ pub fn train(
         progress.step(step, last_loss, f64::NAN);
         run.log_metrics("bc", step, &[("bc_loss", last_loss), ("lr", lr)])?;
         if run.checkpoint_due(step) || step == total {
-            run.save_checkpoint(CHECKPOINT, step, &[(&vs, &opt)])?;
+            run.save_checkpoint(
+                CHECKPOINT,
+                step,
+                &[(&vs, &opt)],
+                &StageState::new(last_loss),
+            )?;
         }
         if run.should_stop(step) {
             break;

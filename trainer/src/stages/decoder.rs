@@ -10,7 +10,7 @@ use tch::{Device, nn};
 
 use super::bc::frozen_idm;
 use super::lam::BatchTensors;
-use super::{RunDir, StageProgress};
+use super::{RunDir, StageProgress, StageState};
 use crate::TrainerError;
 use crate::config::Config;
 use crate::data::Trajectories;
@@ -62,7 +62,8 @@ pub fn train(
     let net = decoder(&vs.root(), config, labeled.action_dim)?;
     let mut opt = AdamW::new(&vs, 0.0);
     let name = checkpoint_name(n);
-    let mut step = run.resume_step(&name, &mut [(&mut vs, &mut opt)])?;
+    let resumed = run.resume_step(&name, &mut [(&mut vs, &mut opt)])?;
+    let mut step = resumed.step;
     let transitions: Vec<(u32, u32)> = labeled
         .transitions()
         .into_iter()
@@ -75,7 +76,9 @@ pub fn train(
     }
     let total = dc.total_updates;
     progress.start(&format!("train-decoder ({n} labelled)"), total, step);
-    let mut last = f64::NAN;
+    // A resumed run that is already done trains nothing and reports the
+    // loss its last step had.
+    let mut last = resumed.state.last_loss();
     while step < total && !run.should_stop(step) {
         // Batches are a pure function of (seed, n, step): resuming repeats them.
         let mut rng =
@@ -97,7 +100,7 @@ pub fn train(
             run.log_metrics(&name, step, &[("decoder_mse", last), ("lr", lr)])?;
         }
         if run.checkpoint_due(step) || step == total {
-            run.save_checkpoint(&name, step, &[(&vs, &opt)])?;
+            run.save_checkpoint(&name, step, &[(&vs, &opt)], &StageState::new(last))?;
         }
     }
     progress.finish();

@@ -12,7 +12,7 @@ use std::sync::Arc;
 
 use tch::{Device, Kind, Tensor, nn};
 
-use super::{RunDir, StageProgress};
+use super::{RunDir, StageProgress, StageState};
 use crate::TrainerError;
 use crate::config::{Config, FdmTarget, LamArchitecture};
 use crate::data::{Batch, Prefetcher, Trajectories, frames_to_tensor};
@@ -367,10 +367,11 @@ pub fn train(
     let total = per_epoch * lam.num_epochs;
     let warmup = per_epoch * lam.warmup_epochs;
     let l = &mut learner;
-    let mut step = run.resume_step(
+    let resumed = run.resume_step(
         CHECKPOINT,
         &mut [(&mut l.vs, &mut l.opt), (&mut l.probe_vs, &mut l.probe_opt)],
     )?;
+    let mut step = resumed.step;
     let prefetch = Prefetcher::start(
         data.clone(),
         learner.frame_stack(),
@@ -384,7 +385,9 @@ pub fn train(
         prefetch.next_batch();
     }
     progress.start("train-lam", total, step);
-    let mut last_loss = f64::NAN;
+    // A resumed run that is already done trains nothing and reports the
+    // loss its last step had.
+    let mut last_loss = resumed.state.last_loss();
     while let Some(batch) = prefetch.next_batch() {
         let t = BatchTensors::new(&batch, device);
         let lr = learning_rate(lam.learning_rate, step, warmup, total);
@@ -407,6 +410,7 @@ pub fn train(
                 CHECKPOINT,
                 step,
                 &[(&l.vs, &l.opt), (&l.probe_vs, &l.probe_opt)],
+                &StageState::new(last_loss),
             )?;
         }
         if run.should_stop(step) {
@@ -455,7 +459,7 @@ pub fn evaluate_probe(
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use crate::config::Preset;
     use crate::stages::Quiet;
@@ -511,7 +515,13 @@ mod tests {
     }
 
     fn weights(dir: &std::path::Path) -> Vec<(String, Tensor)> {
-        let latest = std::fs::read_to_string(dir.join("checkpoints/lam.latest")).unwrap();
+        checkpoint_weights(dir, CHECKPOINT)
+    }
+
+    /// Part 0 of stage `name`'s latest checkpoint in `dir`, sorted by name.
+    pub(crate) fn checkpoint_weights(dir: &std::path::Path, name: &str) -> Vec<(String, Tensor)> {
+        let latest =
+            std::fs::read_to_string(dir.join(format!("checkpoints/{name}.latest"))).unwrap();
         let mut w = Tensor::load_multi(
             dir.join("checkpoints")
                 .join(latest.trim())
@@ -621,6 +631,38 @@ mod tests {
         let run = RunDir::open(&dir, &config, false, 100, None).unwrap();
         let summary = train(&config, Arc::new(data), &run, Device::Cpu, &Quiet).unwrap();
         assert!(summary.final_fdm_loss.is_finite() && summary.final_probe_mse.is_finite());
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    /// Whether two weight lists are bitwise equal.
+    pub(crate) fn same_weights(a: &[(String, Tensor)], b: &[(String, Tensor)]) -> bool {
+        a.len() == b.len() && a.iter().zip(b).all(|((n, x), (m, y))| n == m && x.equal(y))
+    }
+
+    #[test]
+    fn a_run_killed_before_its_summary_resumes_to_the_same_summary() {
+        let dir = std::env::temp_dir().join(format!("lam-summary-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let config = tiny_config();
+        let data = Arc::new(tiny_data());
+        let run = RunDir::open(&dir, &config, false, 3, None).unwrap();
+        train(&config, data.clone(), &run, Device::Cpu, &Quiet).unwrap();
+        let uninterrupted = std::fs::read_to_string(dir.join("lam_summary.json")).unwrap();
+        assert!(
+            !uninterrupted.contains("\"final_fdm_loss\": null"),
+            "{uninterrupted}"
+        );
+
+        // Killed during the final probe evaluation: the last checkpoint is
+        // there, the summary is not.
+        std::fs::remove_file(dir.join("lam_summary.json")).unwrap();
+        let resumed = RunDir::open(&dir, &config, true, 3, None).unwrap();
+        let summary = train(&config, data, &resumed, Device::Cpu, &Quiet).unwrap();
+        assert_eq!(summary.steps, 8);
+        assert_eq!(
+            std::fs::read_to_string(dir.join("lam_summary.json")).unwrap(),
+            uninterrupted
+        );
         std::fs::remove_dir_all(&dir).unwrap();
     }
 }

@@ -4,6 +4,9 @@
 //! Checkpoints are crash-safe: each is written into a fresh folder that is
 //! renamed into place, then `NAME.latest` (written atomically) points at it;
 //! `--resume` loads the latest one. A killed run loses at most one interval.
+//! A checkpoint also holds the [`StageState`] the stage's summary needs, so a
+//! run killed after its last checkpoint (e.g. during the final evaluation)
+//! resumes to the same summary.
 
 pub mod bc;
 pub mod decoder;
@@ -36,6 +39,38 @@ impl StageProgress for Quiet {
     fn step(&self, _: usize, _: f64, _: f64) {}
     fn finish(&self) {}
 }
+
+/// What a stage keeps beside its weights in a checkpoint: the values of the
+/// checkpoint's step that its summary reports.
+#[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct StageState {
+    /// The training loss of the checkpoint's step (`None`: not finite, or a
+    /// checkpoint written before this was recorded).
+    pub last_loss: Option<f64>,
+}
+
+impl StageState {
+    pub fn new(last_loss: f64) -> Self {
+        Self {
+            last_loss: Some(last_loss).filter(|v| v.is_finite()),
+        }
+    }
+
+    /// The last loss, NaN when unknown (as before any step).
+    pub fn last_loss(&self) -> f64 {
+        self.last_loss.unwrap_or(f64::NAN)
+    }
+}
+
+/// Where a stage starts: the step of its latest checkpoint (0 without one)
+/// and the state saved with it.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct Resumed {
+    pub step: usize,
+    pub state: StageState,
+}
+
+const STATE_FILE: &str = "state.json";
 
 /// One run's folder.
 pub struct RunDir {
@@ -99,12 +134,14 @@ impl RunDir {
         self.max_steps.is_some_and(|m| step >= m)
     }
 
-    /// Saves weights and optimiser state of each (VarStore, optimiser) pair.
+    /// Saves weights and optimiser state of each (VarStore, optimiser) pair,
+    /// and the stage's `state` at `step`.
     pub fn save_checkpoint(
         &self,
         name: &str,
         step: usize,
         parts: &[(&nn::VarStore, &AdamW)],
+        state: &StageState,
     ) -> Result<(), TrainerError> {
         let dir = self.root.join("checkpoints");
         let final_dir = dir.join(format!("{name}-{step:09}"));
@@ -115,6 +152,9 @@ impl RunDir {
             vs.save(tmp_dir.join(format!("weights{i}.ot")))?;
             opt.save(&tmp_dir.join(format!("optim{i}.ot")))?;
         }
+        let state_text =
+            serde_json::to_vec_pretty(state).map_err(|e| TrainerError::Config(e.to_string()))?;
+        write_atomic(&tmp_dir.join(STATE_FILE), &state_text)?;
         let _ = std::fs::remove_dir_all(&final_dir);
         std::fs::rename(&tmp_dir, &final_dir).map_err(io_err(&final_dir))?;
         let latest = dir.join(format!("{name}.latest"));
@@ -127,17 +167,17 @@ impl RunDir {
     }
 
     /// Loads the stage's latest checkpoint and returns its step (0 when it
-    /// has none). A checkpoint without `--resume` is an error, so finished
-    /// work is never silently overwritten.
+    /// has none) and saved state. A checkpoint without `--resume` is an
+    /// error, so finished work is never silently overwritten.
     pub fn resume_step(
         &self,
         name: &str,
         parts: &mut [(&mut nn::VarStore, &mut AdamW)],
-    ) -> Result<usize, TrainerError> {
+    ) -> Result<Resumed, TrainerError> {
         let dir = self.root.join("checkpoints");
         let latest = dir.join(format!("{name}.latest"));
         if !latest.exists() {
-            return Ok(0);
+            return Ok(Resumed::default());
         }
         let folder = std::fs::read_to_string(&latest).map_err(io_err(&latest))?;
         let folder = folder.trim();
@@ -161,8 +201,20 @@ impl RunDir {
             vs.load(dir.join(folder).join(format!("weights{i}.ot")))?;
             opt.load(&dir.join(folder).join(format!("optim{i}.ot")))?;
         }
+        let state_path = dir.join(folder).join(STATE_FILE);
+        let state = match std::fs::read(&state_path) {
+            Ok(bytes) => serde_json::from_slice(&bytes).map_err(|e| {
+                TrainerError::Config(format!(
+                    "{}: {e}; delete this checkpoint folder and its `{name}.latest` to restart the stage",
+                    state_path.display()
+                ))
+            })?,
+            // Checkpoints written before the state was kept have none.
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => StageState::default(),
+            Err(e) => return Err(io_err(&state_path)(e)),
+        };
         tracing::info!(stage = name, step, "resumed from checkpoint");
-        Ok(step)
+        Ok(Resumed { step, state })
     }
 
     /// Loads part `index` of stage `name`'s latest weights into `vs` (e.g.
@@ -224,5 +276,65 @@ impl RunDir {
         let text =
             serde_json::to_vec_pretty(value).map_err(|e| TrainerError::Config(e.to_string()))?;
         write_atomic(&self.root.join(name), &text)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use std::sync::Arc;
+
+    use tch::Device;
+
+    use super::lam::tests::{checkpoint_weights, same_weights, tiny_config, tiny_data};
+    use super::*;
+
+    fn tiny_stages_config() -> Config {
+        let mut c = tiny_config();
+        c.bc.encoder_scale = 1;
+        c.bc.encoder_channels = vec![4, 4, 4, 4];
+        c.bc.batch_size = 8;
+        c.bc.num_epochs = 2;
+        c.decoder.total_updates = 6;
+        c.decoder.batch_size = 8;
+        c.decoder.hidden_dim = 16;
+        c.decoder.num_labeled_trajectories = vec![2];
+        c
+    }
+
+    /// A folder with a trained tiny LAM, and its config.
+    fn run_with_lam(name: &str) -> (PathBuf, Config) {
+        let dir = std::env::temp_dir().join(format!("stages-{name}-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let config = tiny_stages_config();
+        let run = RunDir::open(&dir, &config, false, 2, None).unwrap();
+        lam::train(&config, Arc::new(tiny_data()), &run, Device::Cpu, &Quiet).unwrap();
+        (dir, config)
+    }
+
+    fn files(dir: &Path, summary: &str) -> (Vec<u8>, Vec<u8>) {
+        (
+            std::fs::read(dir.join("metrics.jsonl")).unwrap(),
+            std::fs::read(dir.join(summary)).unwrap(),
+        )
+    }
+
+    /// A decoder run killed after its last checkpoint, before its summary,
+    /// resumes to the same weights, metrics and summary.
+    #[test]
+    fn a_finished_decoder_run_resumes_to_the_same_summary() {
+        let (dir, config) = run_with_lam("decoder");
+        let data = Arc::new(tiny_data());
+        let open = |resume| RunDir::open(&dir, &config, resume, 2, None).unwrap();
+        let name = decoder::checkpoint_name(2);
+        let summary_name = format!("{name}_summary.json");
+        decoder::train(&config, data.clone(), 2, &open(false), Device::Cpu, &Quiet).unwrap();
+        let (w, (metrics, summary)) = (checkpoint_weights(&dir, &name), files(&dir, &summary_name));
+        assert!(!String::from_utf8_lossy(&summary).contains("null"));
+        std::fs::remove_file(dir.join(&summary_name)).unwrap();
+        let again = decoder::train(&config, data, 2, &open(true), Device::Cpu, &Quiet).unwrap();
+        assert_eq!(again.steps, 6);
+        assert!(same_weights(&w, &checkpoint_weights(&dir, &name)));
+        assert_eq!(files(&dir, &summary_name), (metrics, summary));
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 }
