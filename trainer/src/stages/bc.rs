@@ -86,7 +86,10 @@ pub fn train(
     // A resumed run that is already done trains nothing and reports the
     // loss its last step had.
     let mut last_loss = resumed.state.last_loss();
-    while let Some(batch) = prefetch.next_batch() {
+    while step < total && !run.should_stop(step) {
+        let Some(batch) = prefetch.next_batch() else {
+            break;
+        };
         let t = BatchTensors::new(&batch, device);
         let target = tch::no_grad(|| idm.latent_actions(&t))?;
         let loss = actor
@@ -107,9 +110,6 @@ pub fn train(
                 &[(&vs, &opt)],
                 &StageState::new(last_loss),
             )?;
-        }
-        if run.should_stop(step) {
-            break;
         }
     }
     progress.finish();

@@ -388,7 +388,10 @@ pub fn train(
     // A resumed run that is already done trains nothing and reports the
     // loss its last step had.
     let mut last_loss = resumed.state.last_loss();
-    while let Some(batch) = prefetch.next_batch() {
+    while step < total && !run.should_stop(step) {
+        let Some(batch) = prefetch.next_batch() else {
+            break;
+        };
         let t = BatchTensors::new(&batch, device);
         let lr = learning_rate(lam.learning_rate, step, warmup, total);
         let losses = learner.step(&t, lr)?;
@@ -412,9 +415,6 @@ pub fn train(
                 &[(&l.vs, &l.opt), (&l.probe_vs, &l.probe_opt)],
                 &StageState::new(last_loss),
             )?;
-        }
-        if run.should_stop(step) {
-            break;
         }
     }
     progress.finish();
@@ -662,6 +662,59 @@ pub(crate) mod tests {
         assert_eq!(
             std::fs::read_to_string(dir.join("lam_summary.json")).unwrap(),
             uninterrupted
+        );
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn resuming_a_finished_run_changes_nothing() {
+        let dir = std::env::temp_dir().join(format!("lam-finished-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let config = tiny_config();
+        let data = Arc::new(tiny_data());
+        // Finished by --max-steps, then resumed with the same budget.
+        let run = RunDir::open(&dir, &config, false, 2, Some(3)).unwrap();
+        let first = train(&config, data.clone(), &run, Device::Cpu, &Quiet).unwrap();
+        let (w, metrics, summary) = (
+            weights(&dir),
+            std::fs::read(dir.join("metrics.jsonl")).unwrap(),
+            std::fs::read(dir.join("lam_summary.json")).unwrap(),
+        );
+        let again = RunDir::open(&dir, &config, true, 2, Some(3)).unwrap();
+        let second = train(&config, data.clone(), &again, Device::Cpu, &Quiet).unwrap();
+        assert_eq!((first.steps, second.steps), (3, 3));
+        assert!(same_weights(&w, &weights(&dir)), "weights changed");
+        assert_eq!(std::fs::read(dir.join("metrics.jsonl")).unwrap(), metrics);
+        assert_eq!(
+            std::fs::read(dir.join("lam_summary.json")).unwrap(),
+            summary
+        );
+
+        // Finished by reaching its epochs, then resumed.
+        let rest = RunDir::open(&dir, &config, true, 2, None).unwrap();
+        assert_eq!(
+            train(&config, data.clone(), &rest, Device::Cpu, &Quiet)
+                .unwrap()
+                .steps,
+            8
+        );
+        let (w, metrics, summary) = (
+            weights(&dir),
+            std::fs::read(dir.join("metrics.jsonl")).unwrap(),
+            std::fs::read(dir.join("lam_summary.json")).unwrap(),
+        );
+        let done = RunDir::open(&dir, &config, true, 2, None).unwrap();
+        assert_eq!(
+            train(&config, data, &done, Device::Cpu, &Quiet)
+                .unwrap()
+                .steps,
+            8
+        );
+        assert!(same_weights(&w, &weights(&dir)), "weights changed");
+        assert_eq!(std::fs::read(dir.join("metrics.jsonl")).unwrap(), metrics);
+        assert_eq!(
+            std::fs::read(dir.join("lam_summary.json")).unwrap(),
+            summary
         );
         std::fs::remove_dir_all(&dir).unwrap();
     }

@@ -337,4 +337,45 @@ mod tests {
         assert_eq!(files(&dir, &summary_name), (metrics, summary));
         std::fs::remove_dir_all(&dir).unwrap();
     }
+
+    /// bc finished by --max-steps or by its epochs, then resumed (also after
+    /// its summary was lost), trains nothing more and writes the same files.
+    #[test]
+    fn resuming_a_finished_bc_run_changes_nothing() {
+        let (dir, config) = run_with_lam("bc");
+        let data = Arc::new(tiny_data());
+        let open = |resume, max_steps| RunDir::open(&dir, &config, resume, 2, max_steps).unwrap();
+        for max_steps in [Some(3), None] {
+            let resume = max_steps.is_none();
+            let first = bc::train(
+                &config,
+                data.clone(),
+                &open(resume, max_steps),
+                Device::Cpu,
+                &Quiet,
+            )
+            .unwrap();
+            let (w, before) = (
+                checkpoint_weights(&dir, bc::CHECKPOINT),
+                files(&dir, "bc_summary.json"),
+            );
+            std::fs::remove_file(dir.join("bc_summary.json")).unwrap();
+            let second = bc::train(
+                &config,
+                data.clone(),
+                &open(true, max_steps),
+                Device::Cpu,
+                &Quiet,
+            )
+            .unwrap();
+            let expected = max_steps.unwrap_or(8);
+            assert_eq!((first.steps, second.steps), (expected, expected));
+            assert!(
+                same_weights(&w, &checkpoint_weights(&dir, bc::CHECKPOINT)),
+                "weights changed"
+            );
+            assert_eq!(files(&dir, "bc_summary.json"), before);
+        }
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
 }
