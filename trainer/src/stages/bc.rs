@@ -102,7 +102,7 @@ pub fn train(
         step += 1;
         last_loss = loss.double_value(&[]);
         progress.step(step, last_loss, f64::NAN);
-        run.log_metrics("bc", step, &[("bc_loss", last_loss), ("lr", lr)])?;
+        run.log_metrics(CHECKPOINT, step, &[("bc_loss", last_loss), ("lr", lr)])?;
         if run.checkpoint_due(step) || step == total {
             run.save_checkpoint(
                 CHECKPOINT,

@@ -460,6 +460,8 @@ pub fn evaluate_probe(
 
 #[cfg(test)]
 pub(crate) mod tests {
+    use std::io::Write;
+
     use super::*;
     use crate::config::Preset;
     use crate::stages::Quiet;
@@ -639,6 +641,22 @@ pub(crate) mod tests {
         a.len() == b.len() && a.iter().zip(b).all(|((n, x), (m, y))| n == m && x.equal(y))
     }
 
+    /// The (stage, step) of every line of `metrics.jsonl` (`("?", 0)` for a
+    /// line that is not JSON).
+    pub(crate) fn logged_steps(dir: &std::path::Path) -> Vec<(String, u64)> {
+        std::fs::read_to_string(dir.join("metrics.jsonl"))
+            .unwrap()
+            .lines()
+            .map(|l| match serde_json::from_str::<serde_json::Value>(l) {
+                Ok(v) => (
+                    v["stage"].as_str().unwrap_or("?").to_string(),
+                    v["step"].as_u64().unwrap_or(0),
+                ),
+                Err(_) => ("?".to_string(), 0),
+            })
+            .collect()
+    }
+
     #[test]
     fn a_run_killed_before_its_summary_resumes_to_the_same_summary() {
         let dir = std::env::temp_dir().join(format!("lam-summary-{}", std::process::id()));
@@ -717,5 +735,48 @@ pub(crate) mod tests {
             summary
         );
         std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn steps_logged_after_the_last_checkpoint_are_logged_once_after_resume() {
+        let dir = std::env::temp_dir().join(format!("lam-metrics-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let config = tiny_config();
+        let data = Arc::new(tiny_data());
+        let run = RunDir::open(&dir, &config, false, 2, Some(2)).unwrap();
+        train(&config, data.clone(), &run, Device::Cpu, &Quiet).unwrap();
+        let at_two = dir.join("checkpoints-at-2");
+        copy_dir(&dir.join("checkpoints"), &at_two);
+        // Steps 3 and 4 are logged (4 checkpointed), then the checkpoint
+        // folder is put back as it was at step 2: a run killed after logging
+        // steps 3 and 4 but before checkpointing them.
+        let more = RunDir::open(&dir, &config, true, 2, Some(4)).unwrap();
+        train(&config, data.clone(), &more, Device::Cpu, &Quiet).unwrap();
+        std::fs::remove_dir_all(dir.join("checkpoints")).unwrap();
+        copy_dir(&at_two, &dir.join("checkpoints"));
+        // A kill can also leave half a line.
+        std::fs::OpenOptions::new()
+            .append(true)
+            .open(dir.join("metrics.jsonl"))
+            .and_then(|mut f| f.write_all(br#"{"stage":"lam","st"#))
+            .unwrap();
+        let rest = RunDir::open(&dir, &config, true, 2, None).unwrap();
+        train(&config, data, &rest, Device::Cpu, &Quiet).unwrap();
+        let expected: Vec<(String, u64)> = (1..=8).map(|s| ("lam".to_string(), s)).collect();
+        assert_eq!(logged_steps(&dir), expected);
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    pub(crate) fn copy_dir(from: &std::path::Path, to: &std::path::Path) {
+        std::fs::create_dir_all(to).unwrap();
+        for entry in std::fs::read_dir(from).unwrap() {
+            let entry = entry.unwrap();
+            let target = to.join(entry.file_name());
+            if entry.file_type().unwrap().is_dir() {
+                copy_dir(&entry.path(), &target);
+            } else {
+                std::fs::copy(entry.path(), target).unwrap();
+            }
+        }
     }
 }

@@ -6,7 +6,8 @@
 //! `--resume` loads the latest one. A killed run loses at most one interval.
 //! A checkpoint also holds the [`StageState`] the stage's summary needs, so a
 //! run killed after its last checkpoint (e.g. during the final evaluation)
-//! resumes to the same summary.
+//! resumes to the same summary; resuming also drops the metrics lines logged
+//! after the checkpoint, so every step appears once in `metrics.jsonl`.
 
 pub mod bc;
 pub mod decoder;
@@ -168,8 +169,21 @@ impl RunDir {
 
     /// Loads the stage's latest checkpoint and returns its step (0 when it
     /// has none) and saved state. A checkpoint without `--resume` is an
-    /// error, so finished work is never silently overwritten.
+    /// error, so finished work is never silently overwritten. The stage's
+    /// `metrics.jsonl` lines past that step (logged by a run that died before
+    /// its next checkpoint) are dropped, as they will be logged again; the
+    /// stage's metrics name must be `name`.
     pub fn resume_step(
+        &self,
+        name: &str,
+        parts: &mut [(&mut nn::VarStore, &mut AdamW)],
+    ) -> Result<Resumed, TrainerError> {
+        let resumed = self.load_checkpoint(name, parts)?;
+        self.truncate_metrics(name, resumed.step)?;
+        Ok(resumed)
+    }
+
+    fn load_checkpoint(
         &self,
         name: &str,
         parts: &mut [(&mut nn::VarStore, &mut AdamW)],
@@ -215,6 +229,37 @@ impl RunDir {
         };
         tracing::info!(stage = name, step, "resumed from checkpoint");
         Ok(Resumed { step, state })
+    }
+
+    /// Drops the lines of `stage` past `step` from `metrics.jsonl` (and any
+    /// line a kill left unparseable), atomically; the file is reopened on the
+    /// next [`RunDir::log_metrics`].
+    fn truncate_metrics(&self, stage: &str, step: usize) -> Result<(), TrainerError> {
+        let path = self.root.join("metrics.jsonl");
+        let mut guard = self.metrics.lock().unwrap_or_else(|p| p.into_inner());
+        let text = match std::fs::read_to_string(&path) {
+            Ok(text) => text,
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(()),
+            Err(e) => return Err(io_err(&path)(e)),
+        };
+        let keep = |line: &str| match serde_json::from_str::<serde_json::Value>(line) {
+            Ok(v) => {
+                v["stage"].as_str() != Some(stage)
+                    || v["step"].as_u64().is_some_and(|s| s as usize <= step)
+            }
+            Err(_) => false,
+        };
+        let kept: Vec<&str> = text.lines().filter(|l| keep(l)).collect();
+        if kept.len() == text.lines().count() && (text.is_empty() || text.ends_with('\n')) {
+            return Ok(());
+        }
+        let mut out = kept.join("\n");
+        if !out.is_empty() {
+            out.push('\n');
+        }
+        // The open handle (if any) points at the file being replaced.
+        *guard = None;
+        write_atomic(&path, out.as_bytes())
     }
 
     /// Loads part `index` of stage `name`'s latest weights into `vs` (e.g.
