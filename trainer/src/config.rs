@@ -282,9 +282,30 @@ impl Config {
         config
     }
 
-    /// Parses a TOML file; unknown keys are errors that name the key.
+    /// Parses a TOML file; unknown keys and invalid values are errors that
+    /// name the key.
     pub fn from_toml(text: &str) -> Result<Self, TrainerError> {
-        toml::from_str(text).map_err(|e| TrainerError::Config(e.to_string()))
+        let config: Self = toml::from_str(text).map_err(|e| TrainerError::Config(e.to_string()))?;
+        config.validate()?;
+        Ok(config)
+    }
+
+    /// Refuses values no stage can run with, naming the key.
+    pub fn validate(&self) -> Result<(), TrainerError> {
+        let at_least_one = [
+            ("general.frame_stack", self.general.frame_stack),
+            ("lam.batch_size", self.lam.batch_size),
+            ("bc.batch_size", self.bc.batch_size),
+            ("decoder.batch_size", self.decoder.batch_size),
+        ];
+        for (key, value) in at_least_one {
+            if value == 0 {
+                return Err(TrainerError::Config(format!(
+                    "{key} = 0: it must be at least 1"
+                )));
+            }
+        }
+        Ok(())
     }
 
     pub fn load(path: &Path) -> Result<Self, TrainerError> {
@@ -324,9 +345,14 @@ impl Config {
             )));
         }
         table.insert(key.to_string(), value);
-        *self = tree
+        let config: Self = tree
             .try_into()
             .map_err(|e: toml::de::Error| bad(e.message().to_string()))?;
+        config.validate().map_err(|e| match e {
+            TrainerError::Config(why) => bad(why),
+            other => other,
+        })?;
+        *self = config;
         Ok(())
     }
 
@@ -407,5 +433,35 @@ mod tests {
         assert!(err.contains("latent_dim"), "{err}");
         let err = c.set("lam.target=pixels").unwrap_err().to_string();
         assert!(err.contains("embedding:KEY"), "{err}");
+    }
+
+    #[test]
+    fn zero_batch_sizes_are_refused_naming_the_key() {
+        for key in [
+            "lam.batch_size",
+            "bc.batch_size",
+            "decoder.batch_size",
+            "general.frame_stack",
+        ] {
+            let mut c = Config::default();
+            let err = c.set(&format!("{key}=0")).unwrap_err().to_string();
+            assert!(err.contains(key) && err.contains("at least 1"), "{err}");
+            assert_eq!(c, Config::default(), "a refused --set changes nothing");
+            let (section, name) = key.split_once('.').unwrap();
+            let err = Config::from_toml(&format!("[{section}]\n{name} = 0\n"))
+                .unwrap_err()
+                .to_string();
+            assert!(err.contains(key), "{err}");
+        }
+        // A config built in code is checked when a run opens with it.
+        let mut c = Config::default();
+        c.bc.batch_size = 0;
+        let dir = std::env::temp_dir().join(format!("config-zero-{}", std::process::id()));
+        let err = crate::stages::RunDir::open(&dir, &c, false, 1, None)
+            .err()
+            .map(|e| e.to_string())
+            .unwrap_or_default();
+        assert!(err.contains("bc.batch_size"), "{err}");
+        assert!(!dir.exists(), "nothing is written for a refused config");
     }
 }

@@ -48,6 +48,65 @@ fn data_err(path: &Path, message: impl std::fmt::Display) -> TrainerError {
     }
 }
 
+/// Checks that a trajectory's arrays fit together and the file's
+/// `img_size` (what indexing them assumes) and returns its number of
+/// transitions T: obs and obs_clean [T+1, S, S, 3], actions [T, action_dim].
+fn check_episode_shapes(
+    group: &hdf5::Group,
+    img_size: usize,
+    action_dim: usize,
+) -> Result<usize, String> {
+    let shape = |key: &str| -> Result<Vec<usize>, String> {
+        group
+            .dataset(key)
+            .map(|d| d.shape())
+            .map_err(|e| format!("no `{key}` ({e})"))
+    };
+    let recollect = "recollect the dataset with `promptlam-env collect`";
+    let obs = shape("obs")?;
+    let frames = match obs.as_slice() {
+        [n, h, w, 3] if *h == img_size && *w == img_size && *n > 0 => *n,
+        [_, h, w, 3] if *h != img_size || *w != img_size => {
+            return Err(format!(
+                "obs is {h}x{w} but the file's img_size is {img_size}; {recollect} (every trajectory at one --img-size)"
+            ));
+        }
+        [0, ..] => return Err(format!("obs has no frames; {recollect}")),
+        other => {
+            return Err(format!(
+                "obs has shape {other:?}, expected [T+1, {img_size}, {img_size}, 3]; {recollect}"
+            ));
+        }
+    };
+    let clean = shape("obs_clean")?;
+    if clean != obs {
+        return Err(format!(
+            "obs_clean has shape {clean:?} but obs has {obs:?} (each frame needs its clean twin); {recollect}"
+        ));
+    }
+    let actions = shape("actions")?;
+    let transitions = frames - 1;
+    if actions != [transitions, action_dim] {
+        return Err(format!(
+            "actions has shape {actions:?} but obs has {frames} frames, so expected [{transitions}, {action_dim}] (T actions for T+1 observations); {recollect}"
+        ));
+    }
+    Ok(transitions)
+}
+
+/// The first non-finite value of `values` (rows of `width`), as an error.
+fn check_finite(what: &str, values: &[f32], width: usize) -> Result<(), String> {
+    match values.iter().position(|v| !v.is_finite()) {
+        None => Ok(()),
+        Some(i) => Err(format!(
+            "{what}[{}][{}] is {}; every value must be finite (recollect or re-encode it)",
+            i / width.max(1),
+            i % width.max(1),
+            values[i]
+        )),
+    }
+}
+
 impl Trajectories {
     /// Loads `split` of the dataset at `path` (at most `limit` trajectories,
     /// in file order), with the embeddings stored under `embedding_key`.
@@ -87,38 +146,43 @@ impl Trajectories {
             episodes: Vec::new(),
         };
         for name in &names {
-            let group = file
-                .group(&format!("{}/{name}", split.name()))
-                .map_err(|e| data_err(path, e))?;
+            let traj = format!("{}/{name}", split.name());
+            let group = file.group(&traj).map_err(|e| data_err(path, e))?;
+            let len = check_episode_shapes(&group, info.img_size as usize, out.action_dim)
+                .map_err(|e| data_err(path, format!("{traj}: {e}")))?;
             let ep = dataset::read_episode(&group)
-                .map_err(|e| data_err(path, format!("{name}: {e}")))?;
+                .map_err(|e| data_err(path, format!("{traj}: {e}")))?;
+            check_finite("actions", &ep.actions, out.action_dim)
+                .map_err(|e| data_err(path, format!("{traj}: {e}")))?;
             let first_frame = out.episodes.iter().map(|(_, len)| len + 1).sum();
-            out.episodes.push((first_frame, ep.len()));
+            out.episodes.push((first_frame, len));
             out.frames.extend_from_slice(&ep.obs);
             out.clean.extend_from_slice(&ep.obs_clean);
             out.actions.extend_from_slice(&ep.actions);
             if let Some(key) = embedding_key {
                 let ds = group
                     .dataset(&format!("{EMBEDDINGS_GROUP}/{key}"))
-                    .map_err(|_| data_err(path, format!("{name} has no embeddings `{key}`; compute them with `trainer encode --dataset FILE --server URL` (or `pipeline --server URL`)")))?;
+                    .map_err(|_| data_err(path, format!("{traj} has no embeddings `{key}`; compute them with `trainer encode --dataset FILE --server URL` (or `pipeline --server URL`)")))?;
                 let shape = ds.shape();
-                if shape.len() != 2 || shape[0] != ep.len() + 1 {
+                if shape.len() != 2 || shape[0] != len + 1 || shape[1] == 0 {
                     return Err(data_err(
                         path,
                         format!(
-                            "{name}/{EMBEDDINGS_GROUP}/{key}: shape {shape:?}, expected [{}, D]",
-                            ep.len() + 1
+                            "{traj}/{EMBEDDINGS_GROUP}/{key}: shape {shape:?}, expected [{}, D] (one vector per obs frame); recompute them with `trainer encode`",
+                            len + 1
                         ),
                     ));
                 }
                 let values: Vec<f32> = ds.read_raw().map_err(|e| data_err(path, e))?;
+                check_finite(&format!("{EMBEDDINGS_GROUP}/{key}"), &values, shape[1])
+                    .map_err(|e| data_err(path, format!("{traj}: {e}")))?;
                 match &mut out.embeddings {
                     None => out.embeddings = Some((shape[1], values)),
                     Some((dim, all)) if *dim == shape[1] => all.extend(values),
                     Some((dim, _)) => {
                         return Err(data_err(
                             path,
-                            format!("{name}: embedding dim {} differs from {dim}", shape[1]),
+                            format!("{traj}: embedding dim {} differs from {dim}", shape[1]),
                         ));
                     }
                 }
@@ -340,5 +404,142 @@ mod tests {
         sorted.sort_unstable();
         assert_eq!(sorted, vec![0, 1, 2, 3, 4, 5]);
         assert_ne!(first, second, "epochs are shuffled differently");
+    }
+
+    use std::path::PathBuf;
+
+    use promptlam_env::dataset::{DatasetInfo, Episode, traj_name, write_episode, write_info};
+
+    fn episode(img_size: u32, len: usize) -> Episode {
+        let fl = (img_size * img_size * 3) as usize;
+        Episode {
+            episode_seed: 1,
+            img_size,
+            obs: vec![1; (len + 1) * fl],
+            obs_clean: vec![2; (len + 1) * fl],
+            states: vec![0.0; (len + 1) * promptlam_env::sawyer::OBS_DIM],
+            actions: vec![0.5; len * 4],
+            rewards: vec![0.0; len],
+            success: vec![0; len],
+        }
+    }
+
+    /// A dataset whose file says `img_size` 8, with these unlabelled
+    /// trajectories; `edit` may then change the file.
+    fn write(name: &str, episodes: &[Episode], edit: impl FnOnce(&hdf5::Group)) -> PathBuf {
+        let path = std::env::temp_dir().join(format!("data-{name}-{}.h5", std::process::id()));
+        let _ = std::fs::remove_file(&path);
+        let file = hdf5::File::create(&path).unwrap();
+        let info = DatasetInfo {
+            task: "reach".into(),
+            seed: 0,
+            img_size: 8,
+            camera: "test".into(),
+            distractors: "none".into(),
+            distractors_enabled: false,
+            episode_steps: 3,
+            action_noise: 0.0,
+        };
+        write_info(&file, &info).unwrap();
+        let split = file.create_group("unlabeled").unwrap();
+        for (i, ep) in episodes.iter().enumerate() {
+            write_episode(&split, &traj_name(i), ep).unwrap();
+        }
+        edit(&split);
+        path
+    }
+
+    fn load_err(path: &Path) -> String {
+        let err = Trajectories::load(path, Split::Unlabeled, None, None)
+            .unwrap_err()
+            .to_string();
+        std::fs::remove_file(path).unwrap();
+        err
+    }
+
+    #[test]
+    fn consistent_files_load() {
+        let path = write("ok", &[episode(8, 3), episode(8, 2)], |_| {});
+        let data = Trajectories::load(&path, Split::Unlabeled, None, None).unwrap();
+        assert_eq!((data.img_size, data.num_transitions()), (8, 5));
+        assert_eq!(data.episodes, vec![(0, 3), (4, 2)]);
+        std::fs::remove_file(&path).unwrap();
+    }
+
+    #[test]
+    fn frames_of_another_size_than_the_files_img_size_are_refused() {
+        let path = write("size", &[episode(4, 3)], |_| {});
+        let err = load_err(&path);
+        assert!(
+            err.contains("unlabeled/traj_00000")
+                && err.contains("obs is 4x4 but the file's img_size is 8")
+                && err.contains("recollect"),
+            "{err}"
+        );
+        let path = write(
+            "mixed",
+            &[episode(8, 3), episode(8, 3), episode(4, 3)],
+            |_| {},
+        );
+        let err = load_err(&path);
+        assert!(
+            err.contains("unlabeled/traj_00002") && err.contains("obs is 4x4"),
+            "{err}"
+        );
+    }
+
+    #[test]
+    fn actions_must_be_one_fewer_than_obs() {
+        let path = write("short", &[episode(8, 3), episode(8, 3)], |split| {
+            let g = split.group("traj_00001").unwrap();
+            g.unlink("actions").unwrap();
+            g.new_dataset::<f32>()
+                .shape([2, 4])
+                .create("actions")
+                .unwrap()
+                .write_raw(&[0.0f32; 8])
+                .unwrap();
+        });
+        let err = load_err(&path);
+        assert!(
+            err.contains("unlabeled/traj_00001")
+                && err.contains("actions has shape [2, 4]")
+                && err.contains("[3, 4]"),
+            "{err}"
+        );
+    }
+
+    #[test]
+    fn a_clean_twin_of_another_shape_is_refused() {
+        let path = write("clean", &[episode(8, 3)], |split| {
+            let g = split.group("traj_00000").unwrap();
+            g.unlink("obs_clean").unwrap();
+            g.new_dataset::<u8>()
+                .shape([3, 8, 8, 3])
+                .create("obs_clean")
+                .unwrap()
+                .write_raw(&[0u8; 3 * 8 * 8 * 3])
+                .unwrap();
+        });
+        let err = load_err(&path);
+        assert!(
+            err.contains("traj_00000") && err.contains("obs_clean"),
+            "{err}"
+        );
+    }
+
+    #[test]
+    fn non_finite_actions_are_refused_naming_the_trajectory() {
+        for (bad, shown) in [(f32::NAN, "NaN"), (f32::INFINITY, "inf")] {
+            let mut ep = episode(8, 3);
+            ep.actions[6] = bad;
+            let path = write("nan", &[episode(8, 3), ep], |_| {});
+            let err = load_err(&path);
+            assert!(
+                err.contains("unlabeled/traj_00001")
+                    && err.contains(&format!("actions[1][2] is {shown}")),
+                "{err}"
+            );
+        }
     }
 }

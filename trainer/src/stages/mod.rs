@@ -100,6 +100,7 @@ impl RunDir {
         checkpoint_every: usize,
         max_steps: Option<usize>,
     ) -> Result<Self, TrainerError> {
+        config.validate()?;
         let config_path = root.join("config.toml");
         if config_path.exists() {
             let saved = Config::load(&config_path)?;
