@@ -593,6 +593,13 @@ impl SawyerEnv {
         self.logic.reset_model(&mut self.sim, rand_vec)?;
         self.last_rand_vec = rand_vec.to_vec();
         let frame = self.sim.current_frame(self.logic.as_ref());
+        // `reset_model` moves model parameters (the goal site, as MetaWorld
+        // does) after its last forward pass, so the data's derived poses
+        // (`site_xpos`, ...) would still show the previous episode's goal, and
+        // frame 0 (rendered from them) would depend on what ran before on
+        // this env. The observation above is taken first, as in MetaWorld;
+        // the pass changes neither qpos nor qvel, so physics is untouched.
+        self.sim.data.forward();
         self.prev_frame = frame;
         self.needs_reset = false;
         Ok(self.assemble(frame, frame))

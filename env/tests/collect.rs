@@ -253,3 +253,146 @@ fn bad_inputs_name_the_problem() {
     ]);
     assert!(err.contains("davis:PATH"), "{err}");
 }
+
+/// Frame 0 of an episode is a function of that episode alone: an env that
+/// ran another episode before renders it exactly as a fresh one does (for
+/// every task; with distractors, so the twin, the mask and compositing are
+/// all covered).
+#[test]
+fn frame_zero_does_not_depend_on_the_previous_episode() {
+    use promptlam_env::Task;
+    use promptlam_env::distractors::DistractorSpec;
+    use promptlam_env::observed::ObservedEnv;
+    use promptlam_env::render::RenderConfig;
+    use rand::{Rng, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+
+    let render = RenderConfig {
+        width: 64,
+        height: 64,
+        ..RenderConfig::default()
+    };
+    let spec = DistractorSpec::Procedural;
+    let draws = |seed: u64| {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        move || rng.random::<f64>()
+    };
+    let mut differing = Vec::new();
+    for task in Task::ALL {
+        let mut fresh = ObservedEnv::new(task, &render, &spec, 0).unwrap();
+        fresh.reset(draws(2), 7).unwrap();
+        let expected = fresh.frames().unwrap();
+
+        let mut used = ObservedEnv::new(task, &render, &spec, 0).unwrap();
+        used.reset(draws(1), 3).unwrap();
+        used.frames().unwrap();
+        for _ in 0..3 {
+            used.step(&[0.5, -0.5, 0.5, 1.0]).unwrap();
+            used.frames().unwrap();
+        }
+        used.reset(draws(2), 7).unwrap();
+        let got = used.frames().unwrap();
+        if got != expected {
+            let px =
+                |a: &[u8], b: &[u8]| a.chunks(3).zip(b.chunks(3)).filter(|(x, y)| x != y).count();
+            differing.push(format!(
+                "{}: {} distracted, {} clean pixels differ",
+                task.name(),
+                px(&got.distracted, &expected.distracted),
+                px(&got.clean, &expected.clean)
+            ));
+        }
+    }
+    assert!(differing.is_empty(), "{differing:?}");
+}
+
+/// `collect` gives the same pixels whichever worker recorded an episode and
+/// what that worker recorded before: one worker, two workers, and a resumed
+/// run (its parts folder already holding some episodes) agree byte for byte.
+#[test]
+fn collected_frames_do_not_depend_on_workers_or_resume() {
+    let dir = scratch("workers");
+    let args = |out: &Path, workers: &str| -> Vec<String> {
+        [
+            "collect",
+            "--task",
+            "push",
+            "--episodes",
+            "4",
+            "--labeled",
+            "1",
+            "--img-size",
+            "48",
+            "--episode-steps",
+            "4",
+            "--distractors",
+            "procedural",
+            "--seed",
+            "3",
+            "--workers",
+            workers,
+            "--out",
+        ]
+        .iter()
+        .map(|s| s.to_string())
+        .chain([out.display().to_string()])
+        .collect()
+    };
+    let collect = |args: &[String]| {
+        let out = Command::new(bin()).args(args).output().unwrap();
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+    };
+    let two = dir.join("two.h5");
+    collect(&args(&two, "2"));
+    let one = dir.join("one.h5");
+    collect(&args(&one, "1"));
+
+    // A resumed run: the parts folder of an interrupted collection, holding
+    // episodes 1 and 3 and the labelled one, as `collect` writes them.
+    let resumed = dir.join("resumed.h5");
+    let parts = dir.join("resumed.h5.parts");
+    std::fs::create_dir_all(&parts).unwrap();
+    let reference = read_all(&two);
+    for (index, split, name) in [
+        (1, Split::Unlabeled, "unlabeled_00001"),
+        (3, Split::Unlabeled, "unlabeled_00003"),
+        (4, Split::Labeled, "labeled_00000"),
+    ] {
+        let file = hdf5::File::create(parts.join(format!("{name}.h5"))).unwrap();
+        assert_eq!(split == Split::Labeled, index == 4);
+        dataset::write_episode(&file, "episode", &reference[index]).unwrap();
+    }
+    let mut resume_args = args(&resumed, "1");
+    resume_args.push("--resume".into());
+    collect(&resume_args);
+
+    for (name, path) in [("--workers 1", &one), ("resumed", &resumed)] {
+        let episodes = read_all(path);
+        assert_eq!(episodes.len(), reference.len());
+        for (i, (a, b)) in episodes.iter().zip(&reference).enumerate() {
+            let frames = |obs: &[u8]| {
+                obs.chunks(48 * 48 * 3)
+                    .map(<[u8]>::to_vec)
+                    .collect::<Vec<_>>()
+            };
+            let differing: Vec<usize> = frames(&a.obs)
+                .iter()
+                .zip(frames(&b.obs))
+                .zip(frames(&a.obs_clean).iter().zip(frames(&b.obs_clean)))
+                .enumerate()
+                .filter(|(_, ((x, y), (cx, cy)))| *x != y || *cx != cy)
+                .map(|(t, _)| t)
+                .collect();
+            assert!(
+                differing.is_empty(),
+                "{name}: trajectory {i} differs from --workers 2 in frames {differing:?}"
+            );
+            assert!(a == b, "{name}: trajectory {i} differs from --workers 2");
+        }
+    }
+    std::fs::remove_dir_all(&dir).unwrap();
+}
