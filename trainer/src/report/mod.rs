@@ -14,9 +14,10 @@
 //!   of the folder's path that names an MT10 task (longest name first, so
 //!   `runs/door-open/s0` gives `door-open`), else the folder's name;
 //! - `metrics.jsonl`: one JSON object per line with `stage`, `step` and
-//!   numeric metrics; when a `(stage, step)` appears again (a resumed run
-//!   repeats the steps after its checkpoint) the last line wins, and `null`
-//!   (a non-finite value) is no point;
+//!   numeric metrics; when a `(stage, step)` appears again (folders
+//!   resumed before `--resume` dropped the lines past the checkpoint repeat
+//!   those steps) the last line wins, and `null` (a non-finite value) is no
+//!   point;
 //! - `eval.json`: a list of (or one) `{"method", "task", "seed",
 //!   "num_labeled_trajectories", "success_rate"}`; a missing `method`,
 //!   `task` or `seed` is the run's.
