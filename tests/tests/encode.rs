@@ -233,3 +233,48 @@ fn encode_survives_a_server_restart_and_feeds_the_pipeline() {
     drop(server);
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+#[test]
+fn encode_sizes_its_batches_by_the_servers_limits() {
+    let dir = std::env::temp_dir().join(format!("encode-limits-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let dinov2 = tiny_models().join("dinov2");
+    // 32 frames per request can never fit a server that admits 4 items.
+    let server = Server::start(&[
+        "--model",
+        dinov2.to_str().unwrap(),
+        "--max-queued-items",
+        "4",
+    ]);
+    assert_eq!(
+        server.get_json("/info")["limits"]["max_items_per_request"],
+        4
+    );
+    let data = dir.join("reach.h5");
+    run(Command::new(bin_path("promptlam-env"))
+        .args([
+            "collect",
+            "--task",
+            "reach",
+            "--episodes",
+            "2",
+            "--labeled",
+            "1",
+        ])
+        .args(["--img-size", "32", "--episode-steps", "10"])
+        .args(["--distractors", "none", "--seed", "3", "--out"])
+        .arg(&data));
+    // One request in flight and no retry: only requests that fit succeed.
+    let out = encode_cmd(&data, &server.base_url, 32, 1)
+        .args(["--max-attempts", "1"])
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{stderr}");
+    assert!(stderr.contains("using its limit"), "{stderr}");
+    let summary = json(&String::from_utf8_lossy(&out.stdout));
+    assert_eq!(summary["trajectories_encoded"], 3);
+    assert_eq!(summary["frames"], 3 * 11);
+    std::fs::remove_dir_all(&dir).unwrap();
+}

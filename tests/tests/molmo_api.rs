@@ -203,7 +203,7 @@ fn molmo_serves_the_fixture_vectors_through_both_apis() {
         (
             whole,
             json!({"source": "generated", "max_new_tokens": 5000}),
-            400,
+            422,
             "max_new_tokens",
         ),
     ];

@@ -133,6 +133,14 @@ pub struct ImageSize {
 #[derive(Deserialize)]
 struct Info {
     model: Option<ServedModel>,
+    /// Absent from servers older than the limits in `/info`.
+    limits: Option<ServedLimits>,
+}
+
+/// What one request to a server may hold, from `GET /info`.
+#[derive(Debug, Clone, Copy, Deserialize)]
+struct ServedLimits {
+    max_items_per_request: usize,
 }
 
 #[derive(Deserialize)]
@@ -155,6 +163,9 @@ pub struct Client {
     /// Rotates the start of the least-loaded search, so ties go round robin.
     turn: AtomicUsize,
     policy: RetryPolicy,
+    /// The fewest items any replica takes in one request, once
+    /// [`Client::model`] has read their `/info` (`usize::MAX` until then).
+    max_items: AtomicUsize,
 }
 
 /// A replica taken for one try; gives its slot back when dropped.
@@ -186,6 +197,7 @@ impl Client {
                 .collect(),
             turn: AtomicUsize::new(0),
             policy,
+            max_items: AtomicUsize::new(usize::MAX),
         })
     }
 
@@ -267,6 +279,10 @@ impl Client {
                 let body = Self::send(self.http.get(&url))?;
                 let info: Info = serde_json::from_str(&body)
                     .map_err(|e| Failure::Fatal(format!("GET /info: {e}")))?;
+                if let Some(limits) = info.limits {
+                    self.max_items
+                        .fetch_min(limits.max_items_per_request.max(1), Ordering::SeqCst);
+                }
                 info.model.ok_or_else(|| {
                     Failure::Fatal("no model is loaded (start embed-server with --model)".into())
                 })
@@ -285,6 +301,13 @@ impl Client {
             }
         }
         first.map(|(_, m)| m).ok_or(ClientError::NoServer)
+    }
+
+    /// The most items every replica takes in one request, as their `/info`
+    /// said when [`Client::model`] read it; `None` before that or when the
+    /// servers do not say.
+    pub fn max_items_per_request(&self) -> Option<usize> {
+        Some(self.max_items.load(Ordering::SeqCst)).filter(|&n| n != usize::MAX)
     }
 
     /// `POST /v1/embed` with a prepared JSON `body` of `items` items; the

@@ -474,6 +474,18 @@ pub fn encode(
             "--batch-size and --concurrency must be at least 1".into(),
         ));
     }
+    // A request larger than a server admits at once can never succeed.
+    let batch_size = match client.max_items_per_request() {
+        Some(limit) if limit < options.batch_size => {
+            tracing::warn!(
+                requested = options.batch_size,
+                limit,
+                "--batch-size is more than the server takes in one request; using its limit"
+            );
+            limit
+        }
+        _ => options.batch_size,
+    };
     let err = data_err(path);
     let h5 = |e: hdf5::Error| err(e.to_string());
     let started = Instant::now();
@@ -547,11 +559,11 @@ pub fn encode(
                 },
             );
             let frames = Arc::new(frames);
-            for offset in (0..rows).step_by(options.batch_size) {
+            for offset in (0..rows).step_by(batch_size) {
                 let job = Job {
                     traj,
                     offset,
-                    count: options.batch_size.min(rows - offset),
+                    count: batch_size.min(rows - offset),
                     frames: frames.clone(),
                     height,
                     width,
