@@ -92,6 +92,9 @@ pub struct Metrics {
     /// started because their request had failed, gone or passed its deadline.
     items_preprocessed: AtomicU64,
     items_abandoned: AtomicU64,
+    /// Items run through the model, by pass (`forward`, `generate`): with
+    /// several outputs per request an item still costs one of each.
+    passes: Mutex<BTreeMap<&'static str, u64>>,
 }
 
 impl Default for Metrics {
@@ -105,6 +108,7 @@ impl Default for Metrics {
             items: AtomicU64::new(0),
             items_preprocessed: AtomicU64::new(0),
             items_abandoned: AtomicU64::new(0),
+            passes: Mutex::default(),
         }
     }
 }
@@ -131,6 +135,12 @@ impl Metrics {
 
     pub fn record_preprocessed(&self) {
         self.items_preprocessed.fetch_add(1, Relaxed);
+    }
+
+    pub fn record_passes(&self, kind: &'static str, items: usize) {
+        if let Ok(mut map) = self.passes.lock() {
+            *map.entry(kind).or_default() += items as u64;
+        }
     }
 
     pub fn record_abandoned(&self) {
@@ -194,6 +204,15 @@ impl Metrics {
             "embed_server_items_abandoned_total {}",
             self.items_abandoned.load(Relaxed)
         );
+        out.push_str(
+            "# HELP embed_server_item_passes_total Items run through the model, by pass.\n",
+        );
+        out.push_str("# TYPE embed_server_item_passes_total counter\n");
+        if let Ok(map) = self.passes.lock() {
+            for (kind, n) in map.iter() {
+                let _ = writeln!(out, "embed_server_item_passes_total{{pass=\"{kind}\"}} {n}");
+            }
+        }
         out
     }
 }

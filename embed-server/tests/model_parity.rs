@@ -16,7 +16,13 @@ use std::process::Command;
 use std::sync::OnceLock;
 
 use candle_core::{DType, Device, IndexOp, Tensor};
-use embed_server::models::{self, EmbedModel, ModelError, TextPadding};
+use embed_server::models::clip::Clip;
+use embed_server::models::dinov2::Dinov2;
+use embed_server::models::siglip::Siglip;
+use embed_server::models::towers::{Model, Towers};
+use embed_server::models::{
+    self, EmbedModel, ModelError, ModelInfo, Taps, TextBatch, TextPadding, Tower,
+};
 use embed_server::preprocess::{self, Filter};
 use image::{DynamicImage, GrayImage, ImageFormat, Rgb, RgbImage, Rgba, RgbaImage};
 
@@ -202,14 +208,70 @@ fn assert_close(got: &Tensor, want: &Tensor, tol: f32, what: &str) -> f32 {
     diff
 }
 
-fn load(name: &str) -> Box<dyn EmbedModel> {
-    models::load(&fixture().models.join(name), &Device::Cpu, DType::F32)
-        .unwrap_or_else(|e| panic!("loading {name}: {e}"))
+/// The image-encoder adapter's tower hooks, boxed so that one test covers
+/// every family.
+trait Encoder {
+    fn info(&self) -> &ModelInfo;
+    fn preprocess(&self, image: &DynamicImage) -> models::Result<Tensor>;
+    fn vision_hidden_states(&self, pixels: &Tensor) -> models::Result<Vec<Tensor>>;
+    fn tokenize(&self, prompts: &[&str]) -> models::Result<TextBatch>;
+    fn text_hidden_states(&self, ids: &Tensor, mask: &Tensor) -> models::Result<Vec<Tensor>>;
+    /// The served path: `prepare` + `forward` with `taps`.
+    fn served(&self, image: &DynamicImage, taps: &Taps) -> models::Result<Vec<Tensor>>;
+}
+
+impl<T: Towers> Encoder for Model<T> {
+    fn info(&self) -> &ModelInfo {
+        EmbedModel::info(self)
+    }
+    fn preprocess(&self, image: &DynamicImage) -> models::Result<Tensor> {
+        Model::preprocess(self, image)
+    }
+    fn vision_hidden_states(&self, pixels: &Tensor) -> models::Result<Vec<Tensor>> {
+        Model::vision_hidden_states(self, pixels)
+    }
+    fn tokenize(&self, prompts: &[&str]) -> models::Result<TextBatch> {
+        Model::tokenize(self, prompts)
+    }
+    fn text_hidden_states(&self, ids: &Tensor, mask: &Tensor) -> models::Result<Vec<Tensor>> {
+        Model::text_hidden_states(self, ids, mask)
+    }
+    fn served(&self, image: &DynamicImage, taps: &Taps) -> models::Result<Vec<Tensor>> {
+        let item = self.prepare(Some(image), None)?;
+        assert_eq!(item.tower, Tower::Vision);
+        Ok(self.forward(item.tower, &[&item.input], taps)?.layers)
+    }
+}
+
+fn load_as(name: &str, dtype: DType) -> Box<dyn Encoder> {
+    let dir = fixture().models.join(name);
+    let config: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("config.json")).unwrap()).unwrap();
+    let device = Device::Cpu;
+    let model_type = config["model_type"].as_str().unwrap_or_default();
+    // The registry takes the same path.
+    let served = models::load(&dir, &device, dtype).unwrap_or_else(|e| panic!("{name}: {e}"));
+    assert_eq!(served.info().model_type, model_type);
+    let loaded: models::Result<Box<dyn Encoder>> = match model_type {
+        "clip" | "clip_vision_model" => {
+            Clip::load(&dir, &config, &device, dtype).map(|m| Box::new(m) as _)
+        }
+        "siglip" | "siglip_vision_model" => {
+            Siglip::load(&dir, &config, &device, dtype).map(|m| Box::new(m) as _)
+        }
+        "dinov2" => Dinov2::load(&dir, &config, &device, dtype).map(|m| Box::new(m) as _),
+        other => panic!("{name}: not an image encoder: {other}"),
+    };
+    loaded.unwrap_or_else(|e| panic!("loading {name}: {e}"))
+}
+
+fn load(name: &str) -> Box<dyn Encoder> {
+    load_as(name, DType::F32)
 }
 
 /// Pixel values and every vision hidden state against transformers, and a
 /// batch of three against three singles. Returns the largest differences.
-fn check_vision(name: &str, model: &dyn EmbedModel, refs: &HashMap<String, Tensor>) {
+fn check_vision(name: &str, model: &dyn Encoder, refs: &HashMap<String, Tensor>) {
     let info = model.info();
     let images = &fixture().images;
     let pixels: Vec<Tensor> = images
@@ -268,6 +330,25 @@ fn check_vision(name: &str, model: &dyn EmbedModel, refs: &HashMap<String, Tenso
             batch_worst = batch_worst.max(d);
         }
     }
+    // The served path with taps keeps exactly the tapped entries, equal to
+    // the whole tuple's.
+    let n = states.len();
+    let alone = model
+        .vision_hidden_states(&pixels[0].unsqueeze(0).unwrap())
+        .unwrap();
+    for taps in [vec![n - 1], vec![0, n - 2], vec![1, n - 1]] {
+        let got = model.served(&images[0], &Taps::new(taps.clone())).unwrap();
+        assert_eq!(got.len(), taps.len(), "{name} {taps:?}");
+        for (t, g) in taps.iter().zip(&got) {
+            let d = assert_close(
+                g,
+                &alone[*t],
+                BATCH_TOL,
+                &format!("{name} tapped state {t} of {taps:?}"),
+            );
+            assert_eq!(d, 0.0, "{name}: a tapped state is the same computation");
+        }
+    }
     eprintln!(
         "{name:14} vision: pixel_values {px_diff:.2e}, hidden states (max over {} layers) {worst:.2e}, batch-vs-single {batch_worst:.2e}",
         states.len()
@@ -276,7 +357,7 @@ fn check_vision(name: &str, model: &dyn EmbedModel, refs: &HashMap<String, Tenso
 
 /// Token ids, masks and every text hidden state against transformers, and
 /// a batch of three prompts against three singles (on the real tokens).
-fn check_text(name: &str, model: &dyn EmbedModel, refs: &HashMap<String, Tensor>) {
+fn check_text(name: &str, model: &dyn Encoder, refs: &HashMap<String, Tensor>) {
     let info = model.info();
     let text = info.text.as_ref().expect("text tower info");
     let batch = model.tokenize(PROMPTS).unwrap();
@@ -484,7 +565,7 @@ fn half_precision_stays_close() {
     // states of magnitude ~1.5 (measured: up to 0.08 and 0.011).
     for (dtype, tol) in [(DType::BF16, 0.25), (DType::F16, 0.05)] {
         for name in ["clip", "siglip", "dinov2", "dinov2_swiglu"] {
-            let model = models::load(&fixture().models.join(name), &Device::Cpu, dtype).unwrap();
+            let model = load_as(name, dtype);
             let refs = reference(name);
             let pixels: Vec<Tensor> = fixture()
                 .images

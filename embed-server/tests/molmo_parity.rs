@@ -16,6 +16,7 @@ use std::sync::OnceLock;
 
 use candle_core::{DType, Device, IndexOp, Tensor};
 use embed_server::models::molmo::{Molmo, MolmoInputs, MolmoProcessor, ProcessorConfig};
+use embed_server::models::{Answer, ModelError, Taps};
 use embed_server::pooling::{Reduce, pool};
 
 const TOL: f32 = 1e-4;
@@ -434,6 +435,58 @@ fn batches_equal_single_runs() {
         }
     }
     println!("mixed batch vs single: max |diff| {max:e}");
+
+    // Batched greedy answers: the same token ids as one by one, hidden states
+    // within 1e-5, rows of different lengths and limits leaving the batch at
+    // their own step; a row whose request gave up is dropped, the rest go on.
+    let limits = [8usize, 3, 6];
+    let yes = || true;
+    let no = || false;
+    let answers: Vec<Answer<'_, MolmoInputs>> = items
+        .iter()
+        .zip(limits)
+        .map(|(input, max_new_tokens)| Answer {
+            input,
+            max_new_tokens,
+            keep_going: &yes,
+        })
+        .collect();
+    let taps = Taps::all(m.num_hidden_states());
+    let batched = m.generate_batch(&answers, &taps).unwrap();
+    let mut max = 0f32;
+    for ((item, limit), got) in items.iter().zip(limits).zip(&batched) {
+        let got = got.as_ref().unwrap();
+        let alone = m.generate(item, limit, &|| true).unwrap();
+        assert_eq!(got.token_ids, alone.token_ids, "token ids");
+        assert!(got.token_ids.len() <= limit);
+        for (g, a) in got.hidden_states.iter().zip(&alone.hidden_states) {
+            max = max.max(close("batched answer", g, a, 1e-5, 1e-5));
+        }
+        max = max.max(close(
+            "batched logits",
+            &got.logits,
+            &alone.logits,
+            1e-5,
+            1e-5,
+        ));
+    }
+    println!("batched generation vs single: max |diff| {max:e}");
+    let mut answers = answers;
+    answers[1].keep_going = &no;
+    let dropped = m.generate_batch(&answers, &Taps::new([1])).unwrap();
+    assert!(matches!(dropped[1], Err(ModelError::Cancelled)));
+    for r in [0, 2] {
+        let got = dropped[r].as_ref().unwrap();
+        assert_eq!(got.token_ids, batched[r].as_ref().unwrap().token_ids);
+        assert_eq!(got.hidden_states.len(), 1, "only the tapped state");
+        close(
+            "tapped answer",
+            &got.hidden_states[0],
+            &batched[r].as_ref().unwrap().hidden_states[1],
+            1e-5,
+            1e-5,
+        );
+    }
 }
 
 #[test]

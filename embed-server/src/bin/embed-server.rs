@@ -9,7 +9,6 @@ use anyhow::Context;
 use candle_core::{DType, Device};
 use clap::Parser;
 use embed_server::metrics::Metrics;
-use embed_server::models::EmbedModel;
 use embed_server::queue::BatchLimits;
 use embed_server::serve::{Drained, ServeOptions, serve};
 use embed_server::service::{EmbeddingService, ServiceLimits};
@@ -83,39 +82,6 @@ fn device(name: &str) -> anyhow::Result<Device> {
     }
 }
 
-/// The prompt the warm-up gives promptable models: the paper's best, filled
-/// with a MetaWorld object.
-const WARMUP_PROMPT: &str =
-    "Do not describe background features. Focus on the robot arm and the drawer.";
-
-/// Runs `batch` copies of a synthetic item (a grey image of the model's input
-/// size, with [`WARMUP_PROMPT`] for promptable models) through the same
-/// `prepare` + `forward` path requests take, so the first request does not
-/// pay for allocator and kernel set-up, and fails when the output is not
-/// finite (f16 overflow).
-fn warm_up(model: &dyn EmbedModel, batch: usize) -> anyhow::Result<()> {
-    let info = model.info();
-    let image = image::DynamicImage::ImageRgb8(image::RgbImage::from_pixel(
-        info.image_size.width as u32,
-        info.image_size.height as u32,
-        image::Rgb([128, 128, 128]),
-    ));
-    let prompt = info.promptable.then_some(WARMUP_PROMPT);
-    let item = model.prepare(Some(&image), prompt)?;
-    let hidden = model.forward(&vec![&item; batch])?;
-    let finite = match hidden.layers.last() {
-        Some(last) => last
-            .to_dtype(DType::F32)
-            .and_then(|t| t.abs())
-            .and_then(|t| t.max_all())
-            .and_then(|t| t.to_scalar::<f32>())?
-            .is_finite(),
-        None => false,
-    };
-    anyhow::ensure!(finite, "the model gives NaN or infinity");
-    Ok(())
-}
-
 /// Loads the model, warms it up at the largest batch, and starts the service.
 fn start_service(
     args: &Args,
@@ -137,7 +103,7 @@ fn start_service(
         .with_context(|| format!("loading the model in {}", source.dir.display()))?;
     let info = model.info().clone();
     let started = std::time::Instant::now();
-    warm_up(model.as_ref(), args.max_batch_size.max(1)).with_context(|| {
+    model.warm_up(args.max_batch_size.max(1)).with_context(|| {
         format!(
             "warm-up forward at the largest batch (--dtype {}; try --dtype f32 if it gives NaN)",
             args.dtype

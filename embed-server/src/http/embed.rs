@@ -7,22 +7,18 @@ use axum::response::{IntoResponse, Response};
 use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 
+use super::options::{PoolingOptions, WithOptions};
 use super::output::{
-    EmbeddingValue, Encoding, OutputDtype, body_error, encode, json_content_type, read_json,
+    EmbeddingValue, Encoding, OutputDtype, body_error, encode_item, json_content_type, read_json,
     respond,
 };
 use super::{ApiError, EmbeddingErrors, ErrorKind};
 use crate::ServerState;
 use crate::images::decode_base64_field;
-use crate::pooling::{Reduce, Source};
-use crate::service::{EmbedOptions, EmbeddingService, ItemInput};
+use crate::service::{EmbeddingService, ItemInput};
 
 /// Most items one request may carry.
 pub const MAX_ITEMS_PER_REQUEST: usize = 256;
-
-fn default_layer() -> i64 {
-    -2
-}
 
 /// One image, one prompt, or (promptable models) both.
 #[derive(Debug, Deserialize, ToSchema)]
@@ -37,28 +33,12 @@ pub struct EmbedItem {
     pub prompt: Option<String>,
 }
 
-/// The pooling options, shared by JSON and multipart requests.
+/// A `/v1/embed` JSON body, besides the pooling options.
 #[derive(Debug, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct EmbedRequest {
     #[schema(min_items = 1, max_items = 256)]
     pub items: Vec<EmbedItem>,
-    /// Index into the `hidden_states` tuple (0 = embeddings, negative from
-    /// the end).
-    #[serde(default = "default_layer")]
-    #[schema(default = -2)]
-    pub layer: i64,
-    #[serde(default)]
-    pub source: Source,
-    #[serde(default)]
-    pub reduce: Reduce,
-    /// Most answer tokens for `source=generated` (greedy, stops after EOS);
-    /// default 32.
-    #[schema(minimum = 1, default = 32)]
-    pub max_new_tokens: Option<usize>,
-    /// L2-normalise each vector.
-    #[serde(default)]
-    pub normalize: bool,
     #[serde(default)]
     pub encoding: Encoding,
     /// The element type of base64 vectors.
@@ -66,9 +46,12 @@ pub struct EmbedRequest {
     pub dtype: OutputDtype,
 }
 
+/// The whole JSON body of `/v1/embed`.
+pub type EmbedBody = WithOptions<EmbedRequest>;
+
 /// The `multipart/form-data` form of a request: repeat `image` (a file part)
 /// per item; `prompt` and `id` parts, when given, pair up with the images in
-/// order; the options are text parts.
+/// order; the options are text parts (`outputs` as a JSON array).
 #[derive(ToSchema)]
 #[allow(dead_code)] // Only describes the form for the OpenAPI document.
 pub struct EmbedForm {
@@ -76,23 +59,29 @@ pub struct EmbedForm {
     image: Vec<Vec<u8>>,
     prompt: Option<Vec<String>>,
     id: Option<Vec<String>>,
-    layer: Option<i64>,
-    source: Option<Source>,
-    reduce: Option<Reduce>,
-    max_new_tokens: Option<usize>,
-    normalize: Option<bool>,
     encoding: Option<Encoding>,
     dtype: Option<OutputDtype>,
 }
+
+/// The whole multipart form of `/v1/embed`: [`EmbedForm`] and the options.
+pub type EmbedFormBody = WithOptions<EmbedForm>;
 
 #[derive(Debug, Serialize, Deserialize, ToSchema)]
 pub struct EmbedData {
     pub id: Option<String>,
     /// The item's position in the request.
     pub index: usize,
-    pub embedding: EmbeddingValue,
-    /// Positions pooled over.
+    /// The vector (without `outputs`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub embedding: Option<EmbeddingValue>,
+    /// One vector per entry of `outputs`, in order (with `outputs`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub embeddings: Option<Vec<EmbeddingValue>>,
+    /// Positions pooled over (by the first output).
     pub n_tokens: usize,
+    /// Positions pooled over by each output (with `outputs`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub n_tokens_per_output: Option<Vec<usize>>,
 }
 
 #[derive(Debug, Serialize, Deserialize, ToSchema)]
@@ -109,7 +98,7 @@ pub struct Usage {
 pub struct EmbedResponse {
     pub model: String,
     pub revision: Option<String>,
-    /// The requested layer, as given.
+    /// The requested layer, as given (the first output's with `outputs`).
     pub layer: i64,
     /// Length of every vector.
     pub hidden_size: usize,
@@ -148,16 +137,6 @@ fn check_items(n: usize) -> Result<(), ApiError> {
 }
 
 impl EmbedRequest {
-    fn options(&self) -> EmbedOptions {
-        EmbedOptions {
-            layer: self.layer,
-            source: self.source,
-            reduce: self.reduce,
-            normalize: self.normalize,
-            max_new_tokens: self.max_new_tokens,
-        }
-    }
-
     /// Decodes the JSON images; every failure names its item.
     fn inputs(&mut self) -> Result<(Vec<ItemInput>, Vec<Option<String>>), ApiError> {
         check_items(self.items.len())?;
@@ -192,7 +171,14 @@ impl EmbedRequest {
 /// the raw image bytes.
 async fn read_multipart(
     mut form: Multipart,
-) -> Result<(EmbedRequest, Vec<ItemInput>, Vec<Option<String>>), ApiError> {
+) -> Result<
+    (
+        WithOptions<EmbedRequest>,
+        Vec<ItemInput>,
+        Vec<Option<String>>,
+    ),
+    ApiError,
+> {
     let bad = |m: String, param: &str| {
         ApiError::new(ErrorKind::InvalidRequest, m).with_param(param.to_string())
     };
@@ -204,26 +190,32 @@ async fn read_multipart(
         let name = field.name().unwrap_or_default().to_string();
         match name.as_str() {
             "image" => images.push(field.bytes().await.map_err(|e| body_error(&e))?.to_vec()),
-            "prompt" | "id" | "layer" | "source" | "reduce" | "max_new_tokens" | "normalize"
-            | "encoding" | "dtype" => {
+            name if name == "prompt"
+                || name == "id"
+                || name == "encoding"
+                || name == "dtype"
+                || PoolingOptions::FIELDS.contains(&name) =>
+            {
                 let text = field.text().await.map_err(|e| body_error(&e))?;
-                match name.as_str() {
+                match name {
                     "prompt" => prompts.push(text),
                     "id" => ids.push(text),
                     _ => {
-                        // Numbers and booleans as JSON, anything else as a string.
+                        // Numbers, booleans and `outputs` as JSON, anything
+                        // else as a string.
                         let value = serde_json::from_str::<serde_json::Value>(&text)
                             .ok()
-                            .filter(|v| v.is_number() || v.is_boolean())
+                            .filter(|v| v.is_number() || v.is_boolean() || name == "outputs")
                             .unwrap_or(serde_json::Value::String(text));
-                        options.insert(name, value);
+                        options.insert(name.to_string(), value);
                     }
                 }
             }
             other => {
                 return Err(bad(
                     format!(
-                        "unknown form part `{other}`; expected image, prompt, id or an option (layer, source, reduce, max_new_tokens, normalize, encoding, dtype)"
+                        "unknown form part `{other}`; expected image, prompt, id, encoding, dtype or an option ({})",
+                        PoolingOptions::FIELDS.join(", ")
                     ),
                     other,
                 ));
@@ -252,7 +244,7 @@ async fn read_multipart(
         ));
     }
     options.insert("items".into(), serde_json::Value::Array(Vec::new()));
-    let request: EmbedRequest = serde_json::from_value(serde_json::Value::Object(options))
+    let request = WithOptions::<EmbedRequest>::from_object(options)
         .map_err(|e| ApiError::new(ErrorKind::InvalidRequest, format!("invalid form: {e}")))?;
     let mut images = images.into_iter().map(Some);
     let mut prompts = prompts.into_iter().map(Some);
@@ -273,8 +265,8 @@ async fn read_multipart(
     path = "/v1/embed",
     tag = "embeddings",
     request_body(content(
-        (EmbedRequest = "application/json"),
-        (EmbedForm = "multipart/form-data")
+        (EmbedBody = "application/json"),
+        (EmbedFormBody = "multipart/form-data")
     )),
     responses(
         (status = 200, description = "One vector per item, in item order", body = EmbedResponse,
@@ -304,39 +296,58 @@ async fn embed_inner(
             .map_err(|e| body_error(&e))?;
         read_multipart(form).await?
     } else {
-        let mut parsed: EmbedRequest = read_json(request, state).await?;
-        let (inputs, ids) = parsed.inputs()?;
+        let mut parsed: WithOptions<EmbedRequest> = read_json(request, state).await?;
+        let (inputs, ids) = parsed.request.inputs()?;
         (parsed, inputs, ids)
     };
     let service = service(state)?;
-    let output = service.embed(inputs, request.options()).await?;
+    let options = request.options.to_service()?;
+    let output = service.embed(inputs, options).await?;
     let mut usage = Usage {
-        items: output.embeddings.len(),
+        items: output.items.len(),
         image_tokens: 0,
         prompt_tokens: 0,
     };
     let mut data = Vec::with_capacity(ids.len());
-    for (index, (id, e)) in ids.into_iter().zip(output.embeddings).enumerate() {
-        match e.tower {
-            crate::models::Tower::Vision => usage.image_tokens += e.n_tokens,
+    for (index, (id, item)) in ids.into_iter().zip(output.items).enumerate() {
+        let encoded = encode_item(
+            item,
+            request.options.listed(),
+            request.request.encoding,
+            request.request.dtype,
+        )?;
+        match encoded.tower {
+            crate::models::Tower::Vision => usage.image_tokens += encoded.n_tokens,
             crate::models::Tower::Text | crate::models::Tower::Language => {
-                usage.prompt_tokens += e.n_tokens
+                usage.prompt_tokens += encoded.n_tokens
             }
         }
         data.push(EmbedData {
             id,
             index,
-            embedding: encode(e.vector, request.encoding, request.dtype)?,
-            n_tokens: e.n_tokens,
+            embedding: encoded.embedding,
+            embeddings: encoded.embeddings,
+            n_tokens: encoded.n_tokens,
+            n_tokens_per_output: encoded.n_tokens_per_output,
         });
     }
     let response = EmbedResponse {
         model: service.model_name().to_string(),
         revision: service.revision().map(str::to_string),
-        layer: request.layer,
+        layer: first_layer(&request.options),
         hidden_size: output.hidden_size,
         data,
         usage,
     };
     Ok((Json(response).into_response(), output.timings))
+}
+
+/// The layer the response reports: the single output's, or the first of
+/// `outputs`.
+fn first_layer(options: &PoolingOptions) -> i64 {
+    options
+        .outputs
+        .as_ref()
+        .and_then(|o| o.first())
+        .map_or(options.layer(), |o| o.layer)
 }

@@ -6,11 +6,13 @@ mod error;
 mod guard;
 mod health;
 mod openai;
+mod options;
 mod output;
 
 pub use embed::{EmbedData, EmbedResponse, MAX_ITEMS_PER_REQUEST};
 pub use error::{ApiError, EmbeddingErrors, ErrorEnvelope, ErrorKind};
 pub use guard::{CLIENT_CLOSED, MAX_HEADER_BYTES, MAX_HEADERS, MAX_URI_BYTES};
+pub use options::{DEFAULT_LAYER, Output, PoolingOptions, WithOptions};
 
 use axum::Router;
 use axum::extract::DefaultBodyLimit;

@@ -4,8 +4,9 @@
 //! `input` (a string or list of strings; each an image data URI or a text)
 //! gives one item per entry; `messages` (a vLLM-style chat with `image_url`
 //! and `text` parts) gives one item: its image with its text as the prompt.
-//! Our pooling options (`layer`, `source`, `reduce`, `normalize`) may be
-//! added to the body (`extra_body` in the OpenAI Python client).
+//! Our pooling options (`layer`, `source`, `reduce`, `normalize`, or several
+//! representations as `outputs`) may be added to the body (`extra_body` in
+//! the OpenAI Python client).
 
 use axum::Json;
 use axum::extract::{Request, State};
@@ -14,12 +15,12 @@ use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 
 use super::embed::{MAX_ITEMS_PER_REQUEST, service};
-use super::output::{EmbeddingValue, Encoding, OutputDtype, encode, read_json, respond};
+use super::options::WithOptions;
+use super::output::{EmbeddingValue, Encoding, OutputDtype, encode_item, read_json, respond};
 use super::{ApiError, EmbeddingErrors, ErrorEnvelope, ErrorKind};
 use crate::ServerState;
 use crate::images::decode_base64_field;
-use crate::pooling::{Reduce, Source};
-use crate::service::{EmbedOptions, ItemInput, Timings};
+use crate::service::{ItemInput, Timings};
 
 /// A string or a list of strings.
 #[derive(Debug, Deserialize, ToSchema)]
@@ -65,10 +66,6 @@ pub enum EncodingFormat {
     Base64,
 }
 
-fn default_layer() -> i64 {
-    -2
-}
-
 #[derive(Debug, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct EmbeddingsRequest {
@@ -82,26 +79,22 @@ pub struct EmbeddingsRequest {
     pub dimensions: Option<usize>,
     /// The end user, for the logs.
     pub user: Option<String>,
-    #[serde(default = "default_layer")]
-    #[schema(default = -2)]
-    pub layer: i64,
-    #[serde(default)]
-    pub source: Source,
-    #[serde(default)]
-    pub reduce: Reduce,
-    /// Most answer tokens for `source=generated`; default 32.
-    #[schema(minimum = 1, default = 32)]
-    pub max_new_tokens: Option<usize>,
-    #[serde(default)]
-    pub normalize: bool,
 }
+
+/// The whole JSON body of `/v1/embeddings`.
+pub type EmbeddingsBody = WithOptions<EmbeddingsRequest>;
 
 #[derive(Debug, Serialize, Deserialize, ToSchema)]
 pub struct EmbeddingObject {
     /// Always `embedding`.
     pub object: String,
     pub index: usize,
-    pub embedding: EmbeddingValue,
+    /// The vector (without `outputs`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub embedding: Option<EmbeddingValue>,
+    /// One vector per entry of `outputs`, in order (with `outputs`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub embeddings: Option<Vec<EmbeddingValue>>,
 }
 
 #[derive(Debug, Serialize, Deserialize, ToSchema)]
@@ -256,7 +249,7 @@ impl EmbeddingsRequest {
     post,
     path = "/v1/embeddings",
     tag = "openai",
-    request_body(content = EmbeddingsRequest, content_type = "application/json"),
+    request_body(content = EmbeddingsBody, content_type = "application/json"),
     responses(
         (status = 200, description = "One vector per input, or one for `messages`", body = EmbeddingsResponse),
         EmbeddingErrors,
@@ -272,7 +265,10 @@ async fn embeddings_inner(
     state: &ServerState,
     request: Request,
 ) -> Result<(Response, Timings), ApiError> {
-    let mut request: EmbeddingsRequest = read_json(request, state).await?;
+    let WithOptions {
+        mut request,
+        options: pooling,
+    } = read_json::<WithOptions<EmbeddingsRequest>>(request, state).await?;
     let service = service(state)?;
     if let Some(model) = &request.model
         && model != service.model_name()
@@ -290,14 +286,7 @@ async fn embeddings_inner(
         tracing::debug!(user, "embeddings request");
     }
     let items = request.items()?;
-    let options = EmbedOptions {
-        layer: request.layer,
-        source: request.source,
-        reduce: request.reduce,
-        normalize: request.normalize,
-        max_new_tokens: request.max_new_tokens,
-    };
-    let output = service.embed(items, options).await?;
+    let output = service.embed(items, pooling.to_service()?).await?;
     if let Some(d) = request.dimensions
         && d != output.hidden_size
     {
@@ -314,16 +303,19 @@ async fn embeddings_inner(
         EncodingFormat::Float => Encoding::Float,
         EncodingFormat::Base64 => Encoding::Base64,
     };
-    let tokens = output.embeddings.iter().map(|e| e.n_tokens).sum();
+    let mut tokens = 0;
     let data = output
-        .embeddings
+        .items
         .into_iter()
         .enumerate()
-        .map(|(index, e)| {
+        .map(|(index, item)| {
+            let encoded = encode_item(item, pooling.listed(), encoding, OutputDtype::F32)?;
+            tokens += encoded.n_tokens;
             Ok(EmbeddingObject {
                 object: "embedding".into(),
                 index,
-                embedding: encode(e.vector, encoding, OutputDtype::F32)?,
+                embedding: encoded.embedding,
+                embeddings: encoded.embeddings,
             })
         })
         .collect::<Result<_, ApiError>>()?;

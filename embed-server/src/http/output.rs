@@ -12,8 +12,9 @@ use utoipa::ToSchema;
 
 use super::{ApiError, ErrorKind};
 use crate::ServerState;
+use crate::models::Tower;
 use crate::serve::BodyTimedOut;
-use crate::service::Timings;
+use crate::service::{Embedding, Timings};
 
 /// How vectors are written in the response.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize, Serialize, ToSchema)]
@@ -66,6 +67,54 @@ pub fn encode(
                 .with_param("dtype"));
             }
             EmbeddingValue::Base64(b64(halves.iter().flat_map(|h| h.to_le_bytes()).collect()))
+        }
+    })
+}
+
+/// One item's vectors as a response writes them.
+pub struct EncodedItem {
+    /// The single output's vector (without `outputs`).
+    pub embedding: Option<EmbeddingValue>,
+    /// Every output's vector (with `outputs`).
+    pub embeddings: Option<Vec<EmbeddingValue>>,
+    /// Positions pooled over by the first output.
+    pub n_tokens: usize,
+    pub n_tokens_per_output: Option<Vec<usize>>,
+    pub tower: Tower,
+}
+
+/// Encodes one item's embeddings: one vector, or a list when the request
+/// gave `outputs` (`listed`).
+pub fn encode_item(
+    item: Vec<Embedding>,
+    listed: bool,
+    encoding: Encoding,
+    dtype: OutputDtype,
+) -> Result<EncodedItem, ApiError> {
+    let first = item
+        .first()
+        .ok_or_else(|| ApiError::new(ErrorKind::Internal, "an item came back without vectors"))?;
+    let (n_tokens, tower) = (first.n_tokens, first.tower);
+    let counts: Vec<usize> = item.iter().map(|e| e.n_tokens).collect();
+    let mut vectors = item
+        .into_iter()
+        .map(|e| encode(e.vector, encoding, dtype))
+        .collect::<Result<Vec<_>, _>>()?;
+    Ok(if listed {
+        EncodedItem {
+            embedding: None,
+            embeddings: Some(vectors),
+            n_tokens,
+            n_tokens_per_output: Some(counts),
+            tower,
+        }
+    } else {
+        EncodedItem {
+            embedding: vectors.pop(),
+            embeddings: None,
+            n_tokens,
+            n_tokens_per_output: None,
+            tower,
         }
     })
 }

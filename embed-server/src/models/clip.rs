@@ -15,9 +15,9 @@ use candle_core::{Module, Tensor};
 use candle_nn::{LayerNorm, VarBuilder};
 
 use super::Activation;
-use super::TextPadding;
 use super::layers::{EncoderLayer, PatchEmbed, load_encoder, run_encoder};
 use super::towers::{DualTower, Family, Model, TextConfig, VisionConfig, VisionTower};
+use super::{Taps, TextPadding};
 use crate::preprocess::ProcessorKind;
 
 /// The CLIP family's marker for [`DualTower`].
@@ -107,7 +107,7 @@ impl VisionTower<ClipFamily> for Tower {
         })
     }
 
-    fn forward(&self, pixels: &Tensor) -> candle_core::Result<Vec<Tensor>> {
+    fn forward(&self, pixels: &Tensor, taps: &Taps) -> candle_core::Result<Vec<Tensor>> {
         let patches = self.patch_embedding.forward(pixels)?;
         let (b, _, d) = patches.dims3()?;
         let cls = self
@@ -116,7 +116,7 @@ impl VisionTower<ClipFamily> for Tower {
             .broadcast_as((b, 1, d))?;
         let x = Tensor::cat(&[&cls, &patches], 1)?.broadcast_add(&self.position_embedding)?;
         let x = self.pre_layrnorm.forward(&x)?;
-        run_encoder(&self.layers, x, None)
+        run_encoder(&self.layers, x, None, taps)
     }
 }
 

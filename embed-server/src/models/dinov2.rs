@@ -25,7 +25,9 @@ use serde::Deserialize;
 
 use super::layers::{Activation, Attention, PatchEmbed};
 use super::towers::{Model, Towers};
-use super::{ModelError, ModelInfo, Result, load_processor, load_weights, parse_config};
+use super::{
+    ModelError, ModelInfo, Result, Taps, load_processor, load_weights, parse_config, run_tapped,
+};
 use crate::preprocess::ProcessorKind;
 
 /// An `int` or an `[h, w]` pair, as transformers allows for sizes.
@@ -341,18 +343,12 @@ impl Dinov2 {
 }
 
 impl Towers for Backbone {
-    fn vision(&self, px: &Tensor) -> candle_core::Result<Vec<Tensor>> {
+    fn vision(&self, px: &Tensor, taps: &Taps) -> candle_core::Result<Vec<Tensor>> {
         let patches = self.patch_embeddings.forward(px)?;
         let (b, _, d) = patches.dims3()?;
         let cls = self.cls_token.broadcast_as((b, 1, d))?;
         let x = Tensor::cat(&[&cls, &patches], 1)?.broadcast_add(&self.position_embeddings)?;
-        let mut states = Vec::with_capacity(self.layers.len() + 1);
-        states.push(x);
-        for layer in &self.layers {
-            let next = layer.forward(&states[states.len() - 1])?;
-            states.push(next);
-        }
-        Ok(states)
+        run_tapped(&self.layers, x, taps, |layer, x| layer.forward(x))
     }
 }
 

@@ -6,6 +6,8 @@ use candle_core::{DType, Module, Tensor};
 use candle_nn::{LayerNorm, Linear, VarBuilder};
 use serde::Deserialize;
 
+use super::{Taps, run_tapped};
+
 /// HF's `hidden_act` names (`ACT2FN`) for the activations these families use.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
 pub enum Activation {
@@ -172,14 +174,9 @@ pub(crate) fn run_encoder(
     layers: &[EncoderLayer],
     first: Tensor,
     mask: Option<&Tensor>,
+    taps: &Taps,
 ) -> candle_core::Result<Vec<Tensor>> {
-    let mut states = Vec::with_capacity(layers.len() + 1);
-    states.push(first);
-    for layer in layers {
-        let next = layer.forward(&states[states.len() - 1], mask)?;
-        states.push(next);
-    }
-    Ok(states)
+    run_tapped(layers, first, taps, |layer, x| layer.forward(x, mask))
 }
 
 /// A `Conv2d` whose stride equals its kernel, as a matmul over flattened

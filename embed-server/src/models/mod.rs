@@ -17,12 +17,10 @@ mod layers;
 pub mod molmo;
 pub mod siglip;
 mod tokenizer;
-mod towers;
+pub mod towers;
 
-use std::any::Any;
 use std::collections::{BTreeSet, HashMap};
 use std::path::{Path, PathBuf};
-use std::sync::Arc;
 
 use candle_core::{DType, Device, Tensor};
 use candle_nn::VarBuilder;
@@ -34,6 +32,7 @@ pub use layers::Activation;
 pub use tokenizer::{TextBatch, TextPadding};
 
 use crate::preprocess::{ImageProcessor, PreprocessError, ProcessorKind};
+use crate::service::Servable;
 
 /// The `model_type`s [`load`] accepts.
 pub const SUPPORTED_MODEL_TYPES: &[&str] = &[
@@ -152,39 +151,14 @@ pub struct ModelInfo {
     pub can_generate: bool,
 }
 
-/// One request item after preprocessing (on the CPU pool), ready to batch.
+/// One request item after preprocessing (on the CPU pool), ready to batch:
+/// the family's own input type, the tower that runs it, and its length.
 #[derive(Debug, Clone)]
-pub enum Prepared {
-    /// `[3, H, W]` pixel values for the vision tower.
-    Image(Tensor),
-    /// A prompt for the text tower, known to fit it untruncated.
-    Text { prompt: String, tokens: usize },
-    /// An image and a prompt processed by a promptable family (its own input
-    /// type, opaque here so the service stays family-agnostic); `tokens` is
-    /// the sequence length the language model runs over.
-    Prompted {
-        inputs: Arc<dyn Any + Send + Sync>,
-        tokens: usize,
-    },
-}
-
-impl Prepared {
-    /// What the item costs a batch: the positions it adds.
-    pub fn cost(&self, info: &ModelInfo) -> usize {
-        match self {
-            Self::Image(_) => info.num_image_tokens.max(1),
-            Self::Text { tokens, .. } | Self::Prompted { tokens, .. } => (*tokens).max(1),
-        }
-    }
-
-    /// Which tower runs it; a batch goes to one tower at a time.
-    pub fn tower(&self) -> Tower {
-        match self {
-            Self::Image(_) => Tower::Vision,
-            Self::Text { .. } => Tower::Text,
-            Self::Prompted { .. } => Tower::Language,
-        }
-    }
+pub struct Prepared<I> {
+    pub input: I,
+    pub tower: Tower,
+    /// Positions the item adds to a batch (its cost).
+    pub tokens: usize,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
@@ -199,17 +173,98 @@ impl Tower {
     pub const ALL: [Tower; 3] = [Tower::Vision, Tower::Text, Tower::Language];
 }
 
-/// Every entry of a batch's `hidden_states` (`[B, T, D]` each) and which
-/// positions are real (`mask` `[B, T]` `u8`, 1 = token, 0 = padding).
+/// Which entries of the `hidden_states` tuple a forward keeps: resolved,
+/// sorted, distinct indices. Families drop every other entry as soon as it
+/// is used and stop after the deepest tap, so a request for one layer does
+/// not hold (or compute) the whole tuple.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct Taps(Vec<usize>);
+
+impl Taps {
+    pub fn new(indices: impl IntoIterator<Item = usize>) -> Self {
+        let mut v: Vec<usize> = indices.into_iter().collect();
+        v.sort_unstable();
+        v.dedup();
+        Self(v)
+    }
+
+    /// Every entry of a tuple of `count`.
+    pub fn all(count: usize) -> Self {
+        Self((0..count).collect())
+    }
+
+    pub fn indices(&self) -> &[usize] {
+        &self.0
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.0.is_empty()
+    }
+
+    pub fn contains(&self, index: usize) -> bool {
+        self.0.binary_search(&index).is_ok()
+    }
+
+    /// The deepest entry asked for.
+    pub fn deepest(&self) -> Option<usize> {
+        self.0.last().copied()
+    }
+
+    /// Both sets together.
+    pub fn union(&self, other: &Taps) -> Taps {
+        Taps::new(self.0.iter().chain(&other.0).copied())
+    }
+
+    /// Checks every index against a tuple of `count`.
+    pub fn check(&self, count: usize) -> Result<()> {
+        match self.deepest() {
+            Some(d) if d >= count => Err(ModelError::InvalidInput(format!(
+                "hidden state {d} asked for; the model has {count}"
+            ))),
+            _ => Ok(()),
+        }
+    }
+}
+
+/// Runs a stack of `layers` over `first` (hidden state 0), keeping the
+/// tapped hidden states (entry `i` is the output of layer `i - 1`) and
+/// stopping after the deepest tap.
+pub(crate) fn run_tapped<L>(
+    layers: &[L],
+    first: Tensor,
+    taps: &Taps,
+    mut forward: impl FnMut(&L, &Tensor) -> candle_core::Result<Tensor>,
+) -> candle_core::Result<Vec<Tensor>> {
+    let mut kept = Vec::with_capacity(taps.indices().len());
+    let deepest = match taps.deepest() {
+        Some(d) => d.min(layers.len()),
+        None => return Ok(kept),
+    };
+    let mut x = first;
+    for i in 0..=deepest {
+        if i > 0 {
+            x = forward(&layers[i - 1], &x)?;
+        }
+        if taps.contains(i) {
+            kept.push(x.clone());
+        }
+    }
+    Ok(kept)
+}
+
+/// The tapped entries of a batch's `hidden_states` (`[B, T, D]` each, in the
+/// order of `taps`) and which positions are real (`mask` `[B, T]` `u8`,
+/// 1 = token, 0 = padding).
 #[derive(Debug, Clone)]
 pub struct BatchHiddenStates {
+    pub taps: Taps,
     pub layers: Vec<Tensor>,
     pub mask: Tensor,
 }
 
 impl BatchHiddenStates {
     /// Right-padded rows: row `b` is real on positions `0..lengths[b]`.
-    pub fn right_padded(layers: Vec<Tensor>, lengths: &[usize]) -> Result<Self> {
+    pub fn right_padded(taps: Taps, layers: Vec<Tensor>, lengths: &[usize]) -> Result<Self> {
         let t = match layers.first() {
             Some(l) => l.dim(1)?,
             None => return Err(ModelError::InvalidInput("no hidden states".into())),
@@ -219,7 +274,25 @@ impl BatchHiddenStates {
             m.extend((0..t).map(|i| u8::from(i < len)));
         }
         let mask = Tensor::from_vec(m, (lengths.len(), t), layers[0].device())?;
-        Ok(Self { layers, mask })
+        Self::new(taps, layers, mask)
+    }
+
+    /// Checks that there is one tensor per tap.
+    pub fn new(taps: Taps, layers: Vec<Tensor>, mask: Tensor) -> Result<Self> {
+        if taps.indices().len() != layers.len() {
+            return Err(ModelError::InvalidInput(format!(
+                "{} hidden states for {} taps",
+                layers.len(),
+                taps.indices().len()
+            )));
+        }
+        Ok(Self { taps, layers, mask })
+    }
+
+    /// Entry `index` of the `hidden_states` tuple, when it was tapped.
+    pub fn layer(&self, index: usize) -> Option<&Tensor> {
+        let at = self.taps.indices().binary_search(&index).ok()?;
+        self.layers.get(at)
     }
 
     /// Real positions of each row.
@@ -229,116 +302,55 @@ impl BatchHiddenStates {
     }
 }
 
-/// One loaded model of any family. Shared between the preprocessing pool and
-/// the inference thread.
-pub trait EmbedModel: Send + Sync {
+/// One greedy answer to compute: the item, its length limit, and whether its
+/// request still wants it (asked before every decoding step; once it says
+/// no, the row is dropped from the batch).
+pub struct Answer<'a, I> {
+    pub input: &'a I,
+    pub max_new_tokens: usize,
+    pub keep_going: &'a (dyn Fn() -> bool + Sync),
+}
+
+/// One loaded model of any family, shared between the preprocessing pool
+/// and the inference thread. `Input` is the family's own prepared item.
+///
+/// A family implements `prepare` (CPU, any thread), `forward` (the
+/// inference thread; a batch always goes to one [`Tower`]) and, when it can
+/// answer, `generate`. Pooling, batching, validation and HTTP are the
+/// service's; the family only computes the tapped hidden states.
+pub trait EmbedModel: Send + Sync + 'static {
+    type Input: Send + Sync + 'static;
+
     fn info(&self) -> &ModelInfo;
 
-    /// The family's HF image processor: `[3, H, W]` `f32` on the CPU, with
-    /// `(H, W)` = `info().image_size`.
-    fn preprocess(&self, image: &DynamicImage) -> Result<Tensor>;
-
-    /// Every entry of the vision tower's `hidden_states` for `pixel_values`
-    /// `[B, 3, H, W]` (any device and float dtype): `num_hidden_states`
-    /// tensors `[B, T, D]` on the model's device, in the model's dtype.
-    fn vision_hidden_states(&self, pixel_values: &Tensor) -> Result<Vec<Tensor>>;
-
-    /// Tokenise prompts for the text tower, truncated and padded as the family
-    /// is used in transformers (see [`TextPadding`]). Tensors are on the CPU.
-    fn tokenize(&self, prompts: &[&str]) -> Result<TextBatch> {
-        let _ = prompts;
-        Err(no_text_tower(self.info()))
-    }
-
-    /// Every entry of the text tower's `hidden_states` for `input_ids` and
-    /// `attention_mask` `[B, L]` (integer; mask 1 = token, 0 = padding):
-    /// tensors `[B, L, D]` on the model's device, in the model's dtype.
-    fn text_hidden_states(
+    /// Turns one request item (an image, a prompt, or both) into model input.
+    fn prepare(
         &self,
-        input_ids: &Tensor,
-        attention_mask: &Tensor,
-    ) -> Result<Vec<Tensor>> {
-        let _ = (input_ids, attention_mask);
-        Err(no_text_tower(self.info()))
-    }
+        image: Option<&DynamicImage>,
+        prompt: Option<&str>,
+    ) -> Result<Prepared<Self::Input>>;
 
-    /// Turns one request item into model input: an image alone goes to the
-    /// vision tower, a prompt alone to the text tower. Runs on the CPU pool.
-    fn prepare(&self, image: Option<&DynamicImage>, prompt: Option<&str>) -> Result<Prepared> {
-        match (image, prompt) {
-            (Some(image), None) => Ok(Prepared::Image(self.preprocess(image)?)),
-            (None, Some(prompt)) => {
-                let batch = self.tokenize(&[prompt])?;
-                if batch.truncated.first().copied().unwrap_or(false) {
-                    let max_tokens = self.info().text.as_ref().map_or(0, |t| t.max_length);
-                    return Err(ModelError::PromptTooLong { max_tokens });
-                }
-                Ok(Prepared::Text {
-                    prompt: prompt.to_string(),
-                    tokens: batch.lengths.first().copied().unwrap_or(0),
-                })
-            }
-            (Some(_), Some(_)) => Err(ModelError::NotPromptable {
-                model_type: self.info().model_type.clone(),
-            }),
-            (None, None) => Err(ModelError::InvalidInput(
-                "an item needs an image or a prompt".into(),
-            )),
-        }
-    }
-
-    /// The hidden states at the positions of a greedy answer of up to
-    /// `max_new_tokens` tokens to one item, as a batch of one with every
-    /// position real. Only models with `info().can_generate` answer.
-    /// `keep_going` is asked before every decoding step; once it says no the
-    /// answer stops with [`ModelError::Cancelled`].
-    fn generated_hidden_states(
+    /// The tapped hidden states of a batch of prepared items of one tower.
+    fn forward(
         &self,
-        item: &Prepared,
-        max_new_tokens: usize,
-        keep_going: &dyn Fn() -> bool,
-    ) -> Result<BatchHiddenStates> {
-        let _ = (item, max_new_tokens, keep_going);
+        tower: Tower,
+        batch: &[&Self::Input],
+        taps: &Taps,
+    ) -> Result<BatchHiddenStates>;
+
+    /// Greedy answers to a batch of items, decoded together: per row, the
+    /// tapped hidden states at the answer's positions (`[1, n, D]`, EOS
+    /// included when emitted), or [`ModelError::Cancelled`] for a row whose
+    /// request gave up. Only models with `info().can_generate` answer.
+    fn generate(
+        &self,
+        batch: &[Answer<'_, Self::Input>],
+        taps: &Taps,
+    ) -> Result<Vec<Result<BatchHiddenStates>>> {
+        let _ = (batch, taps);
         Err(ModelError::NotGenerative {
             model_type: self.info().model_type.clone(),
         })
-    }
-
-    /// The hidden states of a batch of prepared items of one [`Tower`].
-    fn forward(&self, batch: &[&Prepared]) -> Result<BatchHiddenStates> {
-        let mixed = || ModelError::InvalidInput("a batch must go to one tower".into());
-        match batch.first().map(|p| p.tower()) {
-            None => Err(ModelError::InvalidInput("an empty batch".into())),
-            Some(Tower::Vision) => {
-                let pixels = batch
-                    .iter()
-                    .map(|p| match p {
-                        Prepared::Image(t) => Ok(t),
-                        _ => Err(mixed()),
-                    })
-                    .collect::<Result<Vec<_>>>()?;
-                let layers = self.vision_hidden_states(&Tensor::stack(&pixels, 0)?)?;
-                let t = layers.first().map_or(Ok(0), |l| l.dim(1))?;
-                BatchHiddenStates::right_padded(layers, &vec![t; batch.len()])
-            }
-            Some(Tower::Text) => {
-                let prompts = batch
-                    .iter()
-                    .map(|p| match p {
-                        Prepared::Text { prompt, .. } => Ok(prompt.as_str()),
-                        _ => Err(mixed()),
-                    })
-                    .collect::<Result<Vec<_>>>()?;
-                let tokens = self.tokenize(&prompts)?;
-                let layers = self.text_hidden_states(&tokens.input_ids, &tokens.attention_mask)?;
-                let device = layers.first().map_or(Device::Cpu, |l| l.device().clone());
-                let mask = tokens.attention_mask.to_device(&device)?;
-                Ok(BatchHiddenStates { layers, mask })
-            }
-            Some(Tower::Language) => Err(ModelError::NotPromptable {
-                model_type: self.info().model_type.clone(),
-            }),
-        }
     }
 }
 
@@ -351,7 +363,8 @@ pub(crate) fn no_text_tower(info: &ModelInfo) -> ModelError {
 /// Load the model in `dir` (`config.json`, `model.safetensors` or a sharded
 /// `model.safetensors.index.json`, `preprocessor_config.json`, and for text
 /// towers `tokenizer.json` + `tokenizer_config.json`).
-pub fn load(dir: &Path, device: &Device, dtype: DType) -> Result<Box<dyn EmbedModel>> {
+/// The registry: one line per family, keyed by `model_type`.
+pub fn load(dir: &Path, device: &Device, dtype: DType) -> Result<Box<dyn Servable>> {
     let config_path = dir.join("config.json");
     let config = read_json(&config_path)?;
     let model_type = config

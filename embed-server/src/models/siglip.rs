@@ -14,9 +14,9 @@ use candle_core::Tensor;
 use candle_nn::VarBuilder;
 
 use super::Activation;
-use super::TextPadding;
 use super::layers::{EncoderLayer, PatchEmbed, load_encoder, run_encoder};
 use super::towers::{DualTower, Family, Model, TextConfig, VisionConfig, VisionTower};
+use super::{Taps, TextPadding};
 use crate::preprocess::ProcessorKind;
 
 /// The SigLIP family's marker for [`DualTower`].
@@ -92,11 +92,11 @@ impl VisionTower<SiglipFamily> for Tower {
         })
     }
 
-    fn forward(&self, pixels: &Tensor) -> candle_core::Result<Vec<Tensor>> {
+    fn forward(&self, pixels: &Tensor, taps: &Taps) -> candle_core::Result<Vec<Tensor>> {
         let x = self
             .patch_embedding
             .forward(pixels)?
             .broadcast_add(&self.position_embedding)?;
-        run_encoder(&self.layers, x, None)
+        run_encoder(&self.layers, x, None, taps)
     }
 }

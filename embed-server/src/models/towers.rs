@@ -15,23 +15,27 @@ use super::layers::{
 };
 use super::tokenizer::{TextTokenizer, text_inputs};
 use super::{
-    Activation, EmbedModel, ImageSize, ModelError, ModelInfo, Result, TextBatch, TextPadding,
-    TextTowerInfo, load_processor, load_weights, no_text_tower, parse_config, prepare_pixels,
+    Activation, BatchHiddenStates, EmbedModel, ImageSize, ModelError, ModelInfo, Prepared, Result,
+    Taps, TextBatch, TextPadding, TextTowerInfo, Tower, load_processor, load_weights,
+    no_text_tower, parse_config, prepare_pixels,
 };
 use crate::preprocess::{ImageProcessor, ProcessorKind};
 
 /// A family's towers, behind [`Model`].
-pub trait Towers: Send + Sync {
-    /// The vision `hidden_states` of checked pixel values on the model.
-    fn vision(&self, pixels: &Tensor) -> candle_core::Result<Vec<Tensor>>;
+pub trait Towers: Send + Sync + 'static {
+    /// The tapped vision `hidden_states` of checked pixel values on the
+    /// model.
+    fn vision(&self, pixels: &Tensor, taps: &Taps) -> candle_core::Result<Vec<Tensor>>;
 
     fn text(&self) -> Option<&TextTower> {
         None
     }
 }
 
-/// A loaded model of any family: its image processor, its towers `T`, and
-/// where they run.
+/// A loaded image-encoder model (CLIP, SigLIP, DINOv2): its image
+/// processor, its towers `T`, and where they run. This is the one adapter
+/// from tower code to [`EmbedModel`]: an item is an image (vision tower) or,
+/// with a text tower, a prompt.
 pub struct Model<T> {
     pub(crate) info: ModelInfo,
     pub(crate) processor: ImageProcessor,
@@ -40,36 +44,59 @@ pub struct Model<T> {
     pub(crate) dtype: DType,
 }
 
-impl<T: Towers> EmbedModel for Model<T> {
-    fn info(&self) -> &ModelInfo {
-        &self.info
-    }
+/// What an image encoder's item becomes.
+#[derive(Debug, Clone)]
+pub enum EncoderInput {
+    /// `[3, H, W]` pixel values for the vision tower.
+    Pixels(Tensor),
+    /// A prompt for the text tower, known to fit it untruncated.
+    Prompt(String),
+}
 
-    fn preprocess(&self, image: &DynamicImage) -> Result<Tensor> {
+impl<T: Towers> Model<T> {
+    /// The family's HF image processor: `[3, H, W]` `f32` on the CPU, with
+    /// `(H, W)` = `info().image_size`.
+    pub fn preprocess(&self, image: &DynamicImage) -> Result<Tensor> {
         Ok(self.processor.preprocess(image)?)
     }
 
-    fn vision_hidden_states(&self, pixel_values: &Tensor) -> Result<Vec<Tensor>> {
+    /// The tapped vision `hidden_states` for `pixel_values` `[B, 3, H, W]`
+    /// (any device and float dtype), on the model's device and dtype.
+    pub fn vision_tapped(&self, pixel_values: &Tensor, taps: &Taps) -> Result<Vec<Tensor>> {
+        taps.check(self.info.num_hidden_states)?;
         let px = prepare_pixels(pixel_values, self.info.image_size, &self.device, self.dtype)?;
-        Ok(self.towers.vision(&px)?)
+        Ok(self.towers.vision(&px, taps)?)
     }
 
-    fn tokenize(&self, prompts: &[&str]) -> Result<TextBatch> {
+    /// Every entry of the vision tower's `hidden_states`.
+    pub fn vision_hidden_states(&self, pixel_values: &Tensor) -> Result<Vec<Tensor>> {
+        self.vision_tapped(pixel_values, &Taps::all(self.info.num_hidden_states))
+    }
+
+    /// Tokenise prompts for the text tower, truncated and padded as the
+    /// family is used in transformers (see [`TextPadding`]). Tensors are on
+    /// the CPU.
+    pub fn tokenize(&self, prompts: &[&str]) -> Result<TextBatch> {
         match self.towers.text() {
             Some(text) => text.tokenizer.encode(prompts),
             None => Err(no_text_tower(&self.info)),
         }
     }
 
-    fn text_hidden_states(
+    /// The tapped text `hidden_states` for `input_ids` and `attention_mask`
+    /// `[B, L]` (integer; mask 1 = token, 0 = padding): `[B, L, D]` on the
+    /// model's device, in the model's dtype.
+    pub fn text_tapped(
         &self,
         input_ids: &Tensor,
         attention_mask: &Tensor,
+        taps: &Taps,
     ) -> Result<Vec<Tensor>> {
         let text = self
             .towers
             .text()
             .ok_or_else(|| no_text_tower(&self.info))?;
+        taps.check(text.info.num_hidden_states)?;
         let (ids, keep) = text_inputs(
             input_ids,
             attention_mask,
@@ -77,7 +104,101 @@ impl<T: Towers> EmbedModel for Model<T> {
             text.vocab_size,
             &self.device,
         )?;
-        Ok(text.forward(&ids, &keep)?)
+        Ok(text.forward(&ids, &keep, taps)?)
+    }
+
+    /// Every entry of the text tower's `hidden_states`.
+    pub fn text_hidden_states(
+        &self,
+        input_ids: &Tensor,
+        attention_mask: &Tensor,
+    ) -> Result<Vec<Tensor>> {
+        let count = self.towers.text().map_or(0, |t| t.info.num_hidden_states);
+        self.text_tapped(input_ids, attention_mask, &Taps::all(count))
+    }
+}
+
+impl<T: Towers> EmbedModel for Model<T> {
+    type Input = EncoderInput;
+
+    fn info(&self) -> &ModelInfo {
+        &self.info
+    }
+
+    fn prepare(
+        &self,
+        image: Option<&DynamicImage>,
+        prompt: Option<&str>,
+    ) -> Result<Prepared<EncoderInput>> {
+        match (image, prompt) {
+            (Some(image), None) => Ok(Prepared {
+                input: EncoderInput::Pixels(self.preprocess(image)?),
+                tower: Tower::Vision,
+                tokens: self.info.num_image_tokens,
+            }),
+            (None, Some(prompt)) => {
+                let batch = self.tokenize(&[prompt])?;
+                if batch.truncated.first().copied().unwrap_or(false) {
+                    let max_tokens = self.info.text.as_ref().map_or(0, |t| t.max_length);
+                    return Err(ModelError::PromptTooLong { max_tokens });
+                }
+                Ok(Prepared {
+                    input: EncoderInput::Prompt(prompt.to_string()),
+                    tower: Tower::Text,
+                    tokens: batch.lengths.first().copied().unwrap_or(0),
+                })
+            }
+            (Some(_), Some(_)) => Err(ModelError::NotPromptable {
+                model_type: self.info.model_type.clone(),
+            }),
+            (None, None) => Err(ModelError::InvalidInput(
+                "an item needs an image or a prompt".into(),
+            )),
+        }
+    }
+
+    fn forward(
+        &self,
+        tower: Tower,
+        batch: &[&EncoderInput],
+        taps: &Taps,
+    ) -> Result<BatchHiddenStates> {
+        let mixed =
+            || ModelError::InvalidInput(format!("a {tower:?} batch holds another tower's item"));
+        if batch.is_empty() {
+            return Err(ModelError::InvalidInput("an empty batch".into()));
+        }
+        match tower {
+            Tower::Vision => {
+                let pixels = batch
+                    .iter()
+                    .map(|p| match p {
+                        EncoderInput::Pixels(t) => Ok(t),
+                        EncoderInput::Prompt(_) => Err(mixed()),
+                    })
+                    .collect::<Result<Vec<_>>>()?;
+                let layers = self.vision_tapped(&Tensor::stack(&pixels, 0)?, taps)?;
+                let t = layers.first().map_or(Ok(0), |l| l.dim(1))?;
+                BatchHiddenStates::right_padded(taps.clone(), layers, &vec![t; batch.len()])
+            }
+            Tower::Text => {
+                let prompts = batch
+                    .iter()
+                    .map(|p| match p {
+                        EncoderInput::Prompt(prompt) => Ok(prompt.as_str()),
+                        EncoderInput::Pixels(_) => Err(mixed()),
+                    })
+                    .collect::<Result<Vec<_>>>()?;
+                let tokens = self.tokenize(&prompts)?;
+                let layers = self.text_tapped(&tokens.input_ids, &tokens.attention_mask, taps)?;
+                let device = layers.first().map_or(Device::Cpu, |l| l.device().clone());
+                let mask = tokens.attention_mask.to_device(&device)?;
+                BatchHiddenStates::new(taps.clone(), layers, mask)
+            }
+            Tower::Language => Err(ModelError::NotPromptable {
+                model_type: self.info.model_type.clone(),
+            }),
+        }
     }
 }
 
@@ -109,8 +230,8 @@ pub trait Family: Sized + Send + Sync + 'static {
 pub trait VisionTower<F>: Sized + Send + Sync {
     fn load(vb: VarBuilder, c: &VisionConfig<F>) -> candle_core::Result<Self>;
 
-    /// Every entry of the tower's `hidden_states`.
-    fn forward(&self, pixels: &Tensor) -> candle_core::Result<Vec<Tensor>>;
+    /// The tapped entries of the tower's `hidden_states`.
+    fn forward(&self, pixels: &Tensor, taps: &Taps) -> candle_core::Result<Vec<Tensor>>;
 }
 
 /// A vision tower's config; `F`'s `Default` holds transformers' defaults.
@@ -222,14 +343,19 @@ impl TextTower {
         })
     }
 
-    fn forward(&self, ids: &Tensor, keep: &Tensor) -> candle_core::Result<Vec<Tensor>> {
+    fn forward(
+        &self,
+        ids: &Tensor,
+        keep: &Tensor,
+        taps: &Taps,
+    ) -> candle_core::Result<Vec<Tensor>> {
         let (_, l) = ids.dims2()?;
         let x = self
             .token_embedding
             .forward(ids)?
             .broadcast_add(&self.position_embedding.narrow(0, 0, l)?)?;
         let mask = additive_mask(keep, self.causal)?;
-        run_encoder(&self.layers, x, Some(&mask))
+        run_encoder(&self.layers, x, Some(&mask), taps)
     }
 }
 
@@ -240,8 +366,8 @@ pub struct DualTower<F: Family> {
 }
 
 impl<F: Family> Towers for DualTower<F> {
-    fn vision(&self, pixels: &Tensor) -> candle_core::Result<Vec<Tensor>> {
-        self.vision.forward(pixels)
+    fn vision(&self, pixels: &Tensor, taps: &Taps) -> candle_core::Result<Vec<Tensor>> {
+        self.vision.forward(pixels, taps)
     }
 
     fn text(&self) -> Option<&TextTower> {

@@ -9,6 +9,7 @@ use candle_core::{D, DType, Device, Module, Tensor};
 use candle_nn::{Linear, VarBuilder};
 
 use super::{LlmConfig, RopeImpl};
+use crate::models::Taps;
 
 /// RMSNorm as the reference computes it: normalise in `f32`, cast back, then
 /// scale by the weight in the model's dtype.
@@ -89,11 +90,13 @@ pub(crate) struct KvCache {
 }
 
 impl KvCache {
-    /// Positions already cached.
-    pub fn len(&self) -> usize {
-        self.layers
-            .first()
-            .map_or(0, |(k, _)| k.dim(2).unwrap_or(0))
+    /// Keeps the batch rows `rows` (indices into dim 0), in that order.
+    pub fn select_rows(&mut self, rows: &Tensor) -> candle_core::Result<()> {
+        for (k, v) in &mut self.layers {
+            *k = k.index_select(rows, 0)?;
+            *v = v.index_select(rows, 0)?;
+        }
+        Ok(())
     }
 }
 
@@ -298,30 +301,50 @@ impl Llm {
 
     /// The blocks over embeddings `x` `[B, T, D]` at `positions` `[B, T]`,
     /// under an additive `mask` `[B, 1, T, past + T]` (or none: every query
-    /// sees every key), extending `cache` when given. Returns the
-    /// `hidden_states` tuple: `L + 1` tensors `[B, T, D]`.
+    /// sees every key), extending `cache` when given. Returns the tapped
+    /// entries of the `hidden_states` tuple (`L + 1` long; entry `L` is
+    /// `ln_f` of the last block) and, when every block ran, that final
+    /// state. Without a cache the blocks past the deepest tap are skipped.
     pub fn forward(
         &self,
         x: Tensor,
         positions: &Tensor,
         mask: Option<&Tensor>,
         mut cache: Option<&mut KvCache>,
-    ) -> candle_core::Result<Vec<Tensor>> {
-        let mut hidden_states = Vec::with_capacity(self.blocks.len() + 1);
+        taps: &Taps,
+    ) -> candle_core::Result<(Vec<Tensor>, Option<Tensor>)> {
+        let n = self.blocks.len();
+        let run = if cache.is_some() {
+            n
+        } else {
+            taps.deepest().map_or(0, |d| d.min(n))
+        };
+        let mut kept = Vec::with_capacity(taps.indices().len());
         let mut x = x;
-        let mut presents = Vec::with_capacity(self.blocks.len());
-        for (i, block) in self.blocks.iter().enumerate() {
+        let mut presents = Vec::with_capacity(run);
+        for (i, block) in self.blocks[..run].iter().enumerate() {
+            if taps.contains(i) {
+                kept.push(x.clone());
+            }
             let past = cache.as_deref_mut().and_then(|c| c.layers.get_mut(i));
             let (next, present) = block.forward(&x, &self.rope, positions, mask, past)?;
-            hidden_states.push(x);
             presents.push(present);
             x = next;
         }
         if let Some(cache) = cache {
             cache.layers = presents;
         }
-        hidden_states.push(self.ln_f.forward(&x)?);
-        Ok(hidden_states)
+        if run < n {
+            if taps.contains(run) {
+                kept.push(x);
+            }
+            return Ok((kept, None));
+        }
+        let last = self.ln_f.forward(&x)?;
+        if taps.contains(n) {
+            kept.push(last.clone());
+        }
+        Ok((kept, Some(last)))
     }
 
     /// Width of the logits (`embedding_size`).

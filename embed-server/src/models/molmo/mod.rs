@@ -32,11 +32,11 @@ pub use processor::{MolmoInputs, MolmoProcessor, ProcessorConfig, SpecialTokens,
 
 use super::layers::{Activation, additive_mask};
 use super::{
-    BatchHiddenStates, EmbedModel, ImageSize, ModelError, ModelInfo, Prepared, Result,
-    parse_config, read_json,
+    Answer, BatchHiddenStates, EmbedModel, ImageSize, ModelError, ModelInfo, Prepared, Result,
+    Taps, Tower, parse_config, read_json,
 };
 use connector::Connector;
-use llm::{KvCache, Llm};
+use llm::Llm;
 use vision::VisionTransformer;
 
 /// `vision_backbone`: the ViT. Defaults are what `MolmoForCausalLM`
@@ -493,16 +493,14 @@ impl Molmo {
         Ok((x, keep, s))
     }
 
-    /// The prompt pass over a batch: the hidden states, extending `cache`
-    /// (one item only) when given.
-    fn prompt_forward(
+    /// `position_ids = max(cumsum(mask) - 1, 0)` `[B, S]` and the causal
+    /// padding mask `[B, 1, S, S]` of a right-padded batch.
+    fn prompt_positions_and_mask(
         &self,
-        batch: &[&MolmoInputs],
-        cache: Option<&mut KvCache>,
-    ) -> Result<BatchHiddenStates> {
-        let (x, keep, s) = self.embed_batch(batch)?;
-        let b = batch.len();
-        // position_ids = max(cumsum(mask) - 1, 0).
+        keep: &[u8],
+        b: usize,
+        s: usize,
+    ) -> Result<(Tensor, Tensor)> {
         let mut positions = Vec::with_capacity(b * s);
         for r in 0..b {
             let mut count = 0u32;
@@ -512,21 +510,33 @@ impl Molmo {
             }
         }
         let positions = Tensor::from_vec(positions, (b, s), &self.device)?;
-        let keep = Tensor::from_vec(keep, (b, s), &self.device)?;
-        let mask = additive_mask(&keep, true)?;
-        let hidden_states = self.llm.forward(x, &positions, Some(&mask), cache)?;
-        let lengths: Vec<usize> = batch.iter().map(|i| i.seq_len()).collect();
-        BatchHiddenStates::right_padded(hidden_states, &lengths)
+        let keep = Tensor::from_vec(keep.to_vec(), (b, s), &self.device)?;
+        Ok((positions, additive_mask(&keep, true)?))
     }
 
-    /// Every decoder hidden state for a batch of items of any lengths and
-    /// image sizes, right-padded: `L + 1` tensors `[B, S, D]` (model dtype and
-    /// device), `S` the longest item. Entry 0 = embeddings with the image
-    /// features added, entry `i < L` = input of block `i`, entry `L` = `ln_f`
-    /// of the last block's output. Row `b` equals the item run alone on its
-    /// real positions (`mask`).
+    /// The tapped decoder hidden states for a batch of items of any lengths
+    /// and image sizes, right-padded to `S`, the longest item (model dtype
+    /// and device). Entry 0 = embeddings with the image features added,
+    /// entry `i < L` = input of block `i`, entry `L` = `ln_f` of the last
+    /// block's output; blocks past the deepest tap are not run. Row `b`
+    /// equals the item run alone on its real positions (`mask`).
+    pub fn tapped_hidden_states(
+        &self,
+        batch: &[&MolmoInputs],
+        taps: &Taps,
+    ) -> Result<BatchHiddenStates> {
+        taps.check(self.num_hidden_states())?;
+        let (x, keep, s) = self.embed_batch(batch)?;
+        let (positions, mask) = self.prompt_positions_and_mask(&keep, batch.len(), s)?;
+        let (layers, _) = self.llm.forward(x, &positions, Some(&mask), None, taps)?;
+        let lengths: Vec<usize> = batch.iter().map(|i| i.seq_len()).collect();
+        BatchHiddenStates::right_padded(taps.clone(), layers, &lengths)
+    }
+
+    /// Every decoder hidden state (`L + 1` entries) of a batch; see
+    /// [`Molmo::tapped_hidden_states`].
     pub fn hidden_states(&self, batch: &[&MolmoInputs]) -> Result<BatchHiddenStates> {
-        self.prompt_forward(batch, None)
+        self.tapped_hidden_states(batch, &Taps::all(self.num_hidden_states()))
     }
 }
 
@@ -535,75 +545,70 @@ impl Molmo {
 /// tower to embed with, so an image or a prompt alone is refused (422)
 /// rather than guessed at.
 impl EmbedModel for Molmo {
+    type Input = MolmoInputs;
+
     fn info(&self) -> &ModelInfo {
         &self.info
     }
 
-    fn preprocess(&self, _image: &DynamicImage) -> Result<Tensor> {
-        Err(self.needs_both())
-    }
-
-    fn vision_hidden_states(&self, _pixel_values: &Tensor) -> Result<Vec<Tensor>> {
-        Err(self.needs_both())
-    }
-
-    fn prepare(&self, image: Option<&DynamicImage>, prompt: Option<&str>) -> Result<Prepared> {
+    fn prepare(
+        &self,
+        image: Option<&DynamicImage>,
+        prompt: Option<&str>,
+    ) -> Result<Prepared<MolmoInputs>> {
         let (Some(image), Some(prompt)) = (image, prompt) else {
-            return Err(self.needs_both());
+            return Err(ModelError::NeedsImageAndPrompt {
+                model_type: self.info.model_type.clone(),
+            });
         };
         let inputs = self.process(image, prompt)?;
         let max_tokens = self.config.llm.max_position_embeddings;
         if inputs.seq_len() > max_tokens {
             return Err(ModelError::PromptTooLong { max_tokens });
         }
-        Ok(Prepared::Prompted {
+        Ok(Prepared {
             tokens: inputs.seq_len(),
-            inputs: std::sync::Arc::new(inputs),
+            input: inputs,
+            tower: Tower::Language,
         })
     }
 
-    fn forward(&self, batch: &[&Prepared]) -> Result<BatchHiddenStates> {
-        let inputs = batch
-            .iter()
-            .map(|p| molmo_inputs(p))
-            .collect::<Result<Vec<_>>>()?;
-        self.hidden_states(&inputs)
+    fn forward(
+        &self,
+        tower: Tower,
+        batch: &[&MolmoInputs],
+        taps: &Taps,
+    ) -> Result<BatchHiddenStates> {
+        if tower != Tower::Language {
+            return Err(ModelError::NeedsImageAndPrompt {
+                model_type: self.info.model_type.clone(),
+            });
+        }
+        self.tapped_hidden_states(batch, taps)
     }
 
     /// The decoder's hidden states at the positions of the generated tokens
-    /// (EOS included when emitted).
-    fn generated_hidden_states(
+    /// (EOS included when emitted), every row of `batch` decoded together.
+    fn generate(
         &self,
-        item: &Prepared,
-        max_new_tokens: usize,
-        keep_going: &dyn Fn() -> bool,
-    ) -> Result<BatchHiddenStates> {
-        let answer = Molmo::generate(self, molmo_inputs(item)?, max_new_tokens, keep_going)?;
-        let n = answer.token_ids.len();
-        let layers = answer
-            .hidden_states
-            .iter()
-            .map(|h| h.unsqueeze(0))
-            .collect::<candle_core::Result<Vec<_>>>()?;
-        BatchHiddenStates::right_padded(layers, &[n])
+        batch: &[Answer<'_, MolmoInputs>],
+        taps: &Taps,
+    ) -> Result<Vec<Result<BatchHiddenStates>>> {
+        Ok(self
+            .generate_batch(batch, taps)?
+            .into_iter()
+            .map(|answer| {
+                let answer = answer?;
+                let n = answer.token_ids.len();
+                let layers = answer
+                    .hidden_states
+                    .iter()
+                    .map(|h| h.unsqueeze(0))
+                    .collect::<candle_core::Result<Vec<_>>>()?;
+                BatchHiddenStates::right_padded(taps.clone(), layers, &[n])
+            })
+            .collect())
     }
-}
-
-impl Molmo {
-    fn needs_both(&self) -> ModelError {
-        ModelError::NeedsImageAndPrompt {
-            model_type: self.info.model_type.clone(),
-        }
-    }
-}
-
-/// The Molmo inputs inside a prepared item made by [`Molmo::prepare`].
-fn molmo_inputs(item: &Prepared) -> Result<&MolmoInputs> {
-    match item {
-        Prepared::Prompted { inputs, .. } => inputs.downcast_ref::<MolmoInputs>(),
-        _ => None,
-    }
-    .ok_or_else(|| ModelError::InvalidInput("not an item prepared by Molmo".into()))
 }
 
 #[cfg(test)]

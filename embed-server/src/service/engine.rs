@@ -1,0 +1,337 @@
+//! One model behind its queue, typed by the model's own input.
+//!
+//! [`Servable`] is what the registry hands out (any family, boxed);
+//! [`Engine`] is what the service talks to once the model runs. Between
+//! them, everything is generic over the family's [`EmbedModel::Input`], so a
+//! prepared item reaches the family's `forward` as the type its `prepare`
+//! made, with no downcast.
+
+use std::future::Future;
+use std::pin::Pin;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+use candle_core::DType;
+use image::DynamicImage;
+use tokio::sync::Semaphore;
+
+use super::batch::{Job, run_batch};
+use super::{Embedding, ItemInput, ItemPlan, ServiceError, ServiceLimits, Timings};
+use crate::images::{ImageError, ImageLimits, decode_image};
+use crate::metrics::Metrics;
+use crate::models::{EmbedModel, ModelError, ModelInfo, Prepared, Taps};
+use crate::queue::{Done, Queue, QueueError, Reply};
+
+/// A loaded model of any family, ready to be started.
+pub trait Servable: Send {
+    fn info(&self) -> &ModelInfo;
+
+    /// Runs `batch` copies of a synthetic item (a grey image of the model's
+    /// input size, with [`WARMUP_PROMPT`] for promptable models) through the
+    /// same `prepare` + `forward` that requests take, so the first request
+    /// does not pay for allocator and kernel set-up, and fails when the
+    /// output is not finite (f16 overflow).
+    fn warm_up(&self, batch: usize) -> Result<(), ModelError>;
+
+    /// Starts the inference thread.
+    fn into_engine(
+        self: Box<Self>,
+        limits: ServiceLimits,
+        metrics: Arc<Metrics>,
+    ) -> std::io::Result<(Arc<dyn Engine>, std::thread::JoinHandle<()>)>;
+}
+
+/// The prompt the warm-up gives promptable models: the paper's best, filled
+/// with a MetaWorld object.
+pub const WARMUP_PROMPT: &str =
+    "Do not describe background features. Focus on the robot arm and the drawer.";
+
+/// A boxed future, for the object-safe [`Engine`].
+pub type BoxFuture<'a, T> = Pin<Box<dyn Future<Output = T> + Send + 'a>>;
+
+/// What an item gets back: one embedding per planned output.
+type ItemResult = Result<Vec<Embedding>, ServiceError>;
+
+/// A request's embeddings (per item, per output) and where its time went.
+pub type EngineOutput = Result<(Vec<Vec<Embedding>>, Timings), ServiceError>;
+
+/// A started model: prepares, queues and runs planned items.
+pub trait Engine: Send + Sync {
+    /// Every item's embeddings (one per planned output), by `deadline`.
+    fn embed(
+        &self,
+        items: Vec<ItemInput>,
+        plans: Vec<ItemPlan>,
+        deadline: Instant,
+    ) -> BoxFuture<'_, EngineOutput>;
+
+    fn queue_len(&self) -> usize;
+
+    /// Stops accepting work; queued items still finish.
+    fn close(&self);
+}
+
+impl<M: EmbedModel> Servable for M {
+    fn info(&self) -> &ModelInfo {
+        EmbedModel::info(self)
+    }
+
+    fn warm_up(&self, batch: usize) -> Result<(), ModelError> {
+        let info = EmbedModel::info(self);
+        let image = DynamicImage::ImageRgb8(image::RgbImage::from_pixel(
+            info.image_size.width as u32,
+            info.image_size.height as u32,
+            image::Rgb([128, 128, 128]),
+        ));
+        let prompt = info.promptable.then_some(WARMUP_PROMPT);
+        let item = self.prepare(Some(&image), prompt)?;
+        let last = Taps::new([info.num_hidden_states.saturating_sub(1)]);
+        let hidden = self.forward(item.tower, &vec![&item.input; batch.max(1)], &last)?;
+        let finite = match hidden.layers.last() {
+            Some(last) => last
+                .to_dtype(DType::F32)
+                .and_then(|t| t.abs())
+                .and_then(|t| t.max_all())
+                .and_then(|t| t.to_scalar::<f32>())?
+                .is_finite(),
+            None => false,
+        };
+        if finite {
+            Ok(())
+        } else {
+            Err(ModelError::InvalidInput(
+                "the model gives NaN or infinity".into(),
+            ))
+        }
+    }
+
+    fn into_engine(
+        self: Box<Self>,
+        limits: ServiceLimits,
+        metrics: Arc<Metrics>,
+    ) -> std::io::Result<(Arc<dyn Engine>, std::thread::JoinHandle<()>)> {
+        let model: Arc<M> = Arc::from(self);
+        let worker_model = model.clone();
+        let (batch_metrics, pass_metrics) = (metrics.clone(), metrics.clone());
+        let (queue, handle) = Queue::start(
+            limits.max_queued_items,
+            limits.batch,
+            move |jobs: Vec<Job<M::Input>>| run_batch(worker_model.as_ref(), jobs, &pass_metrics),
+            move |stats| {
+                batch_metrics.record_batch(stats.items, Duration::from_secs_f64(stats.seconds))
+            },
+        )?;
+        let engine = Typed {
+            model,
+            queue,
+            preprocess: Arc::new(Semaphore::new(limits.preprocess_workers.max(1))),
+            metrics,
+            image_limits: limits.image,
+        };
+        Ok((Arc::new(engine), handle))
+    }
+}
+
+/// The engine of one family.
+struct Typed<M: EmbedModel> {
+    model: Arc<M>,
+    queue: Queue<Job<M::Input>, ItemResult>,
+    preprocess: Arc<Semaphore>,
+    metrics: Arc<Metrics>,
+    image_limits: ImageLimits,
+}
+
+impl<M: EmbedModel> Engine for Typed<M> {
+    fn embed(
+        &self,
+        items: Vec<ItemInput>,
+        plans: Vec<ItemPlan>,
+        deadline: Instant,
+    ) -> BoxFuture<'_, EngineOutput> {
+        Box::pin(self.run(items, plans, deadline))
+    }
+
+    fn queue_len(&self) -> usize {
+        self.queue.len()
+    }
+
+    fn close(&self) {
+        self.queue.close();
+    }
+}
+
+impl<M: EmbedModel> Typed<M> {
+    /// Decodes, preprocesses, queues and awaits `items`.
+    ///
+    /// Every job of the request carries its [`Ticket`]: when the request
+    /// fails, its client hangs up (this future is dropped) or its deadline
+    /// passes, jobs not yet started never start and a generation in progress
+    /// drops the row at its next token.
+    async fn run(
+        &self,
+        items: Vec<ItemInput>,
+        plans: Vec<ItemPlan>,
+        deadline: Instant,
+    ) -> EngineOutput {
+        let started = Instant::now();
+        let mut admission = self.queue.try_admit(items.len())?;
+        let (ticket, _cancel_on_drop) = Ticket::new(deadline);
+        // All items of the request are prepared in parallel on the pool; each
+        // job holds its item's admission permit until it is done.
+        let mut jobs = Vec::with_capacity(items.len());
+        for (index, item) in items.into_iter().enumerate() {
+            let pool = self.preprocess.clone();
+            let model = self.model.clone();
+            let limits = self.image_limits;
+            let ticket = ticket.clone();
+            let metrics = self.metrics.clone();
+            let permit = admission.split_one();
+            jobs.push(tokio::spawn(async move {
+                let worker = pool
+                    .acquire_owned()
+                    .await
+                    .map_err(|_| ServiceError::Queue(QueueError::ShuttingDown))?;
+                let prepared = tokio::task::spawn_blocking(move || {
+                    let _worker = worker;
+                    if let Err(e) = ticket.check() {
+                        metrics.record_abandoned();
+                        return Err(e);
+                    }
+                    metrics.record_preprocessed();
+                    prepare_item(model.as_ref(), index, item, &limits)
+                })
+                .await
+                .map_err(|e| ServiceError::Model(format!("preprocessing task failed: {e}")))??;
+                Ok::<_, ServiceError>((prepared, permit))
+            }));
+        }
+        let collect = async {
+            let mut queued = Vec::with_capacity(jobs.len());
+            for (job, plan) in jobs.into_iter().zip(plans) {
+                let (prepared, permit) = job.await.map_err(|e| {
+                    ServiceError::Model(format!("preprocessing task failed: {e}"))
+                })??;
+                if let Some(permit) = permit {
+                    admission.merge(permit);
+                }
+                let cost = prepared.tokens.max(1);
+                queued.push((
+                    Job {
+                        prepared,
+                        plan,
+                        ticket: ticket.clone(),
+                    },
+                    cost,
+                ));
+            }
+            Ok::<_, ServiceError>(queued)
+        };
+        let queued = tokio::time::timeout_at(deadline.into(), collect)
+            .await
+            .map_err(|_| ServiceError::Timeout)??;
+        let preprocess = started.elapsed();
+        let receivers = self.queue.push(admission, queued, deadline);
+        let answers = tokio::time::timeout_at(deadline.into(), join_in_order(receivers))
+            .await
+            .map_err(|_| ServiceError::Timeout)?;
+        let mut timings = Timings {
+            preprocess,
+            ..Timings::default()
+        };
+        let mut out = Vec::with_capacity(answers.len());
+        for answer in answers {
+            let done = answer?;
+            timings.queue = timings.queue.max(done.queued);
+            timings.inference = timings.inference.max(done.inference);
+            out.push(done.output?);
+        }
+        Ok((out, timings))
+    }
+}
+
+/// Decodes one item's image and lets the model prepare it.
+fn prepare_item<M: EmbedModel>(
+    model: &M,
+    index: usize,
+    item: ItemInput,
+    limits: &ImageLimits,
+) -> Result<Prepared<M::Input>, ServiceError> {
+    let image = match &item.image {
+        Some(bytes) => Some(decode_image(bytes, limits).map_err(|e| {
+            let param = Some(format!("items[{index}].image"));
+            let message = format!("items[{index}].image: {e}");
+            match e {
+                ImageError::TooLarge { .. } => ServiceError::TooLarge { param, message },
+                _ => ServiceError::Invalid { param, message },
+            }
+        })?),
+        None => None,
+    };
+    let field = if item.prompt.is_some() {
+        "prompt"
+    } else {
+        "image"
+    };
+    model
+        .prepare(image.as_ref(), item.prompt.as_deref())
+        .map_err(|e| ServiceError::from_item(index, field, e))
+}
+
+/// Awaits every receiver in order.
+async fn join_in_order(
+    receivers: Vec<tokio::sync::oneshot::Receiver<Reply<ItemResult>>>,
+) -> Vec<Result<Done<ItemResult>, ServiceError>> {
+    let mut out = Vec::with_capacity(receivers.len());
+    for rx in receivers {
+        out.push(match rx.await {
+            Ok(Ok(done)) => Ok(done),
+            Ok(Err(e)) => Err(ServiceError::Queue(e)),
+            Err(_) => Err(ServiceError::Queue(QueueError::ShuttingDown)),
+        });
+    }
+    out
+}
+
+/// Whether a request still wants its work: not cancelled (failed, or its
+/// client gone) and not past its deadline. Shared by its jobs and items.
+#[derive(Debug, Clone)]
+pub struct Ticket {
+    deadline: Instant,
+    cancelled: Arc<AtomicBool>,
+}
+
+/// Cancels its request's [`Ticket`] when the request's future ends, however
+/// it ends.
+struct CancelOnDrop(Arc<AtomicBool>);
+
+impl Drop for CancelOnDrop {
+    fn drop(&mut self) {
+        self.0.store(true, Ordering::SeqCst);
+    }
+}
+
+impl Ticket {
+    fn new(deadline: Instant) -> (Self, CancelOnDrop) {
+        let cancelled = Arc::new(AtomicBool::new(false));
+        (
+            Self {
+                deadline,
+                cancelled: cancelled.clone(),
+            },
+            CancelOnDrop(cancelled),
+        )
+    }
+
+    pub fn is_live(&self) -> bool {
+        !self.cancelled.load(Ordering::SeqCst) && Instant::now() < self.deadline
+    }
+
+    fn check(&self) -> Result<(), ServiceError> {
+        if self.is_live() {
+            Ok(())
+        } else {
+            Err(ServiceError::Timeout)
+        }
+    }
+}
