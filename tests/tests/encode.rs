@@ -25,15 +25,29 @@ fn json(text: &str) -> serde_json::Value {
     serde_json::from_str(text).unwrap_or_else(|e| panic!("{e}: {text}"))
 }
 
-fn encode_cmd(data: &Path, server: &str, batch: usize, concurrency: usize) -> Command {
+/// `trainer encode` of `data` with `representation` (`--layer`, `--source`,
+/// `--reduce` flags).
+fn encode_with(
+    data: &Path,
+    server: &str,
+    batch: usize,
+    concurrency: usize,
+    representation: &[&str],
+) -> Command {
     let mut cmd = Command::new(bin_path("trainer"));
     cmd.args(["encode", "--data"])
         .arg(data)
-        .args(["--server", server, "--layer", "-2", "--source", "prompt"])
-        .args(["--reduce", "mean", "--batch-size", &batch.to_string()])
+        .args(["--server", server])
+        .args(representation)
+        .args(["--batch-size", &batch.to_string()])
         .args(["--concurrency", &concurrency.to_string()])
         .env("NO_COLOR", "1");
     cmd
+}
+
+fn encode_cmd(data: &Path, server: &str, batch: usize, concurrency: usize) -> Command {
+    let paper_best = ["--layer", "-2", "--source", "prompt", "--reduce", "mean"];
+    encode_with(data, server, batch, concurrency, &paper_best)
 }
 
 /// Every trajectory's stored vectors under `key`, by split/name.
@@ -276,5 +290,92 @@ fn encode_sizes_its_batches_by_the_servers_limits() {
     let summary = json(&String::from_utf8_lossy(&out.stdout));
     assert_eq!(summary["trajectories_encoded"], 3);
     assert_eq!(summary["frames"], 3 * 11);
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn several_representations_come_from_one_pass_with_one_key_each() {
+    let dir = std::env::temp_dir().join(format!("encode-multi-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let dinov2 = tiny_models().join("dinov2");
+    let server = Server::start(&["--model", dinov2.to_str().unwrap()]);
+    let data = dir.join("reach.h5");
+    run(Command::new(bin_path("promptlam-env"))
+        .args([
+            "collect",
+            "--task",
+            "reach",
+            "--episodes",
+            "2",
+            "--labeled",
+            "1",
+        ])
+        .args(["--img-size", "32", "--episode-steps", "10"])
+        .args(["--distractors", "procedural", "--seed", "4", "--out"])
+        .arg(&data));
+    let single = dir.join("single.h5");
+    std::fs::copy(&data, &single).unwrap();
+    let grid = ["--layer", "-1,-2", "--reduce", "mean,last"];
+    let mut multi = encode_with(&data, &server.base_url, 8, 2, &grid);
+    let summary = json(&run(&mut multi));
+    let keys: Vec<String> = summary["keys"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|k| k.as_str().unwrap().to_string())
+        .collect();
+    assert_eq!(keys.len(), 4, "{summary}");
+    let frames = 3 * 11;
+    let passes = |server: &Server| -> u64 {
+        let text = reqwest::blocking::get(server.url("/metrics"))
+            .and_then(|r| r.text())
+            .unwrap();
+        text.lines()
+            .find_map(|l| l.strip_prefix("embed_server_item_passes_total{pass=\"forward\"} "))
+            .map_or(0, |v| v.parse().unwrap())
+    };
+    assert_eq!(
+        passes(&server),
+        frames,
+        "one forward per frame for four keys"
+    );
+    // Each key holds what a single-representation encode stores.
+    for (k, (layer, reduce)) in [
+        ("-1", "mean"),
+        ("-1", "last"),
+        ("-2", "mean"),
+        ("-2", "last"),
+    ]
+    .into_iter()
+    .enumerate()
+    {
+        let mut one = encode_with(
+            &single,
+            &server.base_url,
+            8,
+            2,
+            &["--layer", layer, "--reduce", reduce],
+        );
+        let alone = json(&run(&mut one));
+        assert_eq!(alone["key"], keys[k].as_str(), "layer {layer} {reduce}");
+        for ((at, shape, a), (_, _, b)) in embeddings(&data, &keys[k])
+            .iter()
+            .zip(&embeddings(&single, &keys[k]))
+        {
+            assert_eq!(shape[0], 11, "{at}");
+            let worst = a
+                .iter()
+                .zip(b)
+                .map(|(x, y)| (x - y).abs())
+                .fold(0f32, f32::max);
+            assert!(worst <= 1e-6, "{at} {layer} {reduce}: {worst}");
+        }
+    }
+    // A rerun finds every key and sends nothing.
+    let before = passes(&server);
+    let mut again = encode_with(&data, &server.base_url, 8, 2, &grid);
+    assert_eq!(json(&run(&mut again))["trajectories_encoded"], 0);
+    assert_eq!(passes(&server), before);
     std::fs::remove_dir_all(&dir).unwrap();
 }

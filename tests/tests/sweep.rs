@@ -83,6 +83,18 @@ fn sweep_ranks_the_grid_with_references_and_resumes() {
     assert!(first.contains("not promptable"), "{first}");
     // 2 layers x 2 reduces, plus LAPO with and without distractors; 2 tasks.
     assert!(first.contains("12 runs: 12 trained, 0 skipped"), "{first}");
+    // One encode pass per task stores all four representations: every frame
+    // (2 trajectories x 21 frames x 2 tasks) went through the model once.
+    assert!(first.contains("2 encode passes"), "{first}");
+    let metrics = reqwest::blocking::get(server.url("/metrics"))
+        .and_then(|r| r.text())
+        .unwrap();
+    assert!(
+        metrics
+            .lines()
+            .any(|l| l == "embed_server_item_passes_total{pass=\"forward\"} 84"),
+        "{metrics}"
+    );
 
     let csv = std::fs::read_to_string(out.join("sweep.csv")).unwrap();
     let lines: Vec<&str> = csv.lines().collect();
@@ -126,7 +138,7 @@ fn sweep_ranks_the_grid_with_references_and_resumes() {
     let started = Instant::now();
     let second = sweep();
     assert!(
-        second.contains("12 runs: 0 trained, 12 skipped"),
+        second.contains("12 runs: 0 trained, 12 skipped (finished before), 0 encode passes"),
         "{second}"
     );
     assert!(started.elapsed().as_secs() < 30, "{:?}", started.elapsed());

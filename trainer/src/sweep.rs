@@ -94,6 +94,15 @@ pub struct Combination {
 }
 
 impl Combination {
+    /// What the encode stage stores for it.
+    pub fn representation(&self) -> crate::encode::Representation {
+        crate::encode::Representation {
+            layer: self.layer,
+            source: self.source,
+            reduce: self.reduce,
+        }
+    }
+
     /// The prompt's table name, `noprompt` without one (as in the key).
     pub fn prompt_name(&self) -> &str {
         self.prompt.as_ref().map_or("noprompt", |p| p.name.as_str())

@@ -9,7 +9,9 @@ use promptlam_env::dataset::Split;
 use promptlam_env::distractors::DistractorSpec;
 use promptlam_trainer::config::{Config, FdmTarget, Preset};
 use promptlam_trainer::data::Trajectories;
-use promptlam_trainer::encode::{self, Client, EncodeOptions, Reduce, RetryPolicy, Source};
+use promptlam_trainer::encode::{
+    self, Client, EncodeOptions, Reduce, Representation, RetryPolicy, Source,
+};
 use promptlam_trainer::progress::Bar;
 use promptlam_trainer::prompts::{self, PromptSpec};
 use promptlam_trainer::stages::{Quiet, RunDir, bc, decoder, eval, lam};
@@ -91,15 +93,16 @@ struct EncodeArgs {
     /// Leave out for image encoders (CLIP, DINOv2).
     #[arg(long)]
     prompt: Option<PromptSpec>,
-    /// Index into the model's hidden states (-1 last, -2 next-to-last).
-    #[arg(long, default_value_t = -2, allow_negative_numbers = true)]
-    layer: i64,
-    /// prompt or generated.
-    #[arg(long, default_value = "prompt")]
-    source: Source,
-    /// mean or last.
-    #[arg(long, default_value = "mean")]
-    reduce: Reduce,
+    /// Index into the model's hidden states (-1 last, -2 next-to-last);
+    /// several (`-1,-2` or repeated) store one key each, from one pass.
+    #[arg(long, default_values_t = [-2], value_delimiter = ',', allow_hyphen_values = true)]
+    layer: Vec<i64>,
+    /// prompt or generated; several store one key each.
+    #[arg(long, default_value = "prompt", value_delimiter = ',')]
+    source: Vec<Source>,
+    /// mean or last; several store one key each.
+    #[arg(long, default_value = "mean", value_delimiter = ',')]
+    reduce: Vec<Reduce>,
     /// Frames per request.
     #[arg(long, default_value_t = 32)]
     batch_size: usize,
@@ -116,9 +119,7 @@ impl EncodeArgs {
     fn options(&self) -> EncodeOptions {
         EncodeOptions {
             prompt: self.prompt.clone(),
-            layer: self.layer,
-            source: self.source,
-            reduce: self.reduce,
+            representations: Representation::grid(&self.layer, &self.source, &self.reduce),
             batch_size: self.batch_size,
             concurrency: self.concurrency,
             limit_trajectories: None,
@@ -147,7 +148,7 @@ impl EncodeArgs {
         let summary = encode::encode(dataset, client, plan, &self.options())
             .with_context(|| format!("encoding {}", dataset.display()))?;
         tracing::info!(
-            key = %summary.key,
+            keys = ?summary.keys,
             encoded = summary.trajectories_encoded,
             skipped = summary.trajectories_skipped,
             frames_per_second = format!("{:.1}", summary.frames_per_second),
@@ -174,14 +175,18 @@ impl EncodeArgs {
         }
         let (client, plan) = self.plan(dataset)?;
         anyhow::ensure!(
-            auto || plan.key == key,
+            plan.keys.len() == 1,
+            "a pipeline trains on one embedding: give one --layer, --source and --reduce"
+        );
+        anyhow::ensure!(
+            auto || plan.key() == key,
             "{} lacks embeddings `{key}` and these encode options make `{}`; pass \
              --target embedding:{AUTO_KEY}, or the options that made `{key}`",
             dataset.display(),
-            plan.key
+            plan.key()
         );
         self.encode(dataset, &client, &plan)?;
-        Ok(plan.key)
+        Ok(plan.key().to_string())
     }
 }
 
@@ -499,32 +504,40 @@ fn run_sweep(args: &SweepArgs) -> anyhow::Result<()> {
         .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar())
         .progress_chars("=> "),
     );
-    let (mut trained, mut skipped) = (0usize, 0usize);
+    let (mut trained, mut skipped, mut encode_passes) = (0usize, 0usize, 0usize);
     for run in &runs {
         let row = &rows[run.row];
         bar.set_message(format!("{} {}", run.task, row.label()));
         let (name, config, key) = match &run.target {
             SweepTarget::Combination(c) => {
-                let options = EncodeOptions {
-                    prompt: c.prompt.clone(),
-                    layer: c.layer,
-                    source: c.source,
-                    reduce: c.reduce,
-                    batch_size: args.batch_size,
-                    concurrency: args.concurrency,
-                    limit_trajectories: Some(args.limit_trajectories),
-                };
                 let task = run.task.parse()?;
-                let plan = encode::plan(&client, &options, task)?;
-                let dir = args.out.join("runs").join(&run.task).join(&plan.key);
+                let single = encode_options(c.prompt.clone(), vec![c.representation()], args);
+                let plan = encode::plan(&client, &single, task)?;
+                let key = plan.key().to_string();
+                let dir = args.out.join("runs").join(&run.task).join(&key);
                 if !dir.join("lam_summary.json").exists() {
-                    let summary = encode::encode(&run.dataset, &client, &plan, &options)
+                    // One pass stores every representation of this prompt and
+                    // source (all layers and reduces); later runs find theirs.
+                    let shared = encode_options(
+                        c.prompt.clone(),
+                        grid.combinations
+                            .iter()
+                            .filter(|o| o.prompt == c.prompt && o.source == c.source)
+                            .map(sweep::Combination::representation)
+                            .collect(),
+                        args,
+                    );
+                    let plan = encode::plan(&client, &shared, task)?;
+                    let summary = encode::encode(&run.dataset, &client, &plan, &shared)
                         .with_context(|| format!("encoding {}", run.dataset.display()))?;
-                    tracing::info!(key = %summary.key, encoded = summary.trajectories_encoded, skipped = summary.trajectories_skipped, "encoded");
+                    if summary.trajectories_encoded > 0 {
+                        encode_passes += 1;
+                    }
+                    tracing::info!(keys = ?summary.keys, encoded = summary.trajectories_encoded, skipped = summary.trajectories_skipped, seconds = summary.seconds, "encoded");
                 }
                 let mut config = vlm_config.clone();
-                config.lam.target = FdmTarget::Embedding(plan.key.clone());
-                (plan.key.clone(), config, Some(plan.key))
+                config.lam.target = FdmTarget::Embedding(key.clone());
+                (key.clone(), config, Some(key))
             }
             SweepTarget::Lapo => {
                 let name = if Some(run.row) == clean_row {
@@ -568,7 +581,7 @@ fn run_sweep(args: &SweepArgs) -> anyhow::Result<()> {
         .with_context(|| format!("creating {}", args.out.display()))?;
     sweep::write_outputs(&args.out, &rows, &task_names, &notes)?;
     println!(
-        "{} runs: {trained} trained, {skipped} skipped (finished before); table in {}",
+        "{} runs: {trained} trained, {skipped} skipped (finished before), {encode_passes} encode passes; table in {}",
         runs.len(),
         args.out.join("sweep.md").display()
     );
@@ -576,6 +589,21 @@ fn run_sweep(args: &SweepArgs) -> anyhow::Result<()> {
         println!("numbers come from random weights and mean nothing");
     }
     Ok(())
+}
+
+/// The sweep's encode options for `representations` under one prompt.
+fn encode_options(
+    prompt: Option<promptlam_trainer::prompts::PromptSpec>,
+    representations: Vec<Representation>,
+    args: &SweepArgs,
+) -> EncodeOptions {
+    EncodeOptions {
+        prompt,
+        representations,
+        batch_size: args.batch_size,
+        concurrency: args.concurrency,
+        limit_trajectories: Some(args.limit_trajectories),
+    }
 }
 
 /// A run's resolved config, device and folder, shared by the stages.

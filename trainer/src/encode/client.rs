@@ -152,7 +152,10 @@ struct EmbedResponse {
 #[derive(Deserialize)]
 struct EmbedData {
     index: usize,
-    embedding: String,
+    /// The vector of a single-output request.
+    embedding: Option<String>,
+    /// One vector per requested output (`outputs`).
+    embeddings: Option<Vec<String>>,
 }
 
 /// Clients of one model on one or more servers.
@@ -310,14 +313,17 @@ impl Client {
         Some(self.max_items.load(Ordering::SeqCst)).filter(|&n| n != usize::MAX)
     }
 
-    /// `POST /v1/embed` with a prepared JSON `body` of `items` items; the
-    /// vectors come back concatenated in item order, each `hidden_size` long.
+    /// `POST /v1/embed` with a prepared JSON `body` of `items` items asking
+    /// for `outputs` representations (a list when more than one); per
+    /// output, the vectors come back concatenated in item order, each
+    /// `hidden_size` long.
     pub fn embed(
         &self,
         body: &[u8],
         items: usize,
+        outputs: usize,
         hidden_size: usize,
-    ) -> Result<Vec<f32>, ClientError> {
+    ) -> Result<Vec<Vec<f32>>, ClientError> {
         self.with_retries("embed", |base| {
             let text = Self::send(
                 self.http
@@ -325,14 +331,19 @@ impl Client {
                     .header(reqwest::header::CONTENT_TYPE, "application/json")
                     .body(body.to_vec()),
             )?;
-            decode_vectors(&text, items, hidden_size).map_err(Failure::Fatal)
+            decode_vectors(&text, items, outputs, hidden_size).map_err(Failure::Fatal)
         })
     }
 }
 
-/// The response's vectors (base64 little-endian f32), checked against the
-/// request: one per item, in order, all `hidden_size` long.
-fn decode_vectors(text: &str, items: usize, hidden_size: usize) -> Result<Vec<f32>, String> {
+/// Little-endian f32 vectors out of a base64 `/v1/embed` response: per
+/// output, every item's vector in item order.
+fn decode_vectors(
+    text: &str,
+    items: usize,
+    outputs: usize,
+    hidden_size: usize,
+) -> Result<Vec<Vec<f32>>, String> {
     let response: EmbedResponse =
         serde_json::from_str(text).map_err(|e| format!("POST /v1/embed response: {e}"))?;
     if response.hidden_size != hidden_size || response.data.len() != items {
@@ -342,24 +353,31 @@ fn decode_vectors(text: &str, items: usize, hidden_size: usize) -> Result<Vec<f3
             response.hidden_size
         ));
     }
-    let mut out = Vec::with_capacity(items * hidden_size);
-    for (i, d) in response.data.iter().enumerate() {
-        let bytes = base64::engine::general_purpose::STANDARD
-            .decode(&d.embedding)
-            .map_err(|e| format!("item {i}: {e}"))?;
-        if d.index != i || bytes.len() != hidden_size * 4 {
-            return Err(format!(
-                "item {i}: index {} with {} bytes, expected index {i} with {}",
-                d.index,
-                bytes.len(),
-                hidden_size * 4
-            ));
+    let mut out = vec![Vec::with_capacity(items * hidden_size); outputs];
+    for (i, d) in response.data.into_iter().enumerate() {
+        let vectors = match (d.embedding, d.embeddings) {
+            (Some(one), None) if outputs == 1 => vec![one],
+            (None, Some(many)) if many.len() == outputs && outputs > 1 => many,
+            _ => return Err(format!("item {i}: not {outputs} vectors")),
+        };
+        for (j, vector) in vectors.iter().enumerate() {
+            let bytes = base64::engine::general_purpose::STANDARD
+                .decode(vector)
+                .map_err(|e| format!("item {i}: {e}"))?;
+            if d.index != i || bytes.len() != hidden_size * 4 {
+                return Err(format!(
+                    "item {i}: index {} with {} bytes, expected index {i} with {}",
+                    d.index,
+                    bytes.len(),
+                    hidden_size * 4
+                ));
+            }
+            out[j].extend(
+                bytes
+                    .chunks_exact(4)
+                    .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])),
+            );
         }
-        out.extend(
-            bytes
-                .chunks_exact(4)
-                .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])),
-        );
     }
     Ok(out)
 }
@@ -443,13 +461,34 @@ mod tests {
             serde_json::json!({"model": "m", "hidden_size": hidden, "data": data}).to_string()
         };
         let ok = body(2, &[(0, &[1.0, 2.0]), (1, &[3.0, -0.5])]);
-        assert_eq!(decode_vectors(&ok, 2, 2).unwrap(), [1.0, 2.0, 3.0, -0.5]);
-        assert!(decode_vectors(&ok, 3, 2).is_err());
-        assert!(decode_vectors(&ok, 2, 3).is_err());
+        assert_eq!(
+            decode_vectors(&ok, 2, 1, 2).unwrap(),
+            [vec![1.0, 2.0, 3.0, -0.5]]
+        );
+        assert!(decode_vectors(&ok, 3, 1, 2).is_err());
+        assert!(decode_vectors(&ok, 2, 1, 3).is_err());
+        assert!(
+            decode_vectors(&ok, 2, 2, 2).is_err(),
+            "one vector, two outputs"
+        );
         let swapped = body(2, &[(1, &[1.0, 2.0]), (0, &[3.0, -0.5])]);
-        assert!(decode_vectors(&swapped, 2, 2).is_err());
+        assert!(decode_vectors(&swapped, 2, 1, 2).is_err());
         let short = body(2, &[(0, &[1.0])]);
-        assert!(decode_vectors(&short, 1, 2).is_err());
+        assert!(decode_vectors(&short, 1, 1, 2).is_err());
+        // Several outputs come back per item and are split per output.
+        let b64 = |v: &[f32]| {
+            base64::engine::general_purpose::STANDARD
+                .encode(v.iter().flat_map(|x| x.to_le_bytes()).collect::<Vec<u8>>())
+        };
+        let listed = serde_json::json!({"hidden_size": 1, "data": [
+            {"index": 0, "embeddings": [b64(&[1.0]), b64(&[2.0])]},
+            {"index": 1, "embeddings": [b64(&[3.0]), b64(&[4.0])]},
+        ]})
+        .to_string();
+        assert_eq!(
+            decode_vectors(&listed, 2, 2, 1).unwrap(),
+            [vec![1.0, 3.0], vec![2.0, 4.0]]
+        );
     }
 
     #[test]

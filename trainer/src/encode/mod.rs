@@ -1,6 +1,8 @@
 //! `trainer encode`: every `obs` frame of a dataset through embed-server,
 //! stored beside the frames as `traj_N/embeddings/KEY` [T+1, D] f32, the
-//! LAPO+VLM target (`lam.target = "embedding:KEY"`).
+//! LAPO+VLM target (`lam.target = "embedding:KEY"`). Several
+//! representations (layer x source x reduce) come from one pass over the
+//! frames, one key each.
 //!
 //! The main thread owns the HDF5 file: it reads a trajectory's frames, cuts
 //! them into batches for a pool of `concurrency` request threads, and writes
@@ -85,14 +87,43 @@ macro_rules! wire_enum {
 wire_enum!(Source, "--source", Prompt => "prompt", Generated => "generated");
 wire_enum!(Reduce, "--reduce", Mean => "mean", Last => "last");
 
+/// One representation of a frame: which hidden state, positions, pooling.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Representation {
+    pub layer: i64,
+    pub source: Source,
+    pub reduce: Reduce,
+}
+
+impl Representation {
+    /// Every combination of the given values, layers outermost.
+    pub fn grid(layers: &[i64], sources: &[Source], reduces: &[Reduce]) -> Vec<Self> {
+        let mut out = Vec::new();
+        for &layer in layers {
+            for &source in sources {
+                for &reduce in reduces {
+                    let r = Self {
+                        layer,
+                        source,
+                        reduce,
+                    };
+                    if !out.contains(&r) {
+                        out.push(r);
+                    }
+                }
+            }
+        }
+        out
+    }
+}
+
 /// What to ask the server for, and how hard to push it.
 #[derive(Debug, Clone)]
 pub struct EncodeOptions {
     /// None for image encoders (CLIP, DINOv2), which take no prompt.
     pub prompt: Option<PromptSpec>,
-    pub layer: i64,
-    pub source: Source,
-    pub reduce: Reduce,
+    /// At least one; each is stored under its own key, all from one pass.
+    pub representations: Vec<Representation>,
     /// Frames per request.
     pub batch_size: usize,
     /// Requests in flight at once (over all servers).
@@ -103,12 +134,33 @@ pub struct EncodeOptions {
     pub limit_trajectories: Option<usize>,
 }
 
-/// The key and everything it stands for, for one dataset and server.
+/// One representation's key and everything it stands for.
 #[derive(Debug, Clone)]
-pub struct Plan {
+pub struct PlannedKey {
     pub key: String,
     pub spec: KeySpec,
+}
+
+/// The keys of one encode (one per representation, in order) for one
+/// dataset and server.
+#[derive(Debug, Clone)]
+pub struct Plan {
+    pub keys: Vec<PlannedKey>,
     pub model: ServedModel,
+    /// The filled prompt sent with every frame, if any.
+    pub prompt: Option<String>,
+    pub representations: Vec<Representation>,
+}
+
+impl Plan {
+    /// The first representation's key (the only one of a single-output plan).
+    pub fn key(&self) -> &str {
+        self.keys.first().map_or("", |k| k.key.as_str())
+    }
+
+    pub fn key_names(&self) -> Vec<String> {
+        self.keys.iter().map(|k| k.key.clone()).collect()
+    }
 }
 
 /// The dataset's task, from its attributes.
@@ -121,24 +173,41 @@ pub fn dataset_task(path: &Path) -> Result<Task, EncodeError> {
         .map_err(|e: promptlam_env::EnvError| err(e.to_string()))
 }
 
-/// Asks the server(s) what they serve and derives the key for `options` on
-/// `task`'s dataset.
+/// Asks the server(s) what they serve and derives the keys for `options`
+/// on `task`'s dataset.
 pub fn plan(client: &Client, options: &EncodeOptions, task: Task) -> Result<Plan, EncodeError> {
+    if options.representations.is_empty() {
+        return Err(EncodeError::Options(
+            "give at least one --layer, --source and --reduce".into(),
+        ));
+    }
     let model = client.model()?;
-    let spec = KeySpec {
-        model: model.name.clone(),
-        revision: model.revision.clone(),
-        prompt_name: options.prompt.as_ref().map(|p| p.name.clone()),
-        prompt: options.prompt.as_ref().map(|p| p.fill(task)),
-        layer: options.layer,
-        source: options.source.as_str().into(),
-        reduce: options.reduce.as_str().into(),
-        image_size: (model.image_size.height, model.image_size.width),
-    };
+    let prompt = options.prompt.as_ref().map(|p| p.fill(task));
+    let keys = options
+        .representations
+        .iter()
+        .map(|r| {
+            let spec = KeySpec {
+                model: model.name.clone(),
+                revision: model.revision.clone(),
+                prompt_name: options.prompt.as_ref().map(|p| p.name.clone()),
+                prompt: prompt.clone(),
+                layer: r.layer,
+                source: r.source.as_str().into(),
+                reduce: r.reduce.as_str().into(),
+                image_size: (model.image_size.height, model.image_size.width),
+            };
+            PlannedKey {
+                key: spec.key(),
+                spec,
+            }
+        })
+        .collect();
     Ok(Plan {
-        key: spec.key(),
-        spec,
+        keys,
         model,
+        prompt,
+        representations: options.representations.clone(),
     })
 }
 
@@ -146,19 +215,23 @@ pub fn plan(client: &Client, options: &EncodeOptions, task: Task) -> Result<Plan
 pub fn missing(path: &Path, key: &str) -> Result<Vec<(Split, String)>, EncodeError> {
     let err = data_err(path);
     let file = hdf5::File::open(path).map_err(|e| err(e.to_string()))?;
-    missing_in(path, &file, key)
+    missing_in(path, &file, &[key.to_string()])
 }
 
+/// Trajectories that lack any of `keys`.
 fn missing_in(
     path: &Path,
     file: &hdf5::File,
-    key: &str,
+    keys: &[String],
 ) -> Result<Vec<(Split, String)>, EncodeError> {
     let err = data_err(path);
     let mut out = Vec::new();
     for split in Split::ALL {
         for name in dataset::episode_names(path, file, split).map_err(|e| err(e.to_string()))? {
-            if !file.link_exists(&format!("{}/{name}/{EMBEDDINGS_GROUP}/{key}", split.name())) {
+            let has = |key: &String| {
+                file.link_exists(&format!("{}/{name}/{EMBEDDINGS_GROUP}/{key}", split.name()))
+            };
+            if !keys.iter().all(has) {
                 out.push((split, name));
             }
         }
@@ -194,9 +267,12 @@ fn selection(
 /// What one `encode` did.
 #[derive(Debug, Clone, Serialize)]
 pub struct EncodeSummary {
+    /// The first representation's key (the only one, usually).
     pub key: String,
     /// What to pass to the trainer: `lam.target=embedding:KEY`.
     pub target: String,
+    /// Every representation's key, in the order asked for.
+    pub keys: Vec<String>,
     pub model: String,
     pub revision: Option<String>,
     pub prompt: Option<String>,
@@ -219,12 +295,12 @@ struct Job {
     width: usize,
 }
 
-/// A batch's vectors, or why it failed for good.
+/// A batch's vectors (per representation), or why it failed for good.
 struct Done {
     traj: usize,
     offset: usize,
     count: usize,
-    vectors: Result<Vec<f32>, String>,
+    vectors: Result<Vec<Vec<f32>>, String>,
 }
 
 /// A trajectory whose vectors are coming back.
@@ -232,7 +308,8 @@ struct Pending {
     split: Split,
     name: String,
     rows: usize,
-    values: Vec<f32>,
+    /// Per representation, `rows x hidden_size`.
+    values: Vec<Vec<f32>>,
     received: usize,
 }
 
@@ -244,12 +321,38 @@ struct RequestItem<'a> {
 }
 
 #[derive(Serialize)]
-struct EmbedRequest<'a> {
-    items: Vec<RequestItem<'a>>,
+struct OutputRequest {
     layer: i64,
     source: &'static str,
     reduce: &'static str,
     normalize: bool,
+}
+
+impl From<&Representation> for OutputRequest {
+    fn from(r: &Representation) -> Self {
+        Self {
+            layer: r.layer,
+            source: r.source.as_str(),
+            reduce: r.reduce.as_str(),
+            normalize: false,
+        }
+    }
+}
+
+/// One representation as the single-output fields (what every server
+/// version takes), several as `outputs`.
+#[derive(Serialize)]
+#[serde(untagged)]
+enum Outputs {
+    One(OutputRequest),
+    Many { outputs: Vec<OutputRequest> },
+}
+
+#[derive(Serialize)]
+struct EmbedRequest<'a> {
+    items: Vec<RequestItem<'a>>,
+    #[serde(flatten)]
+    outputs: Outputs,
     encoding: &'static str,
     dtype: &'static str,
 }
@@ -259,7 +362,7 @@ struct EmbedRequest<'a> {
 /// The PNGs are stored, not deflated: dataset frames are small, and
 /// compressing them was most of the client's CPU time, taken from a server
 /// that shares the machine.
-fn request_body(job: &Job, plan: &Plan, options: &EncodeOptions) -> Result<Vec<u8>, String> {
+fn request_body(job: &Job, plan: &Plan) -> Result<Vec<u8>, String> {
     let frame_len = job.height * job.width * 3;
     let items = (job.offset..job.offset + job.count)
         .map(|f| {
@@ -278,16 +381,19 @@ fn request_body(job: &Job, plan: &Plan, options: &EncodeOptions) -> Result<Vec<u
             .map_err(|e| format!("PNG-encoding frame {f}: {e}"))?;
             Ok(RequestItem {
                 image: base64::engine::general_purpose::STANDARD.encode(png),
-                prompt: plan.spec.prompt.as_deref(),
+                prompt: plan.prompt.as_deref(),
             })
         })
         .collect::<Result<Vec<_>, String>>()?;
+    let outputs = match &plan.representations[..] {
+        [one] => Outputs::One(one.into()),
+        many => Outputs::Many {
+            outputs: many.iter().map(Into::into).collect(),
+        },
+    };
     serde_json::to_vec(&EmbedRequest {
         items,
-        layer: options.layer,
-        source: options.source.as_str(),
-        reduce: options.reduce.as_str(),
-        normalize: false,
+        outputs,
         encoding: "base64",
         dtype: "f32",
     })
@@ -301,7 +407,6 @@ fn worker(
     done: Sender<Done>,
     client: &Client,
     plan: &Plan,
-    options: &EncodeOptions,
     abort: &AtomicBool,
 ) {
     loop {
@@ -313,9 +418,9 @@ fn worker(
         if abort.load(Ordering::SeqCst) {
             continue;
         }
-        let vectors = request_body(&job, plan, options).and_then(|body| {
+        let vectors = request_body(&job, plan).and_then(|body| {
             client
-                .embed(&body, job.count, plan.model.hidden_size)
+                .embed(&body, job.count, plan.keys.len(), plan.model.hidden_size)
                 .map_err(|e| e.to_string())
         });
         if vectors.is_err() {
@@ -333,11 +438,13 @@ fn worker(
     }
 }
 
-/// Stores one trajectory's vectors under a temporary name, then links it to
-/// `key`, so a crash leaves either nothing or the whole set.
+/// Stores one trajectory's vectors of one representation under a temporary
+/// name, then links it to its key, so a crash leaves either nothing or the
+/// whole set. A key already there is kept.
 fn write_embeddings(
     group: &hdf5::Group,
     plan: &Plan,
+    planned: &PlannedKey,
     rows: usize,
     values: &[f32],
 ) -> hdf5::Result<()> {
@@ -346,7 +453,10 @@ fn write_embeddings(
     } else {
         group.create_group(EMBEDDINGS_GROUP)?
     };
-    let tmp = format!("{}.partial", plan.key);
+    if emb.link_exists(&planned.key) {
+        return Ok(());
+    }
+    let tmp = format!("{}.partial", planned.key);
     if emb.link_exists(&tmp) {
         emb.unlink(&tmp)?;
     }
@@ -355,7 +465,7 @@ fn write_embeddings(
         .shape([rows, plan.model.hidden_size])
         .create(tmp.as_str())?;
     ds.write_raw(values)?;
-    let s = &plan.spec;
+    let s = &planned.spec;
     write_text(&ds, "model", &s.model)?;
     write_text(&ds, "revision", s.revision.as_deref().unwrap_or(""))?;
     write_text(&ds, "model_type", &plan.model.model_type)?;
@@ -370,7 +480,7 @@ fn write_embeddings(
         .shape([2])
         .create("image_size")?
         .write_raw(&[s.image_size.0 as u64, s.image_size.1 as u64])?;
-    emb.relink(&tmp, &plan.key)
+    emb.relink(&tmp, &planned.key)
 }
 
 /// The main thread's side: the file, the trajectories in flight and the
@@ -431,17 +541,22 @@ impl Assembler<'_> {
         let Some(p) = self.pending.get_mut(&done.traj) else {
             return Err(self.err(format!("a batch for unknown trajectory {}", done.traj)));
         };
-        if vectors.len() != done.count * hidden || vectors.iter().any(|v| !v.is_finite()) {
+        let bad = vectors.len() != p.values.len()
+            || vectors
+                .iter()
+                .any(|v| v.len() != done.count * hidden || v.iter().any(|x| !x.is_finite()));
+        if bad {
             let message = format!(
-                "{}: {} values for {} frames of {hidden}, or non-finite ones",
+                "{}: not {} sets of {} finite vectors of {hidden}",
                 p.name,
-                vectors.len(),
+                p.values.len(),
                 done.count
             );
             return Err(self.err(message));
         }
-        p.values[done.offset * hidden..(done.offset + done.count) * hidden]
-            .copy_from_slice(&vectors);
+        for (all, part) in p.values.iter_mut().zip(&vectors) {
+            all[done.offset * hidden..(done.offset + done.count) * hidden].copy_from_slice(part);
+        }
         p.received += done.count;
         self.bar.inc(done.count as u64);
         if p.received < p.rows {
@@ -453,7 +568,12 @@ impl Assembler<'_> {
         let at = format!("{}/{}", p.split.name(), p.name);
         self.file
             .group(&at)
-            .and_then(|group| write_embeddings(&group, self.plan, p.rows, &p.values))
+            .and_then(|group| {
+                for (planned, values) in self.plan.keys.iter().zip(&p.values) {
+                    write_embeddings(&group, self.plan, planned, p.rows, values)?;
+                }
+                Ok(())
+            })
             .and_then(|()| self.file.flush())
             .map_err(|e| self.err(format!("{at}: {e}")))?;
         self.written += 1;
@@ -462,7 +582,8 @@ impl Assembler<'_> {
     }
 }
 
-/// Encodes every trajectory of both splits that lacks `plan.key`.
+/// Encodes every trajectory of both splits that lacks any of `plan`'s keys,
+/// all representations from one pass.
 pub fn encode(
     path: &Path,
     client: &Client,
@@ -492,7 +613,7 @@ pub fn encode(
     let file = hdf5::File::open_rw(path).map_err(h5)?;
     let selected = selection(path, &file, options.limit_trajectories)?;
     let wanted: std::collections::HashSet<&(Split, String)> = selected.iter().collect();
-    let todo: Vec<(Split, String)> = missing_in(path, &file, &plan.key)?
+    let todo: Vec<(Split, String)> = missing_in(path, &file, &plan.key_names())?
         .into_iter()
         .filter(|t| wanted.contains(t))
         .collect();
@@ -505,7 +626,7 @@ pub fn encode(
         total_frames += ds.shape().first().copied().unwrap_or(0);
     }
     tracing::info!(
-        key = %plan.key,
+        keys = ?plan.key_names(),
         encode = todo.len(),
         skip = total_trajectories - todo.len(),
         frames = total_frames,
@@ -537,7 +658,7 @@ pub fn encode(
         for _ in 0..options.concurrency {
             let done_tx = done_tx.clone();
             let (job_rx, abort) = (&job_rx, &abort);
-            scope.spawn(move || worker(job_rx, done_tx, client, plan, options, abort));
+            scope.spawn(move || worker(job_rx, done_tx, client, plan, abort));
         }
         drop(done_tx);
         'read: for (traj, (split, name)) in todo.iter().enumerate() {
@@ -554,7 +675,7 @@ pub fn encode(
                     split: *split,
                     name: name.clone(),
                     rows,
-                    values: vec![0.0; rows * plan.model.hidden_size],
+                    values: vec![vec![0.0; rows * plan.model.hidden_size]; plan.keys.len()],
                     received: 0,
                 },
             );
@@ -599,11 +720,12 @@ pub fn encode(
     }
     let seconds = started.elapsed().as_secs_f64();
     Ok(EncodeSummary {
-        key: plan.key.clone(),
-        target: format!("embedding:{}", plan.key),
-        model: plan.spec.model.clone(),
-        revision: plan.spec.revision.clone(),
-        prompt: plan.spec.prompt.clone(),
+        key: plan.key().to_string(),
+        target: format!("embedding:{}", plan.key()),
+        keys: plan.key_names(),
+        model: plan.model.name.clone(),
+        revision: plan.model.revision.clone(),
+        prompt: plan.prompt.clone(),
         hidden_size: plan.model.hidden_size,
         trajectories_encoded: asm.written,
         trajectories_skipped: total_trajectories - todo.len(),
