@@ -17,6 +17,9 @@ const OPTIONAL_FILES: &[&str] = &[
     "tokenizer_config.json",
     "special_tokens_map.json",
     "generation_config.json",
+    // The chat template, when not inside tokenizer_config.json.
+    "chat_template.jinja",
+    "chat_template.json",
 ];
 
 #[derive(Debug, thiserror::Error)]

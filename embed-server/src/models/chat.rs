@@ -1,0 +1,293 @@
+//! A checkpoint's own chat template, so that fine-tunes with their own
+//! format (Cosmos-Reason1, MiMo-VL, ...) are prompted as their authors
+//! format them.
+//!
+//! The template is the Jinja text transformers renders in
+//! `apply_chat_template`; like text-generation-inference we render it with
+//! minijinja, set up as transformers sets up jinja2 (`trim_blocks`,
+//! `lstrip_blocks`, loop controls, `tojson`, `raise_exception`, Python
+//! string methods). Every prompt is ONE user turn whose content is the image
+//! then the text, with `add_generation_prompt=True`.
+
+use std::path::{Path, PathBuf};
+
+use minijinja::{Environment, ErrorKind, context};
+use serde::Serialize;
+
+use super::{ModelError, Result, read_json};
+
+/// Where a checkpoint keeps its template, in the order transformers looks.
+const TEMPLATE_FILES: [&str; 3] = [
+    "chat_template.jinja",
+    "chat_template.json",
+    "tokenizer_config.json",
+];
+
+/// A loaded, checked chat template.
+#[derive(Debug)]
+pub struct ChatTemplate {
+    env: Environment<'static>,
+    bos_token: String,
+    eos_token: String,
+    /// The file it came from, for errors.
+    path: PathBuf,
+}
+
+#[derive(Serialize)]
+struct Part<'a> {
+    #[serde(rename = "type")]
+    kind: &'static str,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    text: Option<&'a str>,
+}
+
+#[derive(Serialize)]
+struct Message<'a> {
+    role: &'static str,
+    content: Vec<Part<'a>>,
+}
+
+/// A special token in `tokenizer_config.json`: a string, or an added-token
+/// object with `content`.
+fn token_text(config: &serde_json::Value, key: &str) -> String {
+    match config.get(key) {
+        Some(serde_json::Value::String(s)) => s.clone(),
+        Some(v) => v
+            .get("content")
+            .and_then(|c| c.as_str())
+            .unwrap_or_default()
+            .to_string(),
+        None => String::new(),
+    }
+}
+
+/// The template text of a `chat_template` value: a string, or a list of
+/// named templates of which transformers takes `default`.
+fn template_text(value: &serde_json::Value) -> Option<String> {
+    match value {
+        serde_json::Value::String(s) => Some(s.clone()),
+        serde_json::Value::Array(named) => named
+            .iter()
+            .find(|t| t.get("name").and_then(|n| n.as_str()) == Some("default"))
+            .and_then(|t| t.get("template"))
+            .and_then(|t| t.as_str())
+            .map(str::to_string),
+        _ => None,
+    }
+}
+
+fn bad(path: &Path, message: impl Into<String>) -> ModelError {
+    ModelError::Config {
+        path: path.to_path_buf(),
+        message: message.into(),
+    }
+}
+
+impl ChatTemplate {
+    /// The template of the checkpoint in `dir` (`chat_template.jinja`,
+    /// `chat_template.json`, or `chat_template` in `tokenizer_config.json`),
+    /// `None` when it has none. A template that does not render one user
+    /// turn is an error naming its file.
+    pub fn load(dir: &Path) -> Result<Option<Self>> {
+        let config_path = dir.join("tokenizer_config.json");
+        let config = if config_path.is_file() {
+            read_json(&config_path)?
+        } else {
+            serde_json::Value::Null
+        };
+        let mut found = None;
+        for file in TEMPLATE_FILES {
+            let path = dir.join(file);
+            if !path.is_file() {
+                continue;
+            }
+            let text = match file {
+                "chat_template.jinja" => {
+                    std::fs::read_to_string(&path).map_err(|source| ModelError::Io {
+                        path: path.clone(),
+                        source,
+                    })?
+                }
+                "chat_template.json" => read_json(&path)?
+                    .get("chat_template")
+                    .and_then(template_text)
+                    .ok_or_else(|| bad(&path, "no string `chat_template`"))?,
+                _ => match config.get("chat_template").and_then(template_text) {
+                    Some(text) => text,
+                    None => continue,
+                },
+            };
+            found = Some((path, text));
+            break;
+        }
+        let Some((path, text)) = found else {
+            return Ok(None);
+        };
+        let template = Self::new(
+            path,
+            text,
+            token_text(&config, "bos_token"),
+            token_text(&config, "eos_token"),
+        )?;
+        Ok(Some(template))
+    }
+
+    /// A template from its text; checked by rendering a probe turn.
+    pub fn new(path: PathBuf, text: String, bos_token: String, eos_token: String) -> Result<Self> {
+        let mut env = Environment::new();
+        env.set_trim_blocks(true);
+        env.set_lstrip_blocks(true);
+        env.set_unknown_method_callback(minijinja_contrib::pycompat::unknown_method_callback);
+        env.add_function(
+            "raise_exception",
+            |message: String| -> std::result::Result<String, minijinja::Error> {
+                Err(minijinja::Error::new(ErrorKind::InvalidOperation, message))
+            },
+        );
+        env.add_template_owned("chat", text)
+            .map_err(|e| bad(&path, format!("the chat template does not parse: {e:#}")))?;
+        let template = Self {
+            env,
+            bos_token,
+            eos_token,
+            path,
+        };
+        template
+            .render_user_turn("Describe the image.")
+            .map_err(|e| match e {
+                ModelError::InvalidInput(message) => bad(&template.path, message),
+                other => other,
+            })?;
+        Ok(template)
+    }
+
+    /// One user turn of the image, then `prompt`, ready for the assistant.
+    pub fn render_user_turn(&self, prompt: &str) -> Result<String> {
+        let messages = [Message {
+            role: "user",
+            content: vec![
+                Part {
+                    kind: "image",
+                    text: None,
+                },
+                Part {
+                    kind: "text",
+                    text: Some(prompt),
+                },
+            ],
+        }];
+        let template = self
+            .env
+            .get_template("chat")
+            .map_err(|e| ModelError::InvalidInput(e.to_string()))?;
+        template
+            .render(context! {
+                messages => messages,
+                add_generation_prompt => true,
+                bos_token => self.bos_token,
+                eos_token => self.eos_token,
+            })
+            .map_err(|e| {
+                ModelError::InvalidInput(format!(
+                    "the chat template of {} does not render one user turn: {e:#}",
+                    self.path.display()
+                ))
+            })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn dir(name: &str) -> PathBuf {
+        let d =
+            std::env::temp_dir().join(format!("embed-server-chat-{name}-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&d);
+        std::fs::create_dir_all(&d).unwrap();
+        d
+    }
+
+    /// A template in the style of the Qwen-VL family: a default system turn,
+    /// typed content parts, the vision markers and a generation prompt. The
+    /// expected strings of these tests are what transformers 5.23's
+    /// `render_jinja_template` gives for the same template and turn.
+    const QWEN_STYLE: &str = "{% for message in messages %}{% if loop.first and message['role'] != 'system' %}<|im_start|>system\nYou are a helpful assistant.<|im_end|>\n{% endif %}<|im_start|>{{ message['role'] }}\n{% if message['content'] is string %}{{ message['content'] }}<|im_end|>\n{% else %}{% for content in message['content'] %}{% if content['type'] == 'image' %}<|vision_start|><|image_pad|><|vision_end|>{% elif content['type'] == 'text' %}{{ content['text'] }}{% endif %}{% endfor %}<|im_end|>\n{% endif %}{% endfor %}{% if add_generation_prompt %}<|im_start|>assistant\n{% endif %}";
+
+    #[test]
+    fn one_user_turn_renders_as_transformers_does() {
+        let t =
+            ChatTemplate::new("t".into(), QWEN_STYLE.into(), String::new(), String::new()).unwrap();
+        assert_eq!(
+            t.render_user_turn("Focus on the arm.").unwrap(),
+            "<|im_start|>system\nYou are a helpful assistant.<|im_end|>\n<|im_start|>user\n<|vision_start|><|image_pad|><|vision_end|>Focus on the arm.<|im_end|>\n<|im_start|>assistant\n"
+        );
+    }
+
+    #[test]
+    fn blocks_are_trimmed_and_python_methods_and_specials_work() {
+        let text = "{{ bos_token }}\n{% for m in messages %}\n  {% for c in m.content %}\n    {% if c.type == 'text' %}[INST] {{ c.text.strip() | upper }} [/INST]{% endif %}\n  {% endfor %}\n{% endfor %}";
+        let t = ChatTemplate::new("t".into(), text.into(), "<s>".into(), "</s>".into()).unwrap();
+        assert_eq!(
+            t.render_user_turn("  hi  ").unwrap(),
+            "<s>\n[INST] HI [/INST]"
+        );
+    }
+
+    #[test]
+    fn templates_are_found_where_transformers_looks_and_bad_ones_are_named() {
+        let d = dir("find");
+        assert!(ChatTemplate::load(&d).unwrap().is_none());
+        std::fs::write(
+            d.join("tokenizer_config.json"),
+            serde_json::json!({
+                "bos_token": {"content": "<B>"},
+                "chat_template": [{"name": "tool_use", "template": "no"}, {"name": "default", "template": "{{ bos_token }}{{ messages[0].content[1].text }}"}],
+            })
+            .to_string(),
+        )
+        .unwrap();
+        let t = ChatTemplate::load(&d).unwrap().unwrap();
+        assert_eq!(t.render_user_turn("x").unwrap(), "<B>x");
+        std::fs::write(
+            d.join("chat_template.json"),
+            r#"{"chat_template": "json:{{ messages[0].role }}"}"#,
+        )
+        .unwrap();
+        assert_eq!(
+            ChatTemplate::load(&d)
+                .unwrap()
+                .unwrap()
+                .render_user_turn("x")
+                .unwrap(),
+            "json:user"
+        );
+        std::fs::write(
+            d.join("chat_template.jinja"),
+            "jinja:{{ add_generation_prompt }}",
+        )
+        .unwrap();
+        assert_eq!(
+            ChatTemplate::load(&d)
+                .unwrap()
+                .unwrap()
+                .render_user_turn("x")
+                .unwrap(),
+            "jinja:True"
+        );
+        std::fs::write(
+            d.join("chat_template.jinja"),
+            "{% if messages[0].role == 'user' %}{{ raise_exception('no user turns') }}{% endif %}",
+        )
+        .unwrap();
+        let err = ChatTemplate::load(&d).unwrap_err().to_string();
+        assert!(
+            err.contains("chat_template.jinja") && err.contains("no user turns"),
+            "{err}"
+        );
+        std::fs::write(d.join("chat_template.jinja"), "{% for %}").unwrap();
+        let err = ChatTemplate::load(&d).unwrap_err().to_string();
+        assert!(err.contains("does not parse"), "{err}");
+        std::fs::remove_dir_all(&d).unwrap();
+    }
+}
