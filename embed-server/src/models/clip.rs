@@ -8,6 +8,9 @@
 //! Text: token + position embeddings (hidden state 0), then the encoder with
 //! a causal mask combined with the padding mask; `final_layer_norm` is not
 //! part of the hidden states.
+//!
+//! Not candle-transformers' `clip`: its encoder returns only the last layer
+//! (and its tokenizer and config differ from HF's), while we tap any layer.
 
 use std::marker::PhantomData;
 

@@ -16,6 +16,9 @@
 //! `save_pretrained`): `attention.attention.{query,key,value}`,
 //! `attention.output.dense`, `layer_scale{1,2}.lambda1`, `mlp.fc{1,2}` or, for
 //! the SwiGLU variant, `mlp.weights_in` / `mlp.weights_out`.
+//!
+//! Not candle-transformers' `dinov2`: it applies the final norm, keeps no
+//! layer but the last, and has no SwiGLU variant or position interpolation.
 
 use std::path::Path;
 

@@ -4,6 +4,10 @@
 //! layout of the released checkpoints (`att_proj` = `[q | k | v]`,
 //! `ff_proj` = `[value | gate]`), with RoPE from `position_ids` and an
 //! optional KV cache.
+//!
+//! candle-transformers' `qwen2` and `olmo` need the unfused weight names and
+//! return only the last state, so the blocks are written here; its
+//! `repeat_kv` expands the grouped key/value heads.
 
 use candle_core::{D, DType, Device, Module, Tensor};
 use candle_nn::{Linear, VarBuilder};
@@ -193,17 +197,10 @@ impl Block {
             v = Tensor::cat(&[&*pv, &v], 2)?;
         }
         let present = (k.clone(), v.clone());
+        // Grouped-query attention: each key/value head serves `rep` queries.
         let rep = self.heads / self.kv_heads;
-        let repeat = |y: Tensor| -> candle_core::Result<Tensor> {
-            if rep == 1 {
-                return Ok(y);
-            }
-            let (b, n, l, hd) = y.dims4()?;
-            y.unsqueeze(2)?
-                .broadcast_as((b, n, rep, l, hd))?
-                .reshape((b, n * rep, l, hd))
-        };
-        let (k, v) = (repeat(k)?, repeat(v)?);
+        let k = candle_transformers::utils::repeat_kv(k, rep)?;
+        let v = candle_transformers::utils::repeat_kv(v, rep)?;
         let dtype = q.dtype();
         let scale = (self.head_dim as f64).powf(-0.5);
         let mut scores = (q.matmul(&k.t()?)? * scale)?.to_dtype(DType::F32)?;

@@ -1,5 +1,8 @@
 //! Molmo's image encoder (`model.vision_backbone.image_vit`): a CLIP
 //! ViT-L/14-336 that takes crops already cut into flattened patches.
+//!
+//! Not candle-transformers' `clip`: Molmo reads two inner blocks
+//! (`vit_layers`) and feeds pre-cut patches, which its encoder cannot do.
 
 use candle_core::{Module, Tensor};
 use candle_nn::{LayerNorm, Linear, VarBuilder};
