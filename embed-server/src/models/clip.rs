@@ -9,8 +9,9 @@
 //! a causal mask combined with the padding mask; `final_layer_norm` is not
 //! part of the hidden states.
 //!
-//! Not candle-transformers' `clip`: its encoder returns only the last layer
-//! (and its tokenizer and config differ from HF's), while we tap any layer.
+//! Not candle-transformers' `clip`: its `output_hidden_states` leaves out
+//! hidden state 0 and runs every layer, and its text tower takes no padding
+//! mask, so prompts batched with longer ones would differ from transformers.
 
 use std::marker::PhantomData;
 

@@ -17,8 +17,9 @@
 //! `attention.output.dense`, `layer_scale{1,2}.lambda1`, `mlp.fc{1,2}` or, for
 //! the SwiGLU variant, `mlp.weights_in` / `mlp.weights_out`.
 //!
-//! Not candle-transformers' `dinov2`: it applies the final norm, keeps no
-//! layer but the last, and has no SwiGLU variant or position interpolation.
+//! Not candle-transformers' `dinov2`: it reads the original repository's
+//! weight names (`blocks.N.attn.qkv`), not the hub checkpoints', and has no
+//! SwiGLU variant.
 
 use std::path::Path;
 

@@ -8,8 +8,8 @@
 //! a bidirectional padding mask (SigLIP's text tower is not causal);
 //! `final_layer_norm` and `head` are not part of the hidden states.
 //!
-//! Not candle-transformers' `siglip`: its towers return only the pooled or
-//! last output, while we tap any layer.
+//! Not candle-transformers' `siglip`: its towers return only the pooled
+//! features, while we tap any layer.
 
 use std::marker::PhantomData;
 
