@@ -50,6 +50,17 @@ fn encode_cmd(data: &Path, server: &str, batch: usize, concurrency: usize) -> Co
     encode_with(data, server, batch, concurrency, &paper_best)
 }
 
+/// A small dataset of `task` from `promptlam-env collect` (32 px frames).
+fn collect(out: &Path, episodes: u32, labeled: u32, steps: u32, distractors: &str, seed: u32) {
+    let n = |v: u32| v.to_string();
+    run(Command::new(bin_path("promptlam-env"))
+        .args(["collect", "--task", "reach", "--img-size", "32"])
+        .args(["--episodes", &n(episodes), "--labeled", &n(labeled)])
+        .args(["--episode-steps", &n(steps), "--distractors", distractors])
+        .args(["--seed", &n(seed), "--out"])
+        .arg(out));
+}
+
 /// Every trajectory's stored vectors under `key`, by split/name.
 fn embeddings(path: &Path, key: &str) -> Vec<(String, Vec<usize>, Vec<f32>)> {
     let file = hdf5::File::open(path).unwrap();
@@ -82,19 +93,7 @@ fn encode_survives_a_server_restart_and_feeds_the_pipeline() {
     let hidden = info["model"]["hidden_size"].as_u64().unwrap() as usize;
 
     let data = dir.join("reach.h5");
-    run(Command::new(bin_path("promptlam-env"))
-        .args([
-            "collect",
-            "--task",
-            "reach",
-            "--episodes",
-            "4",
-            "--labeled",
-            "2",
-        ])
-        .args(["--img-size", "32", "--episode-steps", "30"])
-        .args(["--distractors", "procedural", "--seed", "2", "--out"])
-        .arg(&data));
+    collect(&data, 4, 2, 30, "procedural", 2);
     let reference = dir.join("reference.h5");
     let fresh = dir.join("fresh.h5");
     std::fs::copy(&data, &reference).unwrap();
@@ -266,19 +265,7 @@ fn encode_sizes_its_batches_by_the_servers_limits() {
         4
     );
     let data = dir.join("reach.h5");
-    run(Command::new(bin_path("promptlam-env"))
-        .args([
-            "collect",
-            "--task",
-            "reach",
-            "--episodes",
-            "2",
-            "--labeled",
-            "1",
-        ])
-        .args(["--img-size", "32", "--episode-steps", "10"])
-        .args(["--distractors", "none", "--seed", "3", "--out"])
-        .arg(&data));
+    collect(&data, 2, 1, 10, "none", 3);
     // One request in flight and no retry: only requests that fit succeed.
     let out = encode_cmd(&data, &server.base_url, 32, 1)
         .args(["--max-attempts", "1"])
@@ -301,19 +288,7 @@ fn several_representations_come_from_one_pass_with_one_key_each() {
     let dinov2 = tiny_models().join("dinov2");
     let server = Server::start(&["--model", dinov2.to_str().unwrap()]);
     let data = dir.join("reach.h5");
-    run(Command::new(bin_path("promptlam-env"))
-        .args([
-            "collect",
-            "--task",
-            "reach",
-            "--episodes",
-            "2",
-            "--labeled",
-            "1",
-        ])
-        .args(["--img-size", "32", "--episode-steps", "10"])
-        .args(["--distractors", "procedural", "--seed", "4", "--out"])
-        .arg(&data));
+    collect(&data, 2, 1, 10, "procedural", 4);
     let single = dir.join("single.h5");
     std::fs::copy(&data, &single).unwrap();
     let grid = ["--layer", "-1,-2", "--reduce", "mean,last"];

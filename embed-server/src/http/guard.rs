@@ -62,7 +62,7 @@ fn constant_time_eq(a: &[u8], b: &[u8]) -> bool {
 }
 
 /// The routes metrics are labelled with; anything else is `unmatched`.
-const ROUTES: [&str; 8] = [
+pub(crate) const ROUTES: [&str; 8] = [
     "/v1/embed",
     "/v1/embeddings",
     "/v1/models",

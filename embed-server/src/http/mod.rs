@@ -119,15 +119,8 @@ mod tests {
     #[test]
     fn every_route_is_documented() {
         let doc = ApiDoc::openapi();
-        for path in [
-            "/v1/embed",
-            "/v1/embeddings",
-            "/v1/models",
-            "/health/live",
-            "/health/ready",
-            "/info",
-            "/metrics",
-        ] {
+        // Every route metrics are labelled with, but the document itself.
+        for path in guard::ROUTES.into_iter().filter(|r| *r != OPENAPI_PATH) {
             assert!(doc.paths.paths.contains_key(path), "{path} is undocumented");
         }
     }
