@@ -181,7 +181,7 @@ impl Layer {
             candle_nn::linear(inner, d, vb.pp("attention.output.dense"))?,
             heads,
             head_dim,
-        );
+        )?;
         Ok(Self {
             norm1: candle_nn::layer_norm(d, c.layer_norm_eps, vb.pp("norm1"))?,
             attention,

@@ -31,6 +31,9 @@ impl Activation {
         match self {
             Self::Gelu => xs.gelu_erf(),
             Self::GeluTanh => xs.gelu(),
+            Self::QuickGelu if xs.device().is_cpu() => {
+                xs.contiguous()?.apply_op1_no_bwd(&QuickGeluCpu)
+            }
             Self::QuickGelu => xs * candle_nn::ops::sigmoid(&(xs * 1.702)?)?,
             Self::Relu => xs.relu(),
             Self::Silu => xs.silu(),
@@ -38,18 +41,64 @@ impl Activation {
     }
 }
 
+/// `x * sigmoid(1.702 x)` in one pass over the data on the CPU (three
+/// elementwise ops, each a full copy of CLIP's widest activations, otherwise).
+struct QuickGeluCpu;
+
+impl candle_core::CustomOp1 for QuickGeluCpu {
+    fn name(&self) -> &'static str {
+        "quick-gelu"
+    }
+
+    fn cpu_fwd(
+        &self,
+        storage: &candle_core::CpuStorage,
+        layout: &candle_core::Layout,
+    ) -> candle_core::Result<(candle_core::CpuStorage, candle_core::Shape)> {
+        use candle_core::CpuStorage as S;
+        let Some((start, end)) = layout.contiguous_offsets() else {
+            candle_core::bail!("quick-gelu: the input must be contiguous");
+        };
+        let f = |x: f32| x / (1.0 + (-1.702 * x).exp());
+        let out = match storage {
+            S::F32(v) => S::F32(v[start..end].iter().map(|&x| f(x)).collect()),
+            S::F64(v) => S::F64(
+                v[start..end]
+                    .iter()
+                    .map(|&x| x / (1.0 + (-1.702 * x).exp()))
+                    .collect(),
+            ),
+            S::F16(v) => S::F16(
+                v[start..end]
+                    .iter()
+                    .map(|&x| half::f16::from_f32(f(x.to_f32())))
+                    .collect(),
+            ),
+            S::BF16(v) => S::BF16(
+                v[start..end]
+                    .iter()
+                    .map(|&x| half::bf16::from_f32(f(x.to_f32())))
+                    .collect(),
+            ),
+            _ => candle_core::bail!("quick-gelu: only float tensors"),
+        };
+        Ok((out, layout.shape().clone()))
+    }
+}
+
 /// Multi-head self-attention as transformers' eager implementation computes
-/// it: `softmax(q kᵀ · scale + mask) v`, the softmax in `f32`.
+/// it: `softmax(q kᵀ · scale + mask) v`, the softmax in `f32`. The three
+/// projections run as one matmul (their weights stacked at load), and the
+/// scale is applied to `q`, which is smaller than the scores.
 pub(crate) struct Attention {
-    q: Linear,
-    k: Linear,
-    v: Linear,
+    qkv: Linear,
     out: Linear,
     num_heads: usize,
     head_dim: usize,
 }
 
 impl Attention {
+    /// `q`, `k`, `v` map `D` to `num_heads * head_dim` each.
     pub fn new(
         q: Linear,
         k: Linear,
@@ -57,41 +106,53 @@ impl Attention {
         out: Linear,
         num_heads: usize,
         head_dim: usize,
-    ) -> Self {
-        Self {
-            q,
-            k,
-            v,
+    ) -> candle_core::Result<Self> {
+        let weight = Tensor::cat(&[q.weight(), k.weight(), v.weight()], 0)?;
+        let biases = [q.bias(), k.bias(), v.bias()];
+        let bias = if biases.iter().all(Option::is_none) {
+            None
+        } else {
+            // A projection without a bias adds zeros.
+            let rows = num_heads * head_dim;
+            let parts = biases
+                .iter()
+                .map(|b| match b {
+                    Some(b) => Ok((*b).clone()),
+                    None => Tensor::zeros(rows, q.weight().dtype(), q.weight().device()),
+                })
+                .collect::<candle_core::Result<Vec<_>>>()?;
+            Some(Tensor::cat(&parts, 0)?)
+        };
+        Ok(Self {
+            qkv: Linear::new(weight, bias),
             out,
             num_heads,
             head_dim,
-        }
+        })
     }
 
     /// `x` `[B, T, D]`; `mask` additive, broadcastable to `[B, heads, T, T]`.
     pub fn forward(&self, x: &Tensor, mask: Option<&Tensor>) -> candle_core::Result<Tensor> {
         let (b, t, _) = x.dims3()?;
-        let heads = |y: Tensor| {
-            y.reshape((b, t, self.num_heads, self.head_dim))?
-                .transpose(1, 2)?
-                .contiguous()
-        };
-        let q = heads(self.q.forward(x)?)?;
-        let k = heads(self.k.forward(x)?)?;
-        let v = heads(self.v.forward(x)?)?;
-        let scale = (self.head_dim as f64).powf(-0.5);
-        let scores = (q.matmul(&k.t()?)? * scale)?;
+        let (h, hd) = (self.num_heads, self.head_dim);
+        // [B, T, 3·H·hd] -> [3, B, H, T, hd], one copy for all three.
+        let qkv = self
+            .qkv
+            .forward(x)?
+            .reshape((b, t, 3, h, hd))?
+            .permute((2, 0, 3, 1, 4))?
+            .contiguous()?;
+        let scale = (hd as f64).powf(-0.5);
+        let q = qkv.get(0)?.affine(scale, 0.0)?;
+        let (k, v) = (qkv.get(1)?, qkv.get(2)?);
+        let scores = q.matmul(&k.t()?)?;
         let dtype = scores.dtype();
         let mut scores = scores.to_dtype(DType::F32)?;
         if let Some(mask) = mask {
             scores = scores.broadcast_add(mask)?;
         }
         let probs = candle_nn::ops::softmax_last_dim(&scores)?.to_dtype(dtype)?;
-        let ctx =
-            probs
-                .matmul(&v)?
-                .transpose(1, 2)?
-                .reshape((b, t, self.num_heads * self.head_dim))?;
+        let ctx = probs.matmul(&v)?.transpose(1, 2)?.reshape((b, t, h * hd))?;
         self.out.forward(&ctx)
     }
 }
@@ -135,7 +196,7 @@ impl EncoderLayer {
             candle_nn::linear(d, d, attn.pp("out_proj"))?,
             dims.num_attention_heads,
             d / dims.num_attention_heads,
-        );
+        )?;
         Ok(Self {
             layer_norm1: candle_nn::layer_norm(d, dims.layer_norm_eps, vb.pp("layer_norm1"))?,
             self_attn,
@@ -252,6 +313,35 @@ pub(crate) fn additive_mask(keep: &Tensor, causal: bool) -> candle_core::Result<
 mod tests {
     use super::*;
     use candle_core::Device;
+
+    #[test]
+    fn the_fused_quick_gelu_equals_the_composed_one() {
+        let x = Tensor::arange(-40f32, 40.0, &Device::Cpu)
+            .unwrap()
+            .affine(0.25, 0.0)
+            .unwrap()
+            .reshape((8, 10))
+            .unwrap()
+            .t()
+            .unwrap();
+        for dtype in [DType::F32, DType::F16, DType::BF16] {
+            let x = x.to_dtype(dtype).unwrap();
+            let fused = Activation::QuickGelu.forward(&x).unwrap();
+            let composed = (&x * candle_nn::ops::sigmoid(&(&x * 1.702).unwrap()).unwrap()).unwrap();
+            assert_eq!(fused.dims(), composed.dims());
+            let diff = (fused.to_dtype(DType::F32).unwrap()
+                - composed.to_dtype(DType::F32).unwrap())
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+            let tol = if dtype == DType::F32 { 1e-6 } else { 0.05 };
+            assert!(diff <= tol, "{dtype:?}: {diff}");
+        }
+    }
 
     #[test]
     fn activations_match_torch() {

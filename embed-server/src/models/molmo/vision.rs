@@ -35,7 +35,7 @@ impl ResBlock {
                 candle_nn::linear(inner, e, attn.pp("wo"))?,
                 c.image_num_heads,
                 c.image_head_dim,
-            ),
+            )?,
             ffn_norm: candle_nn::layer_norm(e, c.image_norm_eps, vb.pp("ffn_norm"))?,
             w1: candle_nn::linear(e, c.image_mlp_dim, ff.pp("w1"))?,
             w2: candle_nn::linear(c.image_mlp_dim, e, ff.pp("w2"))?,
