@@ -44,8 +44,13 @@ fn readme_curl_examples_work_as_written() {
     );
     // 1 + 2 (multipart) + 1 + 1 vectors, and OpenAI's `"object":"embedding"`.
     assert_eq!(stdout.matches("\"embedding\"").count(), 6, "{stdout}");
+    // The `outputs` request: two vectors for its one item.
     assert!(
-        stdout.contains("embed_server_requests_total{route=\"/v1/embed\",status=\"200\"} 3"),
+        stdout.contains("\"n_tokens_per_output\":[17,17]"),
+        "{stdout}"
+    );
+    assert!(
+        stdout.contains("embed_server_requests_total{route=\"/v1/embed\",status=\"200\"} 4"),
         "{stdout}"
     );
     std::fs::remove_dir_all(&dir).unwrap();
