@@ -215,3 +215,32 @@ impl IntoResponse for ApiError {
         response
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn internal_errors_send_one_line_and_keep_the_rest_for_the_log() {
+        let detail = "index-select invalid index 4096\nStack backtrace:\n   0: candle_core::error::Error::bt\n   1: main";
+        let e = ApiError::from(ServiceError::Model(detail.into()));
+        assert_eq!(e.kind, ErrorKind::Internal);
+        assert_eq!(
+            e.message,
+            "the model failed: index-select invalid index 4096 (details in the server log)"
+        );
+        let long = ApiError::from(ServiceError::Model("x".repeat(5000)));
+        assert!(long.message.len() < 400, "{}", long.message.len());
+    }
+
+    #[test]
+    fn requests_that_can_never_fit_are_413_naming_items() {
+        let e = ApiError::from(ServiceError::Queue(QueueError::NeverFits {
+            items: 9,
+            capacity: 4,
+        }));
+        assert_eq!(e.kind.status(), StatusCode::PAYLOAD_TOO_LARGE);
+        assert_eq!(e.param.as_deref(), Some("items"));
+        assert!(e.message.contains("--max-queued-items"), "{}", e.message);
+    }
+}
