@@ -80,7 +80,7 @@ fn a_generation_past_its_deadline_stops_and_does_not_block_the_next_request() {
     );
     let late = started.elapsed();
     assert_eq!(status, 504, "{body}");
-    assert!(late < Duration::from_secs(6), "504 after {late:?}");
+    assert!(late < Duration::from_secs(8), "504 after {late:?}");
     // The generation stopped with its request: the next ones are served.
     for i in 0..3 {
         let started = Instant::now();

@@ -329,8 +329,9 @@ fn failed_abandoned_and_late_requests_stop_their_preprocessing() {
         "{done} items were preprocessed for a failed request"
     );
 
-    // A client that hangs up: its remaining items are abandoned too, and the
-    // request is counted as closed by the client (499).
+    // A client that hangs up: its items are not decoded after it left (they
+    // are abandoned, or never admitted when it left during the upload), and
+    // the request is counted as closed by the client (499).
     let impatient = reqwest::blocking::Client::builder()
         .timeout(Duration::from_millis(700))
         .build()
@@ -345,16 +346,24 @@ fn failed_abandoned_and_late_requests_stop_their_preprocessing() {
         sent.is_err(),
         "the request should outlast the client's patience"
     );
-    let (done2, abandoned2) = settled_items(&server, 400.0);
+    // Long enough for the old behaviour (decoding all 200) to show.
+    let deadline = Instant::now() + Duration::from_secs(15);
+    let (mut done2, mut abandoned2) = (done, abandoned);
+    while Instant::now() < deadline && done2 + abandoned2 < 400.0 {
+        std::thread::sleep(Duration::from_millis(200));
+        let text = metrics(&server);
+        done2 = metric(&text, "embed_server_items_preprocessed_total");
+        abandoned2 = metric(&text, "embed_server_items_abandoned_total");
+    }
     println!(
         "hung up: {} preprocessed, {} abandoned",
         done2 - done,
         abandoned2 - abandoned
     );
     assert!(
-        abandoned2 - abandoned >= 100.0,
-        "only {} of 200 abandoned",
-        abandoned2 - abandoned
+        done2 - done <= 20.0,
+        "{} of 200 decoded after the client left",
+        done2 - done
     );
     let deadline = Instant::now() + Duration::from_secs(10);
     while metric(
