@@ -93,6 +93,47 @@ pub enum ReportError {
     Write(#[from] TrainerError),
 }
 
+/// `path` as seen from `base` (`../../runs/x` for `docs/report` and
+/// `runs/x`), both taken from the current folder; unchanged when they share
+/// no root (another drive) or cannot be made absolute.
+fn relative_to(path: &Path, base: &Path) -> PathBuf {
+    use std::path::Component;
+    let (Ok(path_abs), Ok(base_abs)) = (std::path::absolute(path), std::path::absolute(base))
+    else {
+        return path.to_path_buf();
+    };
+    // `absolute` keeps `..`; fold it so the common prefix is found.
+    fn fold(p: &Path) -> Vec<Component<'_>> {
+        let mut out: Vec<Component<'_>> = Vec::new();
+        for c in p.components() {
+            match c {
+                Component::CurDir => {}
+                Component::ParentDir if matches!(out.last(), Some(Component::Normal(_))) => {
+                    out.pop();
+                }
+                other => out.push(other),
+            }
+        }
+        out
+    }
+    let (p, b) = (fold(&path_abs), fold(&base_abs));
+    if p.first() != b.first() {
+        return path.to_path_buf();
+    }
+    let common = p.iter().zip(&b).take_while(|(x, y)| x == y).count();
+    let mut rel = PathBuf::new();
+    for _ in common..b.len() {
+        rel.push("..");
+    }
+    for c in &p[common..] {
+        rel.push(c.as_os_str());
+    }
+    if rel.as_os_str().is_empty() {
+        rel.push(".");
+    }
+    rel
+}
+
 fn list_paths(paths: &[PathBuf]) -> String {
     let names: Vec<String> = paths.iter().map(|p| p.display().to_string()).collect();
     names.join(", ")
@@ -577,6 +618,8 @@ pub struct Table {
 /// One run, as listed in the report.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct RunRow {
+    /// The run folder, relative to the report's folder, so a committed
+    /// report names no path of the machine it was made on.
     pub dir: PathBuf,
     pub method: String,
     pub task: String,
@@ -734,7 +777,7 @@ pub fn write_report_with(
         runs: runs
             .iter()
             .map(|r| RunRow {
-                dir: r.dir.clone(),
+                dir: relative_to(&r.dir, out_dir),
                 method: r.method.clone(),
                 task: r.task.clone(),
                 seed: r.seed,
@@ -992,6 +1035,27 @@ fn markdown(summary: &Summary) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn run_folders_are_named_from_the_report_folder() {
+        let cwd = std::env::current_dir().unwrap();
+        assert_eq!(
+            relative_to(&cwd.join("runs/science/a"), Path::new("docs/science")),
+            PathBuf::from("../../runs/science/a")
+        );
+        assert_eq!(
+            relative_to(Path::new("runs/x/y"), Path::new("runs/report")),
+            PathBuf::from("../x/y")
+        );
+        assert_eq!(
+            relative_to(Path::new("out/../runs/r"), Path::new("./runs")),
+            PathBuf::from("r")
+        );
+        assert_eq!(
+            relative_to(Path::new("runs"), Path::new("runs")),
+            PathBuf::from(".")
+        );
+    }
 
     struct TempDir(PathBuf);
 
