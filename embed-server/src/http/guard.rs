@@ -141,7 +141,10 @@ pub const MAX_HEADER_BYTES: usize = 64 << 10;
 /// Refuses over-long targets and header sections with the envelope (hyper's
 /// own, much higher, limits answer with an empty body).
 pub async fn head_limits(request: Request, next: Next) -> Response {
-    let uri_len = request.uri().to_string().len();
+    let uri_len = request
+        .uri()
+        .path_and_query()
+        .map_or(0, |p| p.as_str().len());
     if uri_len > MAX_URI_BYTES {
         return ApiError::new(
             ErrorKind::UriTooLong,
@@ -191,8 +194,11 @@ pub async fn envelope_bare_errors(request: Request, next: Next) -> Response {
             .to_string(),
     };
     let mut enveloped = ApiError::new(kind, message).into_response();
+    // Keep what the original said (`Allow` for a 405), not its body's length.
     for (name, value) in response.headers() {
-        enveloped.headers_mut().entry(name).or_insert(value.clone());
+        if name != header::CONTENT_LENGTH {
+            enveloped.headers_mut().entry(name).or_insert(value.clone());
+        }
     }
     enveloped
 }
