@@ -127,6 +127,18 @@ setup_clients() {
   stamp_write venv-clients "$spec"
 }
 
+# Reference tools of the chat-VLM families, added to the venv without
+# rebuilding it.
+setup_family_refs() {
+  local spec
+  spec="$(cat "$ROOT/scripts/requirements-families.txt") venv=$(cat "$STAMPS/venv" 2>/dev/null)"
+  stamp_ok venv-families "$spec" && return
+  log "installing the VLM family reference tools into .venv"
+  pip_quiet "$VENV/bin/python" -m pip install -r "$ROOT/scripts/requirements-families.txt"
+  "$VENV/bin/python" -c 'import torchvision, peft'
+  stamp_write venv-families "$spec"
+}
+
 main() {
   mkdir -p "$DEPS"
   setup_apt
@@ -135,6 +147,7 @@ main() {
   setup_metaworld_assets
   setup_venv
   setup_clients
+  setup_family_refs
   log "ready (.deps, .venv)"
 }
 
