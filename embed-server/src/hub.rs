@@ -48,22 +48,88 @@ pub enum HubError {
     NoWeights { repo: String },
     #[error("reading {path}: {message}")]
     Index { path: PathBuf, message: String },
+    #[error(
+        "`{spec}` is a LoRA adapter without `base_model_name_or_path` in adapter_config.json: name its base model there"
+    )]
+    AdapterWithoutBase { spec: String },
+    #[error(
+        "the base model `{base}` of adapter `{spec}` is itself an adapter; merge one adapter at a time"
+    )]
+    NestedAdapter { spec: String, base: String },
 }
 
 /// A model folder ready to load, and what to call it.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct ModelSource {
+    /// The model's folder (for an adapter: its base model's).
     pub dir: PathBuf,
     /// The hub id, or the folder's name.
     pub name: String,
     /// The hub revision asked for (absent for a local folder).
     pub revision: Option<String>,
+    /// The LoRA adapter folder, when `name` is an adapter (PEFT layout).
+    pub adapter: Option<PathBuf>,
 }
 
+/// Files of a PEFT LoRA adapter.
+const ADAPTER_FILES: [&str; 2] = ["adapter_config.json", "adapter_model.safetensors"];
+
 /// Resolves `spec` (a folder or a hub id) at `revision` (default `main`).
+/// A LoRA adapter (a folder or repo with `adapter_config.json` and no
+/// `config.json`) resolves to its base model (`base_model_name_or_path`: a
+/// folder, relative to the adapter or the working directory, or a hub id)
+/// with the adapter beside it.
 pub fn resolve(spec: &str, revision: Option<&str>) -> Result<ModelSource, HubError> {
+    let model = resolve_one(spec, revision)?;
+    let Some(adapter) = model.adapter.clone() else {
+        return Ok(model);
+    };
+    let base = adapter_base(&adapter, spec)?;
+    let relative = adapter.join(&base);
+    let base_spec = if relative.is_dir() {
+        relative.to_string_lossy().into_owned()
+    } else {
+        base.clone()
+    };
+    let base_model = resolve_one(&base_spec, None)?;
+    if base_model.adapter.is_some() {
+        return Err(HubError::NestedAdapter {
+            spec: spec.to_string(),
+            base,
+        });
+    }
+    Ok(ModelSource {
+        dir: base_model.dir,
+        adapter: Some(adapter),
+        ..model
+    })
+}
+
+/// `base_model_name_or_path` of the adapter in `dir`.
+fn adapter_base(dir: &Path, spec: &str) -> Result<String, HubError> {
+    let path = dir.join("adapter_config.json");
+    let err = |message: String| HubError::Index {
+        path: path.clone(),
+        message,
+    };
+    let text = std::fs::read_to_string(&path).map_err(|e| err(e.to_string()))?;
+    let value: serde_json::Value = serde_json::from_str(&text).map_err(|e| err(e.to_string()))?;
+    value
+        .get("base_model_name_or_path")
+        .and_then(|b| b.as_str())
+        .filter(|b| !b.is_empty())
+        .map(str::to_string)
+        .ok_or_else(|| HubError::AdapterWithoutBase {
+            spec: spec.to_string(),
+        })
+}
+
+/// One folder or repo: a model, or an adapter (not yet joined to its base).
+fn resolve_one(spec: &str, revision: Option<&str>) -> Result<ModelSource, HubError> {
     let path = Path::new(spec);
     if path.is_dir() {
+        let is_adapter =
+            !path.join("config.json").is_file() && path.join(ADAPTER_FILES[0]).is_file();
         let name = path
             .canonicalize()
             .ok()
@@ -73,6 +139,7 @@ pub fn resolve(spec: &str, revision: Option<&str>) -> Result<ModelSource, HubErr
             dir: path.to_path_buf(),
             name,
             revision: None,
+            adapter: is_adapter.then(|| path.to_path_buf()),
         });
     }
     let looks_like_id = spec.split('/').count() == 2
@@ -90,7 +157,26 @@ pub fn resolve(spec: &str, revision: Option<&str>) -> Result<ModelSource, HubErr
     let revision = revision.unwrap_or("main").to_string();
     let offline = std::env::var("HF_HUB_OFFLINE").is_ok_and(|v| !v.is_empty() && v != "0");
     let fetcher = Fetcher::new(spec, &revision, offline)?;
-    let config = fetcher.required("config.json")?;
+    let config = match fetcher.required("config.json") {
+        Ok(config) => config,
+        Err(missing) => {
+            // No config.json: a LoRA adapter, or not a model at all.
+            let Ok(adapter_config) = fetcher.required(ADAPTER_FILES[0]) else {
+                return Err(missing);
+            };
+            fetcher.required(ADAPTER_FILES[1])?;
+            let dir = adapter_config
+                .parent()
+                .map(Path::to_path_buf)
+                .unwrap_or_else(|| PathBuf::from("."));
+            return Ok(ModelSource {
+                dir: dir.clone(),
+                name: spec.to_string(),
+                revision: Some(revision),
+                adapter: Some(dir),
+            });
+        }
+    };
     for file in OPTIONAL_FILES {
         if let Err(e) = fetcher.required(file) {
             tracing::debug!(file, error = %e, "optional file not fetched");
@@ -114,6 +200,7 @@ pub fn resolve(spec: &str, revision: Option<&str>) -> Result<ModelSource, HubErr
         dir,
         name: spec.to_string(),
         revision: Some(revision),
+        adapter: None,
     })
 }
 

@@ -99,7 +99,12 @@ fn start_service(
     };
     let device = device(&args.device)?;
     let source = embed_server::hub::resolve(spec, args.revision.as_deref())?;
-    let model = embed_server::models::load(&source.dir, &device, dtype)
+    let adapter = source
+        .adapter
+        .as_deref()
+        .map(|dir| embed_server::models::lora::Adapter::load(dir, &source.name))
+        .transpose()?;
+    let model = embed_server::models::load(&source.dir, adapter.as_ref(), &device, dtype)
         .with_context(|| format!("loading the model in {}", source.dir.display()))?;
     let info = model.info().clone();
     let started = std::time::Instant::now();

@@ -323,6 +323,7 @@ impl Dinov2 {
             text: None,
             promptable: false,
             can_generate: false,
+            lora: None,
         };
         let towers = Backbone {
             patch_embeddings: PatchEmbed::load(

@@ -13,12 +13,17 @@
 
 pub mod chat;
 pub mod clip;
+pub mod decoder;
 pub mod dinov2;
+pub mod greedy;
 mod layers;
+pub mod lora;
 pub mod molmo;
+pub mod qwen2_vl;
 pub mod siglip;
 mod tokenizer;
 pub mod towers;
+pub(crate) mod weights;
 
 use std::collections::{BTreeSet, HashMap};
 use std::path::{Path, PathBuf};
@@ -43,7 +48,12 @@ pub const SUPPORTED_MODEL_TYPES: &[&str] = &[
     "siglip_vision_model",
     "dinov2",
     "molmo",
+    "qwen2_vl",
+    "qwen2_5_vl",
 ];
+
+/// The families that take a LoRA adapter (merged at load).
+pub const ADAPTER_MODEL_TYPES: &[&str] = &["qwen2_vl", "qwen2_5_vl"];
 
 #[derive(Debug, thiserror::Error)]
 pub enum ModelError {
@@ -126,7 +136,7 @@ pub struct TextTowerInfo {
 }
 
 /// What a loaded model is, for `/info` and for request validation.
-#[derive(Debug, Clone, PartialEq, Eq, Serialize, ToSchema)]
+#[derive(Debug, Clone, PartialEq, Serialize, ToSchema)]
 pub struct ModelInfo {
     /// `model_type` from `config.json`, as written there.
     pub model_type: String,
@@ -150,6 +160,9 @@ pub struct ModelInfo {
     pub text: Option<TextTowerInfo>,
     /// Whether the model can produce a greedy answer (`source: generated`).
     pub can_generate: bool,
+    /// The LoRA adapter merged into the weights at load, if any.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub lora: Option<lora::LoraInfo>,
 }
 
 /// One request item after preprocessing (on the CPU pool), ready to batch:
@@ -363,9 +376,15 @@ pub(crate) fn no_text_tower(info: &ModelInfo) -> ModelError {
 
 /// Load the model in `dir` (`config.json`, `model.safetensors` or a sharded
 /// `model.safetensors.index.json`, `preprocessor_config.json`, and for text
-/// towers `tokenizer.json` + `tokenizer_config.json`).
+/// towers `tokenizer.json` + `tokenizer_config.json`), with a LoRA `adapter`
+/// merged into it when given.
 /// The registry: one line per family, keyed by `model_type`.
-pub fn load(dir: &Path, device: &Device, dtype: DType) -> Result<Box<dyn Servable>> {
+pub fn load(
+    dir: &Path,
+    adapter: Option<&lora::Adapter>,
+    device: &Device,
+    dtype: DType,
+) -> Result<Box<dyn Servable>> {
     let config_path = dir.join("config.json");
     let config = read_json(&config_path)?;
     let model_type = config
@@ -374,6 +393,17 @@ pub fn load(dir: &Path, device: &Device, dtype: DType) -> Result<Box<dyn Servabl
         .ok_or_else(|| ModelError::MissingModelType {
             path: config_path.clone(),
         })?;
+    if let Some(adapter) = adapter
+        && !ADAPTER_MODEL_TYPES.contains(&model_type)
+    {
+        return Err(ModelError::Config {
+            path: adapter.dir.join("adapter_config.json"),
+            message: format!(
+                "LoRA adapters are merged for {} only; the base model is `{model_type}`",
+                ADAPTER_MODEL_TYPES.join(", ")
+            ),
+        });
+    }
     Ok(match model_type {
         "clip" | "clip_vision_model" => Box::new(clip::Clip::load(dir, &config, device, dtype)?),
         "siglip" | "siglip_vision_model" => {
@@ -381,6 +411,7 @@ pub fn load(dir: &Path, device: &Device, dtype: DType) -> Result<Box<dyn Servabl
         }
         "dinov2" => Box::new(dinov2::Dinov2::load(dir, &config, device, dtype)?),
         "molmo" => Box::new(molmo::Molmo::load(dir, device, dtype)?),
+        "qwen2_vl" | "qwen2_5_vl" => Box::new(qwen2_vl::QwenVl::load(dir, adapter, device, dtype)?),
         other => {
             return Err(ModelError::UnknownModelType {
                 found: other.to_string(),
@@ -514,7 +545,7 @@ mod tests {
     fn unknown_model_type_names_the_supported_ones() {
         let dir = temp_dir("unknown");
         std::fs::write(dir.join("config.json"), r#"{"model_type": "llama"}"#).unwrap();
-        let err = load(&dir, &Device::Cpu, DType::F32)
+        let err = load(&dir, None, &Device::Cpu, DType::F32)
             .err()
             .unwrap()
             .to_string();
@@ -523,10 +554,10 @@ mod tests {
             assert!(err.contains(t), "{err}");
         }
         std::fs::write(dir.join("config.json"), r#"{"hidden_size": 3}"#).unwrap();
-        let err = load(&dir, &Device::Cpu, DType::F32).err().unwrap();
+        let err = load(&dir, None, &Device::Cpu, DType::F32).err().unwrap();
         assert!(matches!(err, ModelError::MissingModelType { .. }), "{err}");
         std::fs::remove_dir_all(&dir).unwrap();
-        let err = load(&dir, &Device::Cpu, DType::F32).err().unwrap();
+        let err = load(&dir, None, &Device::Cpu, DType::F32).err().unwrap();
         assert!(matches!(err, ModelError::Io { .. }), "{err}");
     }
 

@@ -452,6 +452,7 @@ where
             text: text.as_ref().map(|t| t.info.clone()),
             promptable: false,
             can_generate: false,
+            lora: None,
         };
         Ok(Self {
             info,

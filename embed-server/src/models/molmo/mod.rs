@@ -19,7 +19,6 @@ mod llm;
 mod processor;
 mod resize;
 mod vision;
-mod weights;
 
 use std::path::Path;
 
@@ -314,7 +313,7 @@ impl Molmo {
                 path: config_path.clone(),
                 message,
             })?;
-        let vb = weights::lazy_weights(dir, device, dtype)?;
+        let vb = crate::models::weights::lazy_weights(dir, device, dtype)?;
         let vit_blocks = config.vit_blocks().map_err(|message| ModelError::Config {
             path: config_path.clone(),
             message,
@@ -336,6 +335,7 @@ impl Molmo {
             has_text_tower: false,
             text: None,
             can_generate: true,
+            lora: None,
         };
         Ok(Self {
             config,

@@ -1,6 +1,6 @@
 //! A `VarBuilder` backend that reads each tensor from the safetensors files
 //! only when a layer asks for it, converts it and hands it over. A 7B
-//! checkpoint is stored in `f32` (about 32 GB); reading it all first, as
+//! checkpoint is 15-32 GB; reading it all first, as
 //! [`crate::models::load_weights`] does for the small families, would hold it
 //! next to the converted weights. Here at most one source tensor is in memory
 //! at a time.
@@ -25,7 +25,7 @@ struct Entry {
     len: usize,
 }
 
-struct LazySafetensors {
+pub(crate) struct LazySafetensors {
     files: Vec<PathBuf>,
     entries: HashMap<String, Entry>,
 }
@@ -37,14 +37,8 @@ pub(crate) fn lazy_weights(
     device: &Device,
     dtype: DType,
 ) -> Result<VarBuilder<'static>> {
-    let files = weight_files(dir)?;
-    let mut entries = HashMap::new();
-    for (index, file) in files.iter().enumerate() {
-        read_header(file, index, &mut entries)?;
-    }
-    let backend = LazySafetensors { files, entries };
     Ok(VarBuilder::from_backend(
-        Box::new(backend),
+        Box::new(LazySafetensors::open(dir)?),
         dtype,
         device.clone(),
     ))
@@ -122,6 +116,21 @@ fn read_header(path: &Path, file: usize, entries: &mut HashMap<String, Entry>) -
 }
 
 impl LazySafetensors {
+    /// The tensor index of the checkpoint in `dir` (headers only).
+    pub fn open(dir: &Path) -> Result<Self> {
+        let files = weight_files(dir)?;
+        let mut entries = HashMap::new();
+        for (index, file) in files.iter().enumerate() {
+            read_header(file, index, &mut entries)?;
+        }
+        Ok(Self { files, entries })
+    }
+
+    /// Names of every tensor.
+    pub fn names(&self) -> impl Iterator<Item = &str> {
+        self.entries.keys().map(String::as_str)
+    }
+
     fn read(&self, name: &str, dtype: DType, dev: &Device) -> candle_core::Result<Tensor> {
         let entry = self
             .entries
@@ -175,7 +184,7 @@ mod tests {
 
     #[test]
     fn tensors_are_read_one_by_one_and_converted() {
-        let dir = std::env::temp_dir().join(format!("molmo-weights-{}", std::process::id()));
+        let dir = std::env::temp_dir().join(format!("lazy-weights-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
         let a = Tensor::new(&[[1.5f32, -2.0], [0.25, 3.0]], &Device::Cpu).unwrap();
         let b = Tensor::new(&[7i64, 8, 9], &Device::Cpu).unwrap();

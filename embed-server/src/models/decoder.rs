@@ -1,0 +1,484 @@
+//! The Llama-style decoder the chat families share: pre-norm blocks of
+//! grouped-query attention (optional q/k/v bias, optional sliding window per
+//! layer) and a SwiGLU MLP, RMSNorm, rotary positions supplied by the family
+//! as angles per position (plain RoPE, Qwen-VL's M-RoPE, ...), a KV cache
+//! for greedy decoding, and the `hidden_states` tuple tapped layer by layer.
+//!
+//! Weight names are those of transformers' Llama/Mistral/Qwen2 modules under
+//! a prefix: `embed_tokens`, `layers.{i}.{input_layernorm,
+//! post_attention_layernorm}`, `layers.{i}.self_attn.{q,k,v,o}_proj`,
+//! `layers.{i}.mlp.{gate,up,down}_proj`, `norm`. candle-transformers'
+//! `qwen2`/`llama` blocks compute their own 1-D rotary positions from a
+//! sequence offset and return only the last state, so the blocks are written
+//! here; its `repeat_kv` expands the grouped heads.
+
+use candle_core::{D, DType, Device, Module, Tensor};
+use candle_nn::{Linear, VarBuilder};
+
+use super::{Activation, Taps};
+
+/// The shape of a decoder, mapped from each family's own config.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DecoderConfig {
+    pub hidden_size: usize,
+    pub intermediate_size: usize,
+    pub num_attention_heads: usize,
+    pub num_key_value_heads: usize,
+    pub head_dim: usize,
+    pub rms_norm_eps: f64,
+    /// The MLP's gate activation (`hidden_act`; SiLU in every family so far).
+    pub hidden_act: Activation,
+    /// Whether q/k/v projections have a bias (Qwen2: yes; Llama: no).
+    pub qkv_bias: bool,
+    /// Per layer: the sliding window, or `None` for full attention.
+    pub sliding_windows: Vec<Option<usize>>,
+    pub vocab_size: usize,
+    /// `lm_head` is the embedding table.
+    pub tie_word_embeddings: bool,
+}
+
+/// RMSNorm as transformers computes it: normalise in `f32`, cast back, then
+/// scale by the weight in the model's dtype.
+pub(crate) struct RmsNorm {
+    weight: Tensor,
+    eps: f64,
+}
+
+impl RmsNorm {
+    pub fn load(size: usize, eps: f64, vb: VarBuilder) -> candle_core::Result<Self> {
+        Ok(Self {
+            weight: vb.get(size, "weight")?,
+            eps,
+        })
+    }
+
+    pub fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        let dtype = x.dtype();
+        let x = x.to_dtype(DType::F32)?;
+        let var = x.sqr()?.mean_keepdim(D::Minus1)?;
+        let x = x
+            .broadcast_div(&(var + self.eps)?.sqrt()?)?
+            .to_dtype(dtype)?;
+        x.broadcast_mul(&self.weight)
+    }
+}
+
+/// Rotary angles of every query position: `cos`/`sin` `[B, T, head_dim/2]`
+/// `f32`, applied in the rotate-half layout.
+pub(crate) struct RopeAngles {
+    pub cos: Tensor,
+    pub sin: Tensor,
+}
+
+impl RopeAngles {
+    /// `angles` `[B * T * head_dim/2]` row-major.
+    pub fn from_angles(
+        angles: &[f32],
+        b: usize,
+        t: usize,
+        device: &Device,
+    ) -> candle_core::Result<Self> {
+        let cos: Vec<f32> = angles.iter().map(|a| a.cos()).collect();
+        let sin: Vec<f32> = angles.iter().map(|a| a.sin()).collect();
+        Ok(Self {
+            cos: Tensor::from_vec(cos, (b, t, angles.len() / (b * t).max(1)), device)?,
+            sin: Tensor::from_vec(sin, (b, t, angles.len() / (b * t).max(1)), device)?,
+        })
+    }
+
+    /// `x` `[B, heads, T, hd]`, rotated in `f32` and cast back.
+    pub fn apply(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        let dtype = x.dtype();
+        let x = x.to_dtype(DType::F32)?.contiguous()?;
+        candle_nn::rotary_emb::rope(&x, &self.cos, &self.sin)?.to_dtype(dtype)
+    }
+}
+
+/// `1 / theta^(2i / dim)` for `i < dim / 2`, in `f32` as transformers does.
+pub(crate) fn inverse_frequencies(theta: f64, dim: usize) -> Vec<f32> {
+    (0..dim / 2)
+        .map(|i| 1.0 / (theta as f32).powf((2 * i) as f32 / dim as f32))
+        .collect()
+}
+
+/// Eager attention: `q` `[B, H, T, hd]`, `k`/`v` `[B, H, K, hd]`, an
+/// additive `mask` broadcastable to `[B, H, T, K]`; scores and softmax in
+/// `f32`. Returns `[B, H, T, hd]`.
+pub(crate) fn attend(
+    q: &Tensor,
+    k: &Tensor,
+    v: &Tensor,
+    scale: f64,
+    mask: Option<&Tensor>,
+) -> candle_core::Result<Tensor> {
+    let dtype = q.dtype();
+    let mut scores = (q.matmul(&k.t()?)? * scale)?.to_dtype(DType::F32)?;
+    if let Some(mask) = mask {
+        scores = scores.broadcast_add(mask)?;
+    }
+    let probs = candle_nn::ops::softmax_last_dim(&scores)?.to_dtype(dtype)?;
+    probs.matmul(&v.contiguous()?)
+}
+
+/// Where each query and key of a batch sits in its own row's sequence, from
+/// which the causal (and sliding-window) masks follow. Rows are right-padded,
+/// and a decoding step appends keys after every row's padding, so a cache
+/// index is not a row's own index.
+pub(crate) struct SeqIndex {
+    /// `[B * T]`: each query's index in its row.
+    pub queries: Vec<usize>,
+    /// `[B * K]`: each key's index in its row, `None` for padding.
+    pub keys: Vec<Option<usize>>,
+    pub batch: usize,
+}
+
+impl SeqIndex {
+    /// Right-padded rows of `lengths`, padded to `t`: queries and keys alike.
+    pub fn prompt(lengths: &[usize], t: usize) -> Self {
+        let mut queries = Vec::with_capacity(lengths.len() * t);
+        let mut keys = Vec::with_capacity(lengths.len() * t);
+        for &len in lengths {
+            queries.extend(0..t);
+            keys.extend((0..t).map(|i| (i < len).then_some(i)));
+        }
+        Self {
+            queries,
+            keys,
+            batch: lengths.len(),
+        }
+    }
+
+    /// Decoding step `step` (0-based) of rows with `lengths` real prompt
+    /// tokens, their prompts padded to `padded`: one query per row, keys
+    /// = the padded prompt then `step + 1` generated tokens.
+    pub fn step(lengths: &[usize], padded: usize, step: usize) -> Self {
+        let keys_per_row = padded + step + 1;
+        let mut queries = Vec::with_capacity(lengths.len());
+        let mut keys = Vec::with_capacity(lengths.len() * keys_per_row);
+        for &len in lengths {
+            queries.push(len + step);
+            keys.extend((0..padded).map(|i| (i < len).then_some(i)));
+            keys.extend((0..=step).map(|s| Some(len + s)));
+        }
+        Self {
+            queries,
+            keys,
+            batch: lengths.len(),
+        }
+    }
+
+    /// The additive mask `[B, 1, T, K]` of causal attention, within
+    /// `window` positions when given.
+    fn mask(&self, window: Option<usize>, device: &Device) -> candle_core::Result<Tensor> {
+        let b = self.batch.max(1);
+        let t = self.queries.len() / b;
+        let k = self.keys.len() / b;
+        let mut m = Vec::with_capacity(b * t * k);
+        for row in 0..b {
+            for &q in &self.queries[row * t..(row + 1) * t] {
+                m.extend(self.keys[row * k..(row + 1) * k].iter().map(|key| {
+                    let seen = key.is_some_and(|j| j <= q && window.is_none_or(|w| q - j < w));
+                    if seen { 0f32 } else { f32::NEG_INFINITY }
+                }));
+            }
+        }
+        Tensor::from_vec(m, (b, 1, t, k), device)
+    }
+}
+
+/// Keys and values of earlier positions, per layer, after RoPE:
+/// `[B, kv_heads, K, hd]` each.
+#[derive(Default)]
+pub(crate) struct KvCache {
+    layers: Vec<(Tensor, Tensor)>,
+}
+
+impl KvCache {
+    /// Keeps the batch rows `rows` (indices into dim 0), in that order.
+    pub fn select_rows(&mut self, rows: &Tensor) -> candle_core::Result<()> {
+        for (k, v) in &mut self.layers {
+            *k = k.index_select(rows, 0)?;
+            *v = v.index_select(rows, 0)?;
+        }
+        Ok(())
+    }
+}
+
+struct Attention {
+    q_proj: Linear,
+    k_proj: Linear,
+    v_proj: Linear,
+    o_proj: Linear,
+    heads: usize,
+    kv_heads: usize,
+    head_dim: usize,
+}
+
+impl Attention {
+    fn load(c: &DecoderConfig, vb: VarBuilder) -> candle_core::Result<Self> {
+        let (d, hd) = (c.hidden_size, c.head_dim);
+        let proj = |out: usize, name: &str| {
+            if c.qkv_bias {
+                candle_nn::linear(d, out, vb.pp(name))
+            } else {
+                candle_nn::linear_no_bias(d, out, vb.pp(name))
+            }
+        };
+        Ok(Self {
+            q_proj: proj(c.num_attention_heads * hd, "q_proj")?,
+            k_proj: proj(c.num_key_value_heads * hd, "k_proj")?,
+            v_proj: proj(c.num_key_value_heads * hd, "v_proj")?,
+            o_proj: candle_nn::linear_no_bias(c.num_attention_heads * hd, d, vb.pp("o_proj"))?,
+            heads: c.num_attention_heads,
+            kv_heads: c.num_key_value_heads,
+            head_dim: hd,
+        })
+    }
+
+    fn forward(
+        &self,
+        x: &Tensor,
+        rope: &RopeAngles,
+        mask: &Tensor,
+        past: Option<&(Tensor, Tensor)>,
+    ) -> candle_core::Result<(Tensor, (Tensor, Tensor))> {
+        let (b, t, _) = x.dims3()?;
+        let split = |y: Tensor, n: usize| {
+            y.reshape((b, t, n, self.head_dim))?
+                .transpose(1, 2)?
+                .contiguous()
+        };
+        let q = rope.apply(&split(self.q_proj.forward(x)?, self.heads)?)?;
+        let mut k = rope.apply(&split(self.k_proj.forward(x)?, self.kv_heads)?)?;
+        let mut v = split(self.v_proj.forward(x)?, self.kv_heads)?;
+        if let Some((pk, pv)) = past {
+            k = Tensor::cat(&[pk, &k], 2)?;
+            v = Tensor::cat(&[pv, &v], 2)?;
+        }
+        let present = (k.clone(), v.clone());
+        let rep = self.heads / self.kv_heads;
+        let k = candle_transformers::utils::repeat_kv(k, rep)?;
+        let v = candle_transformers::utils::repeat_kv(v, rep)?;
+        let scale = (self.head_dim as f64).powf(-0.5);
+        let att = attend(&q, &k, &v, scale, Some(mask))?
+            .transpose(1, 2)?
+            .reshape((b, t, self.heads * self.head_dim))?;
+        Ok((self.o_proj.forward(&att)?, present))
+    }
+}
+
+struct Layer {
+    input_layernorm: RmsNorm,
+    self_attn: Attention,
+    post_attention_layernorm: RmsNorm,
+    gate_proj: Linear,
+    up_proj: Linear,
+    down_proj: Linear,
+    act: Activation,
+    window: Option<usize>,
+}
+
+impl Layer {
+    fn load(c: &DecoderConfig, window: Option<usize>, vb: VarBuilder) -> candle_core::Result<Self> {
+        let (d, i) = (c.hidden_size, c.intermediate_size);
+        let mlp = vb.pp("mlp");
+        Ok(Self {
+            input_layernorm: RmsNorm::load(d, c.rms_norm_eps, vb.pp("input_layernorm"))?,
+            self_attn: Attention::load(c, vb.pp("self_attn"))?,
+            post_attention_layernorm: RmsNorm::load(
+                d,
+                c.rms_norm_eps,
+                vb.pp("post_attention_layernorm"),
+            )?,
+            gate_proj: candle_nn::linear_no_bias(d, i, mlp.pp("gate_proj"))?,
+            up_proj: candle_nn::linear_no_bias(d, i, mlp.pp("up_proj"))?,
+            down_proj: candle_nn::linear_no_bias(i, d, mlp.pp("down_proj"))?,
+            act: c.hidden_act,
+            window,
+        })
+    }
+
+    fn forward(
+        &self,
+        x: &Tensor,
+        rope: &RopeAngles,
+        mask: &Tensor,
+        past: Option<&(Tensor, Tensor)>,
+    ) -> candle_core::Result<(Tensor, (Tensor, Tensor))> {
+        let (att, present) =
+            self.self_attn
+                .forward(&self.input_layernorm.forward(x)?, rope, mask, past)?;
+        let h = (x + att)?;
+        let y = self.post_attention_layernorm.forward(&h)?;
+        let ff = (self.act.forward(&self.gate_proj.forward(&y)?)? * self.up_proj.forward(&y)?)?;
+        Ok(((h + self.down_proj.forward(&ff)?)?, present))
+    }
+}
+
+pub(crate) struct Decoder {
+    embed_tokens: Tensor,
+    layers: Vec<Layer>,
+    norm: RmsNorm,
+    /// `[vocab, D]`: `lm_head.weight`, or the embedding table when tied.
+    lm_head: Tensor,
+}
+
+impl Decoder {
+    /// The decoder under `vb` (e.g. `model`), its `lm_head` under `head`
+    /// (e.g. the root) unless the embeddings are tied.
+    pub fn load(c: &DecoderConfig, vb: VarBuilder, head: VarBuilder) -> candle_core::Result<Self> {
+        let d = c.hidden_size;
+        let embed_tokens = vb.pp("embed_tokens").get((c.vocab_size, d), "weight")?;
+        let layers = c
+            .sliding_windows
+            .iter()
+            .enumerate()
+            .map(|(i, &w)| Layer::load(c, w, vb.pp("layers").pp(i)))
+            .collect::<candle_core::Result<_>>()?;
+        let lm_head = if c.tie_word_embeddings {
+            embed_tokens.clone()
+        } else {
+            head.pp("lm_head").get((c.vocab_size, d), "weight")?
+        };
+        Ok(Self {
+            embed_tokens,
+            layers,
+            norm: RmsNorm::load(d, c.rms_norm_eps, vb.pp("norm"))?,
+            lm_head,
+        })
+    }
+
+    pub fn num_layers(&self) -> usize {
+        self.layers.len()
+    }
+
+    pub fn vocab_size(&self) -> usize {
+        self.embed_tokens.dims()[0]
+    }
+
+    /// Embeddings `[N, D]` of `ids` (checked to be below the vocabulary size).
+    pub fn embed(&self, ids: &[u32]) -> candle_core::Result<Tensor> {
+        let index = Tensor::from_vec(ids.to_vec(), ids.len(), self.embed_tokens.device())?;
+        self.embed_tokens.index_select(&index, 0)
+    }
+
+    /// The layers over `x` `[B, T, D]`, queries and keys placed by `index`,
+    /// extending `cache` when given. Returns the tapped entries of the
+    /// `hidden_states` tuple (`L + 1` long; entry `L` is after the final
+    /// norm) and, when every layer ran, the normed final state. Without a
+    /// cache the layers past the deepest tap are skipped.
+    pub fn forward(
+        &self,
+        x: Tensor,
+        rope: &RopeAngles,
+        index: &SeqIndex,
+        cache: Option<&mut KvCache>,
+        taps: &Taps,
+    ) -> candle_core::Result<(Vec<Tensor>, Option<Tensor>)> {
+        let n = self.layers.len();
+        let run = if cache.is_some() {
+            n
+        } else {
+            taps.deepest().map_or(0, |d| d.min(n))
+        };
+        let device = x.device().clone();
+        let mut masks: Vec<(Option<usize>, Tensor)> = Vec::new();
+        let mut kept = Vec::with_capacity(taps.indices().len());
+        let mut presents = Vec::with_capacity(run);
+        let mut x = x;
+        for (i, layer) in self.layers[..run].iter().enumerate() {
+            if taps.contains(i) {
+                kept.push(x.clone());
+            }
+            let mask = match masks.iter().find(|(w, _)| *w == layer.window) {
+                Some((_, m)) => m.clone(),
+                None => {
+                    let m = index.mask(layer.window, &device)?;
+                    masks.push((layer.window, m.clone()));
+                    m
+                }
+            };
+            let past = cache.as_deref().and_then(|c| c.layers.get(i));
+            let (next, present) = layer.forward(&x, rope, &mask, past)?;
+            presents.push(present);
+            x = next;
+        }
+        if let Some(cache) = cache {
+            cache.layers = presents;
+        }
+        if run < n {
+            if taps.contains(run) {
+                kept.push(x);
+            }
+            return Ok((kept, None));
+        }
+        let last = self.norm.forward(&x)?;
+        if taps.contains(n) {
+            kept.push(last.clone());
+        }
+        Ok((kept, Some(last)))
+    }
+
+    /// Width of the logits.
+    pub fn logits_size(&self) -> usize {
+        self.lm_head.dims()[0]
+    }
+
+    /// Logits `[N, vocab]` of final states `[N, D]` (after the norm).
+    pub fn logits(&self, h: &Tensor) -> candle_core::Result<Tensor> {
+        h.matmul(&self.lm_head.t()?)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn mask_rows(index: &SeqIndex, window: Option<usize>) -> Vec<Vec<Vec<bool>>> {
+        let m = index.mask(window, &Device::Cpu).unwrap();
+        let (b, _, t, _) = m.dims4().unwrap();
+        let m = m.squeeze(1).unwrap().to_vec3::<f32>().unwrap();
+        (0..b)
+            .map(|r| {
+                (0..t)
+                    .map(|q| m[r][q].iter().map(|v| *v == 0.0).collect())
+                    .collect()
+            })
+            .collect()
+    }
+
+    #[test]
+    fn prompt_masks_are_causal_and_skip_padding() {
+        let index = SeqIndex::prompt(&[3, 1], 3);
+        let m = mask_rows(&index, None);
+        assert_eq!(m[0][2], vec![true, true, true]);
+        assert_eq!(m[0][0], vec![true, false, false]);
+        // A padded query still sees its row's real keys, never padding.
+        assert_eq!(m[1][2], vec![true, false, false]);
+        let w = mask_rows(&index, Some(2));
+        assert_eq!(w[0][2], vec![false, true, true]);
+    }
+
+    #[test]
+    fn step_masks_place_generated_keys_after_each_rows_prompt() {
+        // Rows of 2 and 4 prompt tokens padded to 4, at step 1: keys are the
+        // padded prompt then two generated tokens.
+        let index = SeqIndex::step(&[2, 4], 4, 1);
+        assert_eq!(index.queries, vec![3, 5]);
+        let m = mask_rows(&index, None);
+        assert_eq!(m[0][0], vec![true, true, false, false, true, true]);
+        assert_eq!(m[1][0], vec![true, true, true, true, true, true]);
+        // A window of 3 at own index 3 sees own indices 1..=3.
+        let w = mask_rows(&index, Some(3));
+        assert_eq!(w[0][0], vec![false, true, false, false, true, true]);
+    }
+
+    #[test]
+    fn inverse_frequencies_follow_the_rope_formula() {
+        let f = inverse_frequencies(10000.0, 8);
+        assert_eq!(f.len(), 4);
+        assert!((f[0] - 1.0).abs() < 1e-7);
+        assert!((f[1] - 0.1).abs() < 1e-6);
+        assert!((f[3] - 0.001).abs() < 1e-8);
+    }
+}

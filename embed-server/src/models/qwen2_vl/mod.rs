@@ -1,0 +1,501 @@
+//! The Qwen-VL family (`qwen2_vl`, `qwen2_5_vl`): Qwen2-VL, Qwen2.5-VL and
+//! their fine-tunes (Cosmos-Reason1, MiMo-VL, VLM2Vec-V2 as a LoRA adapter).
+//!
+//! An item is an image and a prompt: the prompt is the checkpoint's own chat
+//! template around one user turn (image, then text), the image becomes
+//! merged vision tokens in place of `<|image_pad|>`, and the Qwen2 decoder
+//! runs over the sequence with multimodal rotary positions (M-RoPE). The
+//! `hidden_states` are the decoder's, as transformers returns them.
+//!
+//! Weights load lazily in either naming the checkpoints carry: the hub's
+//! (`model.layers.*`, `visual.*`) or that of transformers >= 4.52
+//! (`model.language_model.*`, `model.visual.*`). The decoder is the shared
+//! [`crate::models::decoder`] (candle-transformers' `qwen2` takes 1-D
+//! positions from a sequence offset, which M-RoPE cannot use).
+
+mod config;
+mod processor;
+mod vision;
+
+use std::path::Path;
+
+use candle_core::{DType, Device, IndexOp, Tensor};
+use image::DynamicImage;
+
+pub use config::{Generation, QwenVlConfig};
+pub use processor::{ImagePatches, QwenImageProcessor, smart_resize};
+
+use super::decoder::{Decoder, KvCache, RopeAngles, SeqIndex, inverse_frequencies};
+use super::greedy::{self, GreedyDecoder};
+use super::lora::{Adapter, LoraInfo};
+use super::weights::LazySafetensors;
+use super::{
+    Answer, BatchHiddenStates, EmbedModel, ImageSize, ModelError, ModelInfo, Prepared, Result,
+    Taps, Tower, read_json,
+};
+use processor::{QwenPrompter, mrope_positions};
+use vision::VisionTower;
+
+/// One item, processed.
+#[derive(Debug, Clone)]
+pub struct QwenVlInput {
+    /// The prompt's ids with the image tokens expanded.
+    pub input_ids: Vec<u32>,
+    /// `(t, h, w)` M-RoPE position of every id.
+    pub positions: Vec<[u32; 3]>,
+    /// The position of the first generated token (`max + 1`).
+    pub next_position: u32,
+    pub image: ImagePatches,
+}
+
+impl QwenVlInput {
+    pub fn seq_len(&self) -> usize {
+        self.input_ids.len()
+    }
+}
+
+pub struct QwenVl {
+    config: QwenVlConfig,
+    images: QwenImageProcessor,
+    prompter: QwenPrompter,
+    vision: VisionTower,
+    decoder: Decoder,
+    inv_freq: Vec<f32>,
+    eos: Vec<u32>,
+    info: ModelInfo,
+    device: Device,
+    dtype: DType,
+}
+
+/// A weight's name in the hub layout, from a module path of either layout.
+fn hub_name(name: &str) -> String {
+    if let Some(rest) = name.strip_prefix("model.language_model.") {
+        return format!("model.{rest}");
+    }
+    if let Some(rest) = name.strip_prefix("model.visual.") {
+        return format!("visual.{rest}");
+    }
+    name.to_string()
+}
+
+/// A hub-layout name in the layout of transformers >= 4.52.
+fn module_name(name: &str) -> String {
+    if let Some(rest) = name.strip_prefix("visual.") {
+        return format!("model.visual.{rest}");
+    }
+    if let Some(rest) = name.strip_prefix("model.") {
+        return format!("model.language_model.{rest}");
+    }
+    name.to_string()
+}
+
+impl QwenVl {
+    /// The checkpoint in `dir`, with `adapter` merged into it when given.
+    pub fn load(
+        dir: &Path,
+        adapter: Option<&Adapter>,
+        device: &Device,
+        dtype: DType,
+    ) -> Result<Self> {
+        let config_path = dir.join("config.json");
+        let config = QwenVlConfig::from_value(&read_json(&config_path)?).map_err(|message| {
+            ModelError::Config {
+                path: config_path.clone(),
+                message,
+            }
+        })?;
+        let images = QwenImageProcessor::load(dir)?;
+        let v = &config.vision;
+        if (
+            images.patch_size,
+            images.merge_size,
+            images.temporal_patch_size,
+        ) != (v.patch_size, v.spatial_merge_size, v.temporal_patch_size)
+        {
+            return Err(ModelError::Config {
+                path: dir.to_path_buf(),
+                message: format!(
+                    "the processor's patch/merge/temporal sizes {:?} differ from the vision tower's {:?}",
+                    (
+                        images.patch_size,
+                        images.merge_size,
+                        images.temporal_patch_size
+                    ),
+                    (v.patch_size, v.spatial_merge_size, v.temporal_patch_size)
+                ),
+            });
+        }
+        let prompter = QwenPrompter::load(dir, &config)?;
+        let lazy = LazySafetensors::open(dir)?;
+        let new_names = lazy.names().any(|n| n.starts_with("model.visual."));
+        let to_file = move |hub: &str| {
+            if new_names {
+                module_name(hub)
+            } else {
+                hub.to_string()
+            }
+        };
+        let (backend, lora): (
+            Box<dyn candle_nn::var_builder::SimpleBackend>,
+            Option<LoraInfo>,
+        ) = match adapter {
+            Some(a) => {
+                let (b, info) = a.merged(Box::new(lazy), |path| to_file(&hub_name(path)))?;
+                (b, Some(info))
+            }
+            None => (Box::new(lazy), None),
+        };
+        let vb = candle_nn::VarBuilder::from_backend(backend, dtype, device.clone())
+            .rename_f(move |name| to_file(name));
+        let vision = VisionTower::load(&config.vision, vb.pp("visual"), dtype)?;
+        let decoder = Decoder::load(&config.decoder, vb.pp("model"), vb.clone())?;
+        let eos = generation_eos(dir)?.unwrap_or_else(|| config.eos_token_ids.clone());
+        // The largest square image the processor keeps.
+        let side = (images.max_pixels as f64).sqrt() as u32;
+        let (h, w) = images.target_size(side, side)?;
+        let unit = v.patch_size * v.spatial_merge_size;
+        let info = ModelInfo {
+            model_type: config.model_type.clone(),
+            hidden_size: config.decoder.hidden_size,
+            num_hidden_states: decoder.num_layers() + 1,
+            image_size: ImageSize {
+                height: h as usize,
+                width: w as usize,
+            },
+            num_image_tokens: (h as usize / unit) * (w as usize / unit),
+            promptable: true,
+            has_text_tower: false,
+            text: None,
+            can_generate: true,
+            lora,
+        };
+        Ok(Self {
+            inv_freq: inverse_frequencies(config.rope_theta, config.decoder.head_dim),
+            config,
+            images,
+            prompter,
+            vision,
+            decoder,
+            eos,
+            info,
+            device: device.clone(),
+            dtype,
+        })
+    }
+
+    pub fn config(&self) -> &QwenVlConfig {
+        &self.config
+    }
+
+    pub fn image_processor(&self) -> &QwenImageProcessor {
+        &self.images
+    }
+
+    pub fn num_hidden_states(&self) -> usize {
+        self.decoder.num_layers() + 1
+    }
+
+    /// The processor's outputs for one image and prompt (CPU only).
+    pub fn process(&self, image: &DynamicImage, prompt: &str) -> Result<QwenVlInput> {
+        let v = &self.config.vision;
+        let patches = self.images.process(image, v.in_channels)?;
+        let m = v.spatial_merge_size;
+        let tokens = patches.num_tokens(m);
+        let input_ids = self.prompter.ids(prompt, tokens)?;
+        let grid = (patches.grid.1 / m, patches.grid.2 / m);
+        let (positions, next_position) =
+            mrope_positions(&input_ids, self.config.image_token_id, &[grid])?;
+        Ok(QwenVlInput {
+            input_ids,
+            positions,
+            next_position,
+            image: patches,
+        })
+    }
+
+    fn check(&self, item: &QwenVlInput) -> Result<()> {
+        let vocab = self.decoder.vocab_size();
+        if let Some(id) = item.input_ids.iter().find(|&&i| i as usize >= vocab) {
+            return Err(ModelError::InvalidInput(format!(
+                "token id {id} outside the vocabulary of {vocab}"
+            )));
+        }
+        let (t, h, w) = item.image.grid;
+        let m = self.config.vision.spatial_merge_size;
+        if t != 1
+            || h % m != 0
+            || w % m != 0
+            || item.image.pixel_values.dims() != [h * w, self.config.vision.patch_values()]
+            || item.positions.len() != item.input_ids.len()
+        {
+            return Err(ModelError::InvalidInput(format!(
+                "pixel values {:?} do not fit the grid {:?}",
+                item.image.pixel_values.dims(),
+                item.image.grid
+            )));
+        }
+        Ok(())
+    }
+
+    /// M-RoPE angles `[B, T, hd/2]` of `positions` (row-major `B x T`).
+    fn mrope(&self, positions: &[[u32; 3]], b: usize, t: usize) -> Result<RopeAngles> {
+        let [st, sh, _] = self.config.mrope_section;
+        let mut angles = Vec::with_capacity(positions.len() * self.inv_freq.len());
+        for p in positions {
+            for (f, inv) in self.inv_freq.iter().enumerate() {
+                let axis = if f < st {
+                    0
+                } else if f < st + sh {
+                    1
+                } else {
+                    2
+                };
+                angles.push(p[axis] as f32 * inv);
+            }
+        }
+        Ok(RopeAngles::from_angles(&angles, b, t, &self.device)?)
+    }
+
+    /// Embeddings (hidden state 0) of a right-padded batch, the image
+    /// features in place of the image tokens, and its rotary angles.
+    fn embed_batch(&self, batch: &[&QwenVlInput]) -> Result<(Tensor, RopeAngles, Vec<usize>)> {
+        if batch.is_empty() {
+            return Err(ModelError::InvalidInput("empty batch".into()));
+        }
+        for item in batch {
+            self.check(item)?;
+        }
+        let m = self.config.vision.spatial_merge_size;
+        let pixels: Vec<&Tensor> = batch.iter().map(|i| &i.image.pixel_values).collect();
+        let grids: Vec<(usize, usize)> = batch
+            .iter()
+            .map(|i| (i.image.grid.1, i.image.grid.2))
+            .collect();
+        let features = self.vision.forward(&pixels, &grids)?;
+        let s = batch.iter().map(|i| i.seq_len()).max().unwrap_or(0);
+        let d = self.config.decoder.hidden_size;
+        let mut rows = Vec::with_capacity(batch.len());
+        let mut positions = Vec::with_capacity(batch.len() * s);
+        for (item, feats) in batch.iter().zip(&features) {
+            let ids = &item.input_ids;
+            let start = ids
+                .iter()
+                .position(|&i| i == self.config.image_token_id)
+                .ok_or_else(|| ModelError::InvalidInput("no image tokens".into()))?;
+            let n = item.image.num_tokens(m);
+            let text = self.decoder.embed(ids)?.to_dtype(self.dtype)?;
+            let mut parts = vec![text.i(..start)?, feats.to_dtype(self.dtype)?];
+            if start + n < ids.len() {
+                parts.push(text.i(start + n..)?);
+            }
+            if ids.len() < s {
+                parts.push(Tensor::zeros((s - ids.len(), d), self.dtype, &self.device)?);
+            }
+            rows.push(Tensor::cat(&parts, 0)?);
+            positions.extend_from_slice(&item.positions);
+            positions.extend(std::iter::repeat_n([0u32; 3], s - ids.len()));
+        }
+        let x = Tensor::stack(&rows, 0)?;
+        let rope = self.mrope(&positions, batch.len(), s)?;
+        let lengths = batch.iter().map(|i| i.seq_len()).collect();
+        Ok((x, rope, lengths))
+    }
+
+    /// The tapped decoder hidden states of a batch of any image sizes and
+    /// lengths, right-padded; row `b` equals the item run alone on its real
+    /// positions (`mask`).
+    pub fn tapped_hidden_states(
+        &self,
+        batch: &[&QwenVlInput],
+        taps: &Taps,
+    ) -> Result<BatchHiddenStates> {
+        taps.check(self.num_hidden_states())?;
+        let (x, rope, lengths) = self.embed_batch(batch)?;
+        let s = x.dim(1)?;
+        let index = SeqIndex::prompt(&lengths, s);
+        let (layers, _) = self.decoder.forward(x, &rope, &index, None, taps)?;
+        BatchHiddenStates::right_padded(taps.clone(), layers, &lengths)
+    }
+
+    /// Greedy answers with every tapped state (see [`greedy::generate`]).
+    pub fn generate_batch(
+        &self,
+        batch: &[Answer<'_, QwenVlInput>],
+        taps: &Taps,
+    ) -> Result<Vec<Result<greedy::Generated>>> {
+        greedy::generate(self, batch, taps)
+    }
+}
+
+/// `eos_token_id` of `generation_config.json`, which transformers' generate
+/// stops at (it may list several).
+fn generation_eos(dir: &Path) -> Result<Option<Vec<u32>>> {
+    let path = dir.join("generation_config.json");
+    if !path.is_file() {
+        return Ok(None);
+    }
+    let value = read_json(&path)?;
+    Ok(value
+        .get("eos_token_id")
+        .and_then(|v| serde_json::from_value::<config::OneOrMany>(v.clone()).ok())
+        .map(|e| e.to_vec()))
+}
+
+impl GreedyDecoder for QwenVl {
+    type Input = QwenVlInput;
+    type Cache = KvCache;
+
+    fn device(&self) -> &Device {
+        &self.device
+    }
+
+    fn dtype(&self) -> DType {
+        self.dtype
+    }
+
+    fn hidden_size(&self) -> usize {
+        self.config.decoder.hidden_size
+    }
+
+    fn logits_size(&self) -> usize {
+        self.decoder.logits_size()
+    }
+
+    fn num_hidden_states(&self) -> usize {
+        QwenVl::num_hidden_states(self)
+    }
+
+    fn max_positions(&self) -> usize {
+        self.config.max_position_embeddings
+    }
+
+    fn prompt_len(&self, input: &QwenVlInput) -> usize {
+        input.seq_len()
+    }
+
+    fn is_eos(&self, token: u32) -> bool {
+        self.eos.contains(&token)
+    }
+
+    fn prefill(&self, batch: &[&QwenVlInput], cache: &mut KvCache) -> Result<Tensor> {
+        let (x, rope, lengths) = self.embed_batch(batch)?;
+        let index = SeqIndex::prompt(&lengths, x.dim(1)?);
+        let (_, last) = self
+            .decoder
+            .forward(x, &rope, &index, Some(cache), &Taps::default())?;
+        last.ok_or_else(|| ModelError::InvalidInput("no final state".into()))
+    }
+
+    fn step(
+        &self,
+        rows: &[&QwenVlInput],
+        tokens: &[u32],
+        step: usize,
+        padded: usize,
+        cache: &mut KvCache,
+        taps: &Taps,
+    ) -> Result<(Vec<Tensor>, Tensor)> {
+        let b = rows.len();
+        let x = self
+            .decoder
+            .embed(tokens)?
+            .to_dtype(self.dtype)?
+            .reshape((b, 1, ()))?;
+        // After the prompt every axis advances together.
+        let positions: Vec<[u32; 3]> = rows
+            .iter()
+            .map(|r| [r.next_position + step as u32; 3])
+            .collect();
+        let rope = self.mrope(&positions, b, 1)?;
+        let lengths: Vec<usize> = rows.iter().map(|r| r.seq_len()).collect();
+        let index = SeqIndex::step(&lengths, padded, step);
+        let (tapped, last) = self.decoder.forward(x, &rope, &index, Some(cache), taps)?;
+        let last = last.ok_or_else(|| ModelError::InvalidInput("no final state".into()))?;
+        Ok((tapped, last))
+    }
+
+    fn logits(&self, h: &Tensor) -> Result<Tensor> {
+        Ok(self.decoder.logits(h)?)
+    }
+}
+
+/// Qwen-VL as a served model: every item is an image and a prompt through
+/// the decoder (`Tower::Language`).
+impl EmbedModel for QwenVl {
+    type Input = QwenVlInput;
+
+    fn info(&self) -> &ModelInfo {
+        &self.info
+    }
+
+    fn prepare(
+        &self,
+        image: Option<&DynamicImage>,
+        prompt: Option<&str>,
+    ) -> Result<Prepared<QwenVlInput>> {
+        let (Some(image), Some(prompt)) = (image, prompt) else {
+            return Err(ModelError::NeedsImageAndPrompt {
+                model_type: self.info.model_type.clone(),
+            });
+        };
+        let input = self.process(image, prompt)?;
+        let max_tokens = self.config.max_position_embeddings;
+        if input.seq_len() > max_tokens {
+            return Err(ModelError::PromptTooLong { max_tokens });
+        }
+        Ok(Prepared {
+            tokens: input.seq_len(),
+            input,
+            tower: Tower::Language,
+        })
+    }
+
+    fn forward(
+        &self,
+        tower: Tower,
+        batch: &[&QwenVlInput],
+        taps: &Taps,
+    ) -> Result<BatchHiddenStates> {
+        if tower != Tower::Language {
+            return Err(ModelError::NeedsImageAndPrompt {
+                model_type: self.info.model_type.clone(),
+            });
+        }
+        self.tapped_hidden_states(batch, taps)
+    }
+
+    fn generate(
+        &self,
+        batch: &[Answer<'_, QwenVlInput>],
+        taps: &Taps,
+    ) -> Result<Vec<Result<BatchHiddenStates>>> {
+        Ok(greedy::as_hidden_states(
+            self.generate_batch(batch, taps)?,
+            taps,
+        ))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn both_weight_namings_map_onto_each_other() {
+        for hub in [
+            "visual.blocks.0.attn.qkv.weight",
+            "model.layers.3.mlp.up_proj.weight",
+            "lm_head.weight",
+        ] {
+            assert_eq!(hub_name(&module_name(hub)), hub);
+        }
+        assert_eq!(
+            module_name("model.norm.weight"),
+            "model.language_model.norm.weight"
+        );
+        assert_eq!(
+            hub_name("model.visual.merger.mlp.0.bias"),
+            "visual.merger.mlp.0.bias"
+        );
+    }
+}

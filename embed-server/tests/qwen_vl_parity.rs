@@ -1,0 +1,333 @@
+//! Parity with transformers for the Qwen-VL family: tiny random-weight
+//! `qwen2_vl` and `qwen2_5_vl` checkpoints (GQA, unequal `mrope_section`,
+//! windowed and full vision blocks, a checkpoint with its own chat
+//! template), a PEFT LoRA adapter on the first, and the real Qwen2
+//! vocabulary, all made by `tests/parity/make_qwen_vl.py` with the .venv
+//! transformers (PIL image processor, eager attention).
+//!
+//! Checked at float32: pixel values exactly, `image_grid_thw` and ids
+//! identical, every decoder hidden state within 1e-4 + 1e-4 relative, the
+//! greedy ids identical and the hidden states at the generated positions
+//! within the same tolerance; both on-disk layouts give the same; a batch of
+//! mixed image sizes equals one by one within 1e-5; the adapter merged at
+//! load equals transformers with PEFT applying it.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::sync::OnceLock;
+
+use candle_core::{DType, Device, IndexOp, Tensor};
+use embed_server::models::lora::Adapter;
+use embed_server::models::qwen2_vl::{QwenVl, QwenVlInput};
+use embed_server::models::{Answer, Taps};
+use serde::Deserialize;
+
+const TOL: f32 = 1e-4;
+const BATCH_TOL: f32 = 1e-5;
+
+#[derive(Deserialize)]
+struct Case {
+    model: String,
+    image: String,
+    prompt: String,
+    case: String,
+    generated: bool,
+}
+
+#[derive(Deserialize)]
+struct Cases {
+    max_new_tokens: usize,
+    cases: Vec<Case>,
+}
+
+struct Fixture {
+    dir: PathBuf,
+    cases: Cases,
+}
+
+fn root() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
+}
+
+fn fixture() -> &'static Fixture {
+    static FIXTURE: OnceLock<Fixture> = OnceLock::new();
+    FIXTURE.get_or_init(|| {
+        let dir = Path::new(env!("CARGO_TARGET_TMPDIR")).join("qwen_vl_parity");
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).unwrap();
+        let python = root().join(".venv/bin/python");
+        let out = Command::new(&python)
+            .arg(root().join("tests/parity/make_qwen_vl.py"))
+            .arg(&dir)
+            .output()
+            .unwrap_or_else(|e| panic!("running {}: {e} (run scripts/setup.sh)", python.display()));
+        assert!(
+            out.status.success(),
+            "make_qwen_vl.py failed:\n{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let cases =
+            serde_json::from_str(&std::fs::read_to_string(dir.join("refs/cases.json")).unwrap())
+                .unwrap();
+        Fixture { dir, cases }
+    })
+}
+
+fn load(name: &str) -> QwenVl {
+    let f = fixture();
+    let (dir, adapter) = match name {
+        "lora" => {
+            let adapter = Adapter::load(&f.dir.join("lora"), "lora").unwrap();
+            (f.dir.join("qwen2_vl"), Some(adapter))
+        }
+        other => (f.dir.join(other), None),
+    };
+    QwenVl::load(&dir, adapter.as_ref(), &Device::Cpu, DType::F32)
+        .unwrap_or_else(|e| panic!("loading {name}: {e}"))
+}
+
+fn refs(case: &str) -> HashMap<String, Tensor> {
+    let path = fixture()
+        .dir
+        .join("refs")
+        .join(format!("{case}.safetensors"));
+    candle_core::safetensors::load(&path, &Device::Cpu).unwrap()
+}
+
+fn image(name: &str) -> image::DynamicImage {
+    image::open(fixture().dir.join(format!("{name}.png"))).unwrap()
+}
+
+/// `max |a - b| - TOL * |b|`, which must stay below the absolute tolerance.
+fn excess(a: &Tensor, b: &Tensor, rel: f32) -> f32 {
+    assert_eq!(a.dims(), b.dims());
+    let a = a
+        .to_dtype(DType::F32)
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .to_vec1::<f32>()
+        .unwrap();
+    let b = b
+        .to_dtype(DType::F32)
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .to_vec1::<f32>()
+        .unwrap();
+    a.iter()
+        .zip(&b)
+        .map(|(x, y)| (x - y).abs() - rel * y.abs())
+        .fold(0f32, f32::max)
+}
+
+fn ids(t: &Tensor) -> Vec<u32> {
+    t.to_dtype(DType::I64)
+        .unwrap()
+        .to_vec1::<i64>()
+        .unwrap()
+        .into_iter()
+        .map(|i| i as u32)
+        .collect()
+}
+
+fn check_case(model: &QwenVl, case: &Case, max_new_tokens: usize) {
+    let r = refs(&case.case);
+    let input = model.process(&image(&case.image), &case.prompt).unwrap();
+    let name = &case.case;
+    // Processor outputs, exactly.
+    assert_eq!(
+        input.image.pixel_values.dims(),
+        r["pixel_values"].dims(),
+        "{name}: pixel_values shape"
+    );
+    let d = excess(&input.image.pixel_values, &r["pixel_values"], 0.0);
+    assert!(d <= 0.0, "{name}: pixel values differ by {d}");
+    let grid = r["image_grid_thw"].to_vec2::<i64>().unwrap()[0].clone();
+    let (t, h, w) = input.image.grid;
+    assert_eq!(
+        grid,
+        vec![t as i64, h as i64, w as i64],
+        "{name}: image_grid_thw"
+    );
+    assert_eq!(input.input_ids, ids(&r["input_ids"]), "{name}: input_ids");
+    // Every hidden state.
+    let n = model.num_hidden_states();
+    let states = model
+        .tapped_hidden_states(&[&input], &Taps::all(n))
+        .unwrap();
+    for i in 0..n {
+        let ours = states.layer(i).unwrap().i(0).unwrap();
+        let d = excess(&ours, &r[&format!("hidden_states.{i}")], TOL);
+        assert!(d <= TOL, "{name}: hidden_states[{i}] off by {d}");
+    }
+    if case.generated {
+        let keep_going = || true;
+        let answer = Answer {
+            input: &input,
+            max_new_tokens,
+            keep_going: &keep_going,
+        };
+        let g = model
+            .generate_batch(&[answer], &Taps::all(n))
+            .unwrap()
+            .pop()
+            .unwrap()
+            .unwrap();
+        assert_eq!(g.token_ids, ids(&r["generated_ids"]), "{name}: greedy ids");
+        for i in 0..n {
+            let d = excess(&g.hidden_states[i], &r[&format!("generated.{i}")], TOL);
+            assert!(d <= TOL, "{name}: generated hidden_states[{i}] off by {d}");
+        }
+    }
+}
+
+#[test]
+fn every_case_matches_transformers_in_both_layouts() {
+    let f = fixture();
+    for layout in ["", "-hub"] {
+        for kind in ["qwen2_vl", "qwen2_5_vl"] {
+            let model = load(&format!("{kind}{layout}"));
+            for case in f.cases.cases.iter().filter(|c| c.model == kind) {
+                check_case(&model, case, f.cases.max_new_tokens);
+            }
+        }
+    }
+}
+
+#[test]
+fn a_lora_adapter_merged_at_load_equals_peft() {
+    let f = fixture();
+    let model = load("lora");
+    let info = &embed_server::models::EmbedModel::info(&model).lora;
+    let info = info.as_ref().expect("the adapter is named in the info");
+    assert_eq!(info.base_model, "../qwen2_vl");
+    // 3 layers x (q, v, o, down) + 2 vision blocks x qkv.
+    assert_eq!(info.merged_modules, 14);
+    let cases: Vec<&Case> = f.cases.cases.iter().filter(|c| c.model == "lora").collect();
+    assert!(!cases.is_empty());
+    for case in cases {
+        check_case(&model, case, f.cases.max_new_tokens);
+    }
+    // The adapter changes the outputs (the merge is not a no-op).
+    let base = load("qwen2_vl");
+    let input = base
+        .process(&image("frame"), &f.cases.cases[0].prompt)
+        .unwrap();
+    let taps = Taps::new([2]);
+    let a = base.tapped_hidden_states(&[&input], &taps).unwrap();
+    let b = model.tapped_hidden_states(&[&input], &taps).unwrap();
+    assert!(excess(&a.layers[0], &b.layers[0], 0.0) > 1e-3);
+}
+
+#[test]
+fn mixed_image_sizes_in_a_batch_equal_one_by_one() {
+    for kind in ["qwen2_vl", "qwen2_5_vl"] {
+        let model = load(kind);
+        let n = model.num_hidden_states();
+        let items: Vec<QwenVlInput> = [
+            ("big", "What is the robot doing?"),
+            ("small", "Hi"),
+            ("wide", "Focus on the robot arm."),
+        ]
+        .iter()
+        .map(|(img, p)| model.process(&image(img), p).unwrap())
+        .collect();
+        let refs: Vec<&QwenVlInput> = items.iter().collect();
+        let taps = Taps::all(n);
+        let batch = model.tapped_hidden_states(&refs, &taps).unwrap();
+        let lengths = batch.lengths().unwrap();
+        for (b, item) in items.iter().enumerate() {
+            assert_eq!(lengths[b], item.seq_len());
+            let single = model.tapped_hidden_states(&[item], &taps).unwrap();
+            for i in 0..n {
+                let ours = batch.layer(i).unwrap().i((b, ..item.seq_len())).unwrap();
+                let d = excess(&ours, &single.layer(i).unwrap().i(0).unwrap(), 0.0);
+                assert!(d <= BATCH_TOL, "{kind}: row {b} layer {i} off by {d}");
+            }
+        }
+        // Batched answers equal single answers.
+        let keep_going = || true;
+        let answers: Vec<Answer<'_, QwenVlInput>> = items
+            .iter()
+            .zip([3, 5, 4])
+            .map(|(input, max_new_tokens)| Answer {
+                input,
+                max_new_tokens,
+                keep_going: &keep_going,
+            })
+            .collect();
+        let together = model.generate_batch(&answers, &taps).unwrap();
+        for (answer, got) in answers.iter().zip(together) {
+            let got = got.unwrap();
+            let alone = model
+                .generate_batch(std::slice::from_ref(answer), &taps)
+                .unwrap()
+                .pop()
+                .unwrap()
+                .unwrap();
+            assert_eq!(got.token_ids, alone.token_ids, "{kind}: batched greedy ids");
+            assert_eq!(got.token_ids.len(), answer.max_new_tokens);
+            for (x, y) in got.hidden_states.iter().zip(&alone.hidden_states) {
+                let d = excess(x, y, 0.0);
+                assert!(
+                    d <= BATCH_TOL,
+                    "{kind}: batched generated states off by {d}"
+                );
+            }
+        }
+    }
+}
+
+#[derive(Deserialize)]
+struct RealCase {
+    prompt: String,
+    ids: Vec<u32>,
+}
+
+#[derive(Deserialize)]
+struct RealCases {
+    image: String,
+    cases: Vec<RealCase>,
+}
+
+/// The real Qwen2 vocabulary with Qwen2-VL's special tokens: our chat
+/// template + tokenizer + image-token expansion give transformers' ids.
+#[test]
+fn real_vocabulary_ids_equal_the_processors() {
+    let f = fixture();
+    let real: RealCases = serde_json::from_str(
+        &std::fs::read_to_string(f.dir.join("refs/tokenizer-real.json")).unwrap(),
+    )
+    .unwrap();
+    // A model folder: the tiny qwen2_vl's config and weights beside the
+    // real tokenizer, processor and template.
+    let dir = f.dir.join("real-vocab");
+    std::fs::create_dir_all(&dir).unwrap();
+    for file in [
+        "tokenizer.json",
+        "tokenizer_config.json",
+        "processor_config.json",
+        "chat_template.jinja",
+    ] {
+        std::fs::copy(f.dir.join("tokenizer-real").join(file), dir.join(file)).unwrap();
+    }
+    let mut config: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(f.dir.join("qwen2_vl/config.json")).unwrap())
+            .unwrap();
+    config["image_token_id"] = 151655.into();
+    config["vision_start_token_id"] = 151652.into();
+    std::fs::write(dir.join("config.json"), config.to_string()).unwrap();
+    std::fs::copy(
+        f.dir.join("qwen2_vl/model.safetensors"),
+        dir.join("model.safetensors"),
+    )
+    .unwrap();
+    let model = QwenVl::load(&dir, None, &Device::Cpu, DType::F32).unwrap();
+    assert!(!real.cases.is_empty());
+    for case in &real.cases {
+        let input = model.process(&image(&real.image), &case.prompt).unwrap();
+        assert_eq!(input.input_ids, case.ids, "{}", case.prompt);
+    }
+}
