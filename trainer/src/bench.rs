@@ -155,7 +155,13 @@ pub fn bench_lam(
             step_ms.push(ms);
         }
         final_fdm_loss = losses.fdm_loss;
-        progress.step(i + 1, losses.fdm_loss, losses.probe_mse);
+        progress.step(
+            i + 1,
+            &[
+                ("fdm_loss", losses.fdm_loss),
+                ("probe_mse", losses.probe_mse),
+            ],
+        );
     }
     progress.finish();
     let median_ms = median(&step_ms);

@@ -285,7 +285,10 @@ impl Config {
     /// Parses a TOML file; unknown keys and invalid values are errors that
     /// name the key.
     pub fn from_toml(text: &str) -> Result<Self, TrainerError> {
-        let config: Self = toml::from_str(text).map_err(|e| TrainerError::Config(e.to_string()))?;
+        let bad = |e: toml::de::Error| TrainerError::Config(e.to_string());
+        // Through a table, so a wrong value's error names its `section.key`.
+        let table: toml::Table = text.parse().map_err(bad)?;
+        let config: Self = table.try_into().map_err(bad)?;
         config.validate()?;
         Ok(config)
     }

@@ -11,9 +11,11 @@ pub mod error;
 pub mod io;
 pub mod nets;
 pub mod optim;
+pub mod pipeline;
 pub mod progress;
 pub mod prompts;
 pub mod report;
+pub mod run_folder;
 pub mod stages;
 pub mod sweep;
 

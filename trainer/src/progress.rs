@@ -34,11 +34,11 @@ impl StageProgress for Bar {
         self.0.set_prefix(stage.to_string());
     }
 
-    fn step(&self, step: usize, loss: f64, probe_mse: f64) {
+    fn step(&self, step: usize, values: &[(&str, f64)]) {
         self.0.set_position(step as u64);
         if step.is_multiple_of(10) {
-            self.0
-                .set_message(format!("loss {loss:.4} probe {probe_mse:.4}"));
+            let shown: Vec<String> = values.iter().map(|(k, v)| format!("{k} {v:.4}")).collect();
+            self.0.set_message(shown.join(" "));
         }
     }
 

@@ -111,7 +111,7 @@ pub enum PromptError {
 }
 
 /// A prompt as given: a template of the table, or the user's own text.
-#[derive(Debug, Clone, PartialEq, Eq)]
+#[derive(Debug, Clone, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 pub struct PromptSpec {
     /// The table's name for it (`custom` for the user's text).
     pub name: String,

@@ -1,20 +1,14 @@
 //! `trainer`: the promptlam training command line.
 
 use std::path::PathBuf;
-use std::sync::Arc;
 
-use anyhow::Context;
 use clap::{Parser, Subcommand};
-use promptlam_env::dataset::Split;
-use promptlam_env::distractors::DistractorSpec;
 use promptlam_trainer::config::{Config, FdmTarget, Preset};
-use promptlam_trainer::data::Trajectories;
-use promptlam_trainer::encode::{
-    self, Client, EncodeOptions, Reduce, Representation, RetryPolicy, Source,
-};
+use promptlam_trainer::encode::{self, EncodeOptions, Reduce, Representation, RetryPolicy, Source};
+use promptlam_trainer::pipeline::{EncodeSetup, RunOptions, Stages};
 use promptlam_trainer::progress::Bar;
 use promptlam_trainer::prompts::{self, PromptSpec};
-use promptlam_trainer::stages::{Quiet, RunDir, bc, decoder, eval, lam};
+use promptlam_trainer::stages::StageProgress;
 use promptlam_trainer::{DeviceChoice, bench, doctor, sweep};
 
 #[derive(Parser)]
@@ -116,82 +110,52 @@ struct EncodeArgs {
 }
 
 impl EncodeArgs {
-    fn options(&self) -> EncodeOptions {
-        EncodeOptions {
-            prompt: self.prompt.clone(),
-            representations: Representation::grid(&self.layer, &self.source, &self.reduce),
-            batch_size: self.batch_size,
-            concurrency: self.concurrency,
-            limit_trajectories: None,
+    fn setup(&self) -> EncodeSetup {
+        EncodeSetup {
+            servers: self.servers.clone(),
+            options: EncodeOptions {
+                prompt: self.prompt.clone(),
+                representations: Representation::grid(&self.layer, &self.source, &self.reduce),
+                batch_size: self.batch_size,
+                concurrency: self.concurrency,
+                limit_trajectories: None,
+            },
+            retry: RetryPolicy {
+                max_attempts: self.max_attempts,
+                ..RetryPolicy::default()
+            },
         }
-    }
-
-    /// The client and the key these options give on `dataset`.
-    fn plan(&self, dataset: &std::path::Path) -> anyhow::Result<(Client, encode::Plan)> {
-        let policy = RetryPolicy {
-            max_attempts: self.max_attempts,
-            ..RetryPolicy::default()
-        };
-        let client = Client::new(&self.servers, policy)?;
-        let task = encode::dataset_task(dataset)?;
-        let plan = encode::plan(&client, &self.options(), task)?;
-        Ok((client, plan))
-    }
-
-    /// Encodes what `dataset` lacks under `plan`'s key.
-    fn encode(
-        &self,
-        dataset: &std::path::Path,
-        client: &Client,
-        plan: &encode::Plan,
-    ) -> anyhow::Result<encode::EncodeSummary> {
-        let summary = encode::encode(dataset, client, plan, &self.options())
-            .with_context(|| format!("encoding {}", dataset.display()))?;
-        tracing::info!(
-            keys = ?summary.keys,
-            encoded = summary.trajectories_encoded,
-            skipped = summary.trajectories_skipped,
-            frames_per_second = format!("{:.1}", summary.frames_per_second),
-            "encoded"
-        );
-        Ok(summary)
-    }
-
-    /// The stored key a pipeline trains on for `lam.target=embedding:KEY`:
-    /// `auto` stands for these options' key; vectors still missing are
-    /// encoded first when a server is given (else loading says they are
-    /// missing).
-    fn prepare(&self, dataset: &std::path::Path, key: &str) -> anyhow::Result<String> {
-        let auto = key == AUTO_KEY;
-        if self.servers.is_empty() {
-            anyhow::ensure!(
-                !auto,
-                "lam.target=embedding:{AUTO_KEY} needs --server to derive the key"
-            );
-            return Ok(key.to_string());
-        }
-        if !auto && encode::missing(dataset, key)?.is_empty() {
-            return Ok(key.to_string());
-        }
-        let (client, plan) = self.plan(dataset)?;
-        anyhow::ensure!(
-            plan.keys.len() == 1,
-            "a pipeline trains on one embedding: give one --layer, --source and --reduce"
-        );
-        anyhow::ensure!(
-            auto || plan.key() == key,
-            "{} lacks embeddings `{key}` and these encode options make `{}`; pass \
-             --target embedding:{AUTO_KEY}, or the options that made `{key}`",
-            dataset.display(),
-            plan.key()
-        );
-        self.encode(dataset, &client, &plan)?;
-        Ok(plan.key().to_string())
     }
 }
 
-/// `lam.target=embedding:auto`: the key of the pipeline's encode options.
-const AUTO_KEY: &str = "auto";
+impl RunArgs {
+    fn options(&self) -> anyhow::Result<RunOptions> {
+        Ok(RunOptions {
+            dataset: self.dataset.clone(),
+            run_dir: self.run_dir.clone(),
+            device: self.device.resolve()?,
+            resume: self.resume,
+            checkpoint_every: self.checkpoint_every,
+            max_steps: self.max_steps,
+            limit_trajectories: self.limit_trajectories,
+        })
+    }
+
+    /// The run's stages with the config of its flags.
+    fn stages(&self) -> anyhow::Result<Stages> {
+        Ok(Stages::open(self.options()?, self.config.resolve()?, bar)?)
+    }
+}
+
+/// A progress bar per stage, on stderr.
+fn bar() -> Box<dyn StageProgress> {
+    Box::new(Bar::new())
+}
+
+fn print_json<T: serde::Serialize>(value: &T) -> anyhow::Result<()> {
+    println!("{}", serde_json::to_string_pretty(value)?);
+    Ok(())
+}
 
 #[derive(Subcommand)]
 enum Command {
@@ -252,8 +216,10 @@ enum Command {
     /// LAPO+VLM LAM trained per task, plus LAPO references with and without
     /// distractors; writes a ranked table (sweep.csv, sweep.md) and plots
     /// (probe_by_model.png, ranking.png). Finished runs are skipped on
-    /// restart, partial ones resumed.
-    Sweep(Box<SweepArgs>),
+    /// restart, partial ones resumed. The same as `sweep plan`, `sweep run`
+    /// over every index, and `sweep collect`; those spread a sweep over
+    /// processes or a cluster (deploy/).
+    Sweep(Box<SweepCommand>),
     /// IQM and 95% stratified-bootstrap CIs over tasks x seeds, as tables
     /// (report.md, report.json) and PNG plots.
     Report {
@@ -302,7 +268,49 @@ enum Command {
     },
 }
 
-/// `trainer sweep`'s options.
+/// `trainer sweep [plan|run|collect]`.
+#[derive(clap::Args)]
+#[command(args_conflicts_with_subcommands = true, subcommand_negates_reqs = true)]
+struct SweepCommand {
+    #[command(subcommand)]
+    step: Option<SweepStep>,
+    #[command(flatten)]
+    all: SweepArgs,
+}
+
+#[derive(Subcommand)]
+enum SweepStep {
+    /// Write every run of the sweep as one line of JSON (OUT/plan.jsonl:
+    /// what to encode, what to train, where) and the table's layout
+    /// (OUT/plan.json). Asks the server for its model; trains nothing.
+    Plan(SweepArgs),
+    /// Do the planned runs at --index: finished ones are skipped, partial
+    /// ones resumed; any number of processes may run at once.
+    Run {
+        /// The sweep's folder (holding plan.jsonl).
+        #[arg(long)]
+        out: PathBuf,
+        /// N, A..B (B excluded) or a comma-separated list, e.g. 0,2,4 or
+        /// 0..100; a Slurm array passes $SLURM_ARRAY_TASK_ID.
+        #[arg(long, allow_hyphen_values = true)]
+        index: String,
+        /// Encode on these embed-server URLs instead of the plan's.
+        #[arg(long = "server", value_name = "URL")]
+        servers: Vec<String>,
+        /// cpu, cuda, cuda:N or auto.
+        #[arg(long, default_value = "auto")]
+        device: DeviceChoice,
+    },
+    /// Build the ranked table (sweep.csv, sweep.md) and plots from the
+    /// planned runs that have finished (the others are empty cells).
+    Collect {
+        /// The sweep's folder (holding plan.jsonl).
+        #[arg(long)]
+        out: PathBuf,
+    },
+}
+
+/// `trainer sweep`'s and `trainer sweep plan`'s options.
 #[derive(clap::Args)]
 struct SweepArgs {
     /// A task's dataset with distractors (repeat, one per task).
@@ -355,378 +363,102 @@ struct SweepArgs {
     random_weights: bool,
 }
 
-/// One LAM run of a sweep.
-struct SweepRun {
-    task: String,
-    dataset: PathBuf,
-    row: usize,
-    target: SweepTarget,
-}
-
-enum SweepTarget {
-    Combination(sweep::Combination),
-    /// LAPO, predicting the next frame.
-    Lapo,
-}
-
-fn preset_with(preset: Preset, overrides: &[String]) -> anyhow::Result<Config> {
-    let mut config = Config::preset(preset);
-    for assignment in overrides {
-        config.set(assignment)?;
-    }
-    Ok(config)
-}
-
-/// `trainer sweep`.
-fn run_sweep(args: &SweepArgs) -> anyhow::Result<()> {
-    let spec = sweep::GridSpec {
-        prompts: sweep::parse_prompts(&args.prompts)?,
-        layers: sweep::parse_list("layers", &args.layers)?,
-        sources: sweep::parse_list("sources", &args.sources)?,
-        reduces: sweep::parse_list("reduces", &args.reduces)?,
-    };
-    let vlm_config = preset_with(args.preset, &args.overrides)?;
-    let mut lapo_config = preset_with(Preset::LapoResnet, &args.overrides)?;
-    lapo_config.lam.target = FdmTarget::Next;
-    let device = args.device.resolve()?;
-    let client = Client::new(&args.servers, RetryPolicy::default())?;
-    let model = client.model()?;
-    let mut notes = vec![format!(
-        "Model `{}` (revision {}, {}), {} trajectories per task.",
-        model.name,
-        model.revision.as_deref().unwrap_or("none"),
-        model.model_type,
-        args.limit_trajectories
-    )];
-    if args.random_weights {
-        notes.push(format!(
-            "**The model `{}` has random weights: these numbers come from random weights and mean nothing.**",
-            model.name
-        ));
-    }
-    let grid = sweep::expand(&spec, model.promptable, model.can_generate);
-    notes.extend(grid.notes.iter().cloned());
-
-    // Tasks from the datasets' attributes; clean datasets matched to them.
-    let mut tasks: Vec<(String, PathBuf, Option<PathBuf>)> = Vec::new();
-    for path in &args.datasets {
-        let task = encode::dataset_task(path)?.to_string();
-        anyhow::ensure!(
-            tasks.iter().all(|t| t.0 != task),
-            "two --dataset files hold task {task}"
-        );
-        tasks.push((task, path.clone(), None));
-    }
-    for path in &args.clean_datasets {
-        let task = encode::dataset_task(path)?.to_string();
-        let Some(entry) = tasks.iter_mut().find(|t| t.0 == task) else {
-            anyhow::bail!(
-                "--clean-dataset {} is task {task}, which no --dataset has",
-                path.display()
-            );
-        };
-        anyhow::ensure!(
-            entry.2.is_none(),
-            "two --clean-dataset files hold task {task}"
-        );
-        entry.2 = Some(path.clone());
-    }
-    if args.clean_datasets.is_empty() {
-        notes.push(
-            "No --clean-dataset given: the LAPO reference without distractors is left out.".into(),
-        );
-    }
-
-    let mut rows: Vec<sweep::Row> = grid
-        .combinations
-        .iter()
-        .map(|c| sweep::Row {
-            kind: sweep::RowKind::Combination {
-                model: model.name.clone(),
-                combination: c.clone(),
+impl SweepArgs {
+    fn options(&self) -> anyhow::Result<sweep::PlanOptions> {
+        Ok(sweep::PlanOptions {
+            datasets: self.datasets.clone(),
+            clean_datasets: self.clean_datasets.clone(),
+            servers: self.servers.clone(),
+            out: self.out.clone(),
+            grid: sweep::GridSpec {
+                prompts: sweep::parse_prompts(&self.prompts)?,
+                layers: sweep::parse_list("layers", &self.layers)?,
+                sources: sweep::parse_list("sources", &self.sources)?,
+                reduces: sweep::parse_list("reduces", &self.reduces)?,
             },
-            probe: Default::default(),
+            limit_trajectories: self.limit_trajectories,
+            preset: self.preset,
+            overrides: self.overrides.clone(),
+            checkpoint_every: self.checkpoint_every,
+            batch_size: self.batch_size,
+            concurrency: self.concurrency,
+            random_weights: self.random_weights,
         })
-        .collect();
-    let lapo_row = rows.len();
-    rows.push(sweep::Row {
-        kind: sweep::RowKind::Reference { distractors: true },
-        probe: Default::default(),
-    });
-    let clean_row = (!args.clean_datasets.is_empty()).then(|| {
-        rows.push(sweep::Row {
-            kind: sweep::RowKind::Reference { distractors: false },
-            probe: Default::default(),
-        });
-        rows.len() - 1
-    });
-    let mut runs = Vec::new();
-    for (task, dataset, clean) in &tasks {
-        for (row, c) in grid.combinations.iter().enumerate() {
-            runs.push(SweepRun {
-                task: task.clone(),
-                dataset: dataset.clone(),
-                row,
-                target: SweepTarget::Combination(c.clone()),
-            });
-        }
-        runs.push(SweepRun {
-            task: task.clone(),
-            dataset: dataset.clone(),
-            row: lapo_row,
-            target: SweepTarget::Lapo,
-        });
-        if let (Some(clean), Some(row)) = (clean, clean_row) {
-            runs.push(SweepRun {
-                task: task.clone(),
-                dataset: clean.clone(),
-                row,
-                target: SweepTarget::Lapo,
-            });
-        }
     }
-    for note in &notes {
+}
+
+fn print_plan(plan: &sweep::SweepPlan) {
+    for note in &plan.header.notes {
         println!("{}", note.replace("**", ""));
     }
     tracing::info!(
-        model = %model.name,
-        combinations = grid.combinations.len(),
-        tasks = tasks.len(),
-        runs = runs.len(),
+        model = %plan.header.model,
+        tasks = plan.header.tasks.len(),
+        runs = plan.runs.len(),
         "sweep"
     );
+}
 
-    let bar = indicatif::ProgressBar::new(runs.len() as u64);
-    bar.set_style(
-        indicatif::ProgressStyle::with_template(
-            "sweep [{bar:30}] {pos}/{len} runs eta {eta} {msg}",
-        )
-        .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar())
-        .progress_chars("=> "),
+fn print_tally(tally: &sweep::RunTally) {
+    print!(
+        "{} runs: {} trained, {} skipped (finished before), {} encode passes",
+        tally.runs, tally.trained, tally.skipped, tally.encode_passes
     );
-    let (mut trained, mut skipped, mut encode_passes) = (0usize, 0usize, 0usize);
-    for run in &runs {
-        let row = &rows[run.row];
-        bar.set_message(format!("{} {}", run.task, row.label()));
-        let (name, config, key) = match &run.target {
-            SweepTarget::Combination(c) => {
-                let task = run.task.parse()?;
-                let single = encode_options(c.prompt.clone(), vec![c.representation()], args);
-                let plan = encode::plan(&client, &single, task)?;
-                let key = plan.key().to_string();
-                let dir = args.out.join("runs").join(&run.task).join(&key);
-                if !dir.join("lam_summary.json").exists() {
-                    // One pass stores every representation of this prompt and
-                    // source (all layers and reduces); later runs find theirs.
-                    let shared = encode_options(
-                        c.prompt.clone(),
-                        grid.combinations
-                            .iter()
-                            .filter(|o| o.prompt == c.prompt && o.source == c.source)
-                            .map(sweep::Combination::representation)
-                            .collect(),
-                        args,
-                    );
-                    let plan = encode::plan(&client, &shared, task)?;
-                    let summary = encode::encode(&run.dataset, &client, &plan, &shared)
-                        .with_context(|| format!("encoding {}", run.dataset.display()))?;
-                    if summary.trajectories_encoded > 0 {
-                        encode_passes += 1;
-                    }
-                    tracing::info!(keys = ?summary.keys, encoded = summary.trajectories_encoded, skipped = summary.trajectories_skipped, seconds = summary.seconds, "encoded");
-                }
-                let mut config = vlm_config.clone();
-                config.lam.target = FdmTarget::Embedding(key.clone());
-                (key.clone(), config, Some(key))
+}
+
+fn run_sweep(command: &SweepCommand) -> anyhow::Result<()> {
+    match &command.step {
+        None => {
+            let args = &command.all;
+            let options = args.options()?;
+            let device = args.device.resolve()?;
+            let plan = sweep::plan(&options)?;
+            print_plan(&plan);
+            let indices: Vec<usize> = (0..plan.runs.len()).collect();
+            let tally = sweep::run(&options.out, &indices, None, device)?;
+            sweep::collect(&options.out)?;
+            print_tally(&tally);
+            println!("; table in {}", options.out.join("sweep.md").display());
+            if args.random_weights {
+                println!("numbers come from random weights and mean nothing");
             }
-            SweepTarget::Lapo => {
-                let name = if Some(run.row) == clean_row {
-                    "lapo-clean"
-                } else {
-                    "lapo"
-                };
-                (name.to_string(), lapo_config.clone(), None)
-            }
-        };
-        let dir = args.out.join("runs").join(&run.task).join(&name);
-        let summary_path = dir.join("lam_summary.json");
-        let summary: lam::LamSummary = if summary_path.exists() {
-            skipped += 1;
-            serde_json::from_str(&std::fs::read_to_string(&summary_path)?)
-                .with_context(|| format!("reading {}", summary_path.display()))?
-        } else {
-            let run_dir = RunDir::open(&dir, &config, true, args.checkpoint_every, None)?;
-            let data = Trajectories::load(
-                &run.dataset,
-                Split::Unlabeled,
-                Some(args.limit_trajectories),
-                key.as_deref(),
-            )?;
-            let summary = lam::train(&config, Arc::new(data), &run_dir, device, &Quiet)
-                .with_context(|| format!("train-lam in {}", dir.display()))?;
-            trained += 1;
-            summary
-        };
-        tracing::info!(task = %run.task, run = %name, probe_mse = summary.final_probe_mse, "run done");
-        rows[run.row]
-            .probe
-            .insert(run.task.clone(), summary.final_probe_mse);
-        bar.inc(1);
-    }
-    bar.finish_and_clear();
-
-    sweep::rank(&mut rows);
-    let task_names: Vec<String> = tasks.iter().map(|t| t.0.clone()).collect();
-    std::fs::create_dir_all(&args.out)
-        .with_context(|| format!("creating {}", args.out.display()))?;
-    sweep::write_outputs(&args.out, &rows, &task_names, &notes)?;
-    println!(
-        "{} runs: {trained} trained, {skipped} skipped (finished before), {encode_passes} encode passes; table in {}",
-        runs.len(),
-        args.out.join("sweep.md").display()
-    );
-    if args.random_weights {
-        println!("numbers come from random weights and mean nothing");
-    }
-    Ok(())
-}
-
-/// The sweep's encode options for `representations` under one prompt.
-fn encode_options(
-    prompt: Option<promptlam_trainer::prompts::PromptSpec>,
-    representations: Vec<Representation>,
-    args: &SweepArgs,
-) -> EncodeOptions {
-    EncodeOptions {
-        prompt,
-        representations,
-        batch_size: args.batch_size,
-        concurrency: args.concurrency,
-        limit_trajectories: Some(args.limit_trajectories),
-    }
-}
-
-/// A run's resolved config, device and folder, shared by the stages.
-struct Stages<'a> {
-    args: &'a RunArgs,
-    config: Config,
-    device: tch::Device,
-    run: RunDir,
-}
-
-impl<'a> Stages<'a> {
-    fn open(args: &'a RunArgs) -> anyhow::Result<Self> {
-        Self::with_config(args, args.config.resolve()?)
-    }
-
-    fn with_config(args: &'a RunArgs, config: Config) -> anyhow::Result<Self> {
-        let device = args.device.resolve()?;
-        let run = RunDir::open(
-            &args.run_dir,
-            &config,
-            args.resume,
-            args.checkpoint_every,
-            args.max_steps,
-        )?;
-        Ok(Self {
-            args,
-            config,
-            device,
-            run,
-        })
-    }
-
-    fn load(&self, split: Split, limit: Option<usize>) -> anyhow::Result<Arc<Trajectories>> {
-        let embedding_key = match &self.config.lam.target {
-            FdmTarget::Embedding(key) if split == Split::Unlabeled => Some(key.as_str()),
-            _ => None,
-        };
-        let data = Trajectories::load(&self.args.dataset, split, limit, embedding_key)?;
-        tracing::info!(
-            split = split.name(),
-            trajectories = data.episodes.len(),
-            transitions = data.num_transitions(),
-            img_size = data.img_size,
-            device = ?self.device,
-            "loaded dataset"
-        );
-        Ok(Arc::new(data))
-    }
-
-    fn context(&self, stage: &str) -> String {
-        format!("{stage} in {}", self.args.run_dir.display())
-    }
-
-    fn lam(&self) -> anyhow::Result<()> {
-        let data = self.load(Split::Unlabeled, self.args.limit_trajectories)?;
-        let summary = lam::train(&self.config, data, &self.run, self.device, &Bar::new())
-            .with_context(|| self.context("train-lam"))?;
-        println!("{}", serde_json::to_string_pretty(&summary)?);
-        Ok(())
-    }
-
-    fn bc(&self) -> anyhow::Result<()> {
-        let data = self.load(Split::Unlabeled, self.args.limit_trajectories)?;
-        let summary = bc::train(&self.config, data, &self.run, self.device, &Bar::new())
-            .with_context(|| self.context("train-bc"))?;
-        println!("{}", serde_json::to_string_pretty(&summary)?);
-        Ok(())
-    }
-
-    fn decoders(&self) -> anyhow::Result<()> {
-        let counts = &self.config.decoder.num_labeled_trajectories;
-        let most = counts.iter().copied().max().unwrap_or(0);
-        let labeled = self.load(Split::Labeled, Some(most))?;
-        if labeled.episodes.len() < most {
-            anyhow::bail!(
-                "decoder.num_labeled_trajectories asks for {most} labelled trajectories but {} has {}; collect more with --labeled or lower the counts",
-                self.args.dataset.display(),
-                labeled.episodes.len()
+        }
+        Some(SweepStep::Plan(args)) => {
+            let plan = sweep::plan(&args.options()?)?;
+            print_plan(&plan);
+            println!(
+                "{} runs planned in {}; do them with `trainer sweep run --out {} --index 0..{}`",
+                plan.runs.len(),
+                args.out.join(sweep::plan::RUNS_FILE).display(),
+                args.out.display(),
+                plan.runs.len()
             );
         }
-        for &n in counts {
-            let summary = decoder::train(
-                &self.config,
-                labeled.clone(),
-                n,
-                &self.run,
-                self.device,
-                &Bar::new(),
-            )
-            .with_context(|| self.context("train-decoder"))?;
-            println!("{}", serde_json::to_string_pretty(&summary)?);
+        Some(SweepStep::Run {
+            out,
+            index,
+            servers,
+            device,
+        }) => {
+            let indices = sweep::run::parse_indices(index)?;
+            let servers = (!servers.is_empty()).then_some(servers.as_slice());
+            let tally = sweep::run(out, &indices, servers, device.resolve()?)?;
+            print_tally(&tally);
+            println!();
         }
-        Ok(())
-    }
-
-    fn eval(&self) -> anyhow::Result<()> {
-        let file = hdf5::File::open(&self.args.dataset)
-            .with_context(|| format!("opening {}", self.args.dataset.display()))?;
-        let info = promptlam_env::dataset::read_info(&self.args.dataset, &file)?;
-        let task: promptlam_env::Task = info.task.parse()?;
-        let distractors = if self.config.general.disable_distractors {
-            DistractorSpec::None
-        } else {
-            info.distractors.parse()?
-        };
-        let setup = eval::EvalSetup {
-            task,
-            img_size: info.img_size,
-            distractors,
-            max_steps: self.config.general.eval_max_steps,
-        };
-        let mut results = Vec::new();
-        for &n in &self.config.decoder.num_labeled_trajectories {
-            let result =
-                eval::evaluate(&self.config, &setup, n, &self.run, self.device, &Bar::new())
-                    .with_context(|| self.context("eval"))?;
-            tracing::info!(labeled = n, success_rate = result.success_rate, "evaluated");
-            results.push(result);
+        Some(SweepStep::Collect { out }) => {
+            let found = sweep::collect(out)?;
+            println!(
+                "{} of {} runs finished ({} diverged, {} missing); table in {}",
+                found.finished,
+                found.runs,
+                found.diverged,
+                found.missing,
+                out.join("sweep.md").display()
+            );
         }
-        self.run.write_json("eval.json", &results)?;
-        println!("{}", serde_json::to_string_pretty(&results)?);
-        Ok(())
     }
+    Ok(())
 }
 
 fn main() -> anyhow::Result<()> {
@@ -737,14 +469,19 @@ fn main() -> anyhow::Result<()> {
         .with_writer(std::io::stderr)
         .init();
     match Cli::parse().command {
-        Command::TrainLam { run } => Stages::open(&run)?.lam()?,
-        Command::TrainBc { run } => Stages::open(&run)?.bc()?,
-        Command::TrainDecoder { run } => Stages::open(&run)?.decoders()?,
-        Command::Eval { run } => Stages::open(&run)?.eval()?,
+        Command::TrainLam { run } => print_json(&run.stages()?.lam()?)?,
+        Command::TrainBc { run } => print_json(&run.stages()?.bc()?)?,
+        Command::TrainDecoder { run } => {
+            for summary in run.stages()?.decoders()? {
+                print_json(&summary)?;
+            }
+        }
+        Command::Eval { run } => print_json(&run.stages()?.eval()?)?,
         Command::Encode { dataset, encode } => {
-            let (client, plan) = encode.plan(&dataset)?;
-            let summary = encode.encode(&dataset, &client, &plan)?;
-            println!("{}", serde_json::to_string_pretty(&summary)?);
+            let setup = encode.setup();
+            let (client, plan) = setup.plan(&dataset)?;
+            let summary = setup.encode(&dataset, &client, &plan)?;
+            print_json(&summary)?;
             eprintln!(
                 "embeddings stored as `{key}`; train on them with --set lam.target=embedding:{key}",
                 key = summary.key
@@ -769,21 +506,17 @@ fn main() -> anyhow::Result<()> {
             if let Some(target) = target {
                 config.lam.target = target;
             }
-            if let FdmTarget::Embedding(key) = &config.lam.target {
-                config.lam.target = FdmTarget::Embedding(encode.prepare(&run.dataset, key)?);
-            }
-            let stages = Stages::with_config(&run, config)?;
-            stages.lam()?;
-            stages.bc()?;
-            stages.decoders()?;
-            stages.eval()?;
-            let results =
-                promptlam_trainer::report::collect_runs(std::slice::from_ref(&run.run_dir))?;
-            let out = run.run_dir.join("report");
-            promptlam_trainer::report::write_report(&results, &out)?;
+            encode.setup().resolve_target(&run.dataset, &mut config)?;
+            let stages = Stages::open(run.options()?, config, bar)?;
+            let out = stages.all(&mut |summary| {
+                println!(
+                    "{}",
+                    serde_json::to_string_pretty(&summary).unwrap_or_default()
+                )
+            })?;
             tracing::info!(out = %out.display(), "report written");
         }
-        Command::Sweep(args) => run_sweep(&args)?,
+        Command::Sweep(command) => run_sweep(&command)?,
         Command::Report { runs, out } => {
             let results = promptlam_trainer::report::collect_runs(&runs)?;
             let summary = promptlam_trainer::report::write_report(&results, &out)?;

@@ -24,7 +24,7 @@ use base64::Engine;
 use image::ImageEncoder;
 use promptlam_env::Task;
 use promptlam_env::dataset::{self, Split, write_text};
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 pub use client::{Client, ClientError, RetryPolicy, ServedModel};
 pub use key::KeySpec;
@@ -71,6 +71,16 @@ macro_rules! wire_enum {
                 match self { $(Self::$variant => $name),+ }
             }
         }
+        impl serde::Serialize for $ty {
+            fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+                s.serialize_str(self.as_str())
+            }
+        }
+        impl<'de> serde::Deserialize<'de> for $ty {
+            fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+                String::deserialize(d)?.parse().map_err(serde::de::Error::custom)
+            }
+        }
         impl std::str::FromStr for $ty {
             type Err = EncodeError;
             fn from_str(s: &str) -> Result<Self, Self::Err> {
@@ -88,7 +98,7 @@ wire_enum!(Source, "--source", Prompt => "prompt", Generated => "generated");
 wire_enum!(Reduce, "--reduce", Mean => "mean", Last => "last");
 
 /// One representation of a frame: which hidden state, positions, pooling.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 pub struct Representation {
     pub layer: i64,
     pub source: Source,

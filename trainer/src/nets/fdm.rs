@@ -23,7 +23,8 @@ use tch::Tensor;
 use tch::nn::{self, Module};
 
 use super::encoder::{ResNetSpec, ResNetTrunk, ResidualBlock, apply_all, residual_blocks};
-use super::{FrameSize, ImageShape, NetError, PAPER_CHANNELS, RGB, check_input, check_min, init};
+use super::{FrameSize, ImageShape, NetError, RGB, check_input, check_min, init};
+use crate::config::{Config, Preset};
 
 /// The pixel FDM's keys from the paper's LAPO-ResNet table.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
@@ -35,14 +36,21 @@ pub struct PixelFdmConfig {
     pub fdm_encoder_channels: Vec<i64>,
 }
 
+impl From<&Config> for PixelFdmConfig {
+    fn from(c: &Config) -> Self {
+        PixelFdmConfig {
+            latent_action_dim: c.lam.latent_action_dim,
+            fdm_encoder_scale: c.lam.fdm_encoder_scale,
+            fdm_encoder_num_res_blocks: c.lam.fdm_encoder_num_res_blocks,
+            fdm_encoder_channels: c.lam.fdm_encoder_channels.clone(),
+        }
+    }
+}
+
+/// The paper's LAPO-ResNet values, as `config.rs` defines them.
 impl Default for PixelFdmConfig {
     fn default() -> Self {
-        PixelFdmConfig {
-            latent_action_dim: 128,
-            fdm_encoder_scale: 1,
-            fdm_encoder_num_res_blocks: 1,
-            fdm_encoder_channels: PAPER_CHANNELS.to_vec(),
-        }
+        Self::from(&Config::preset(Preset::LapoResnet))
     }
 }
 
@@ -223,14 +231,21 @@ pub struct LatentFdmConfig {
     pub fdm_expand: i64,
 }
 
+impl From<&Config> for LatentFdmConfig {
+    fn from(c: &Config) -> Self {
+        LatentFdmConfig {
+            latent_action_dim: c.lam.latent_action_dim,
+            fdm_hidden_dim: c.lam.fdm_hidden_dim,
+            fdm_num_layers: c.lam.fdm_num_layers,
+            fdm_expand: c.lam.fdm_expand,
+        }
+    }
+}
+
+/// The paper's LAPO+VLM values, as `config.rs` defines them.
 impl Default for LatentFdmConfig {
     fn default() -> Self {
-        LatentFdmConfig {
-            latent_action_dim: 128,
-            fdm_hidden_dim: 1024,
-            fdm_num_layers: 4,
-            fdm_expand: 4,
-        }
+        Self::from(&Config::preset(Preset::LapoVlm))
     }
 }
 

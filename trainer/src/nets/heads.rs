@@ -14,7 +14,8 @@ use serde::{Deserialize, Serialize};
 use tch::{Tensor, nn};
 
 use super::encoder::{ResNetEncoder, ResNetSpec};
-use super::{FrameSize, NetError, PAPER_CHANNELS, check_input, check_min, init};
+use super::{FrameSize, NetError, check_input, check_min, init};
+use crate::config::Config;
 
 /// The actor's keys from the paper's "Latent behavior cloning" rows.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
@@ -27,15 +28,22 @@ pub struct ActorConfig {
     pub encoder_channels: Vec<i64>,
 }
 
+impl From<&Config> for ActorConfig {
+    fn from(c: &Config) -> Self {
+        ActorConfig {
+            frame_stack: c.general.frame_stack as i64,
+            latent_action_dim: c.lam.latent_action_dim,
+            encoder_scale: c.bc.encoder_scale,
+            encoder_num_res_blocks: c.bc.encoder_num_res_blocks,
+            encoder_channels: c.bc.encoder_channels.clone(),
+        }
+    }
+}
+
+/// The paper's values, as `config.rs` defines them.
 impl Default for ActorConfig {
     fn default() -> Self {
-        ActorConfig {
-            frame_stack: 4,
-            latent_action_dim: 128,
-            encoder_scale: 5,
-            encoder_num_res_blocks: 1,
-            encoder_channels: PAPER_CHANNELS.to_vec(),
-        }
+        Self::from(&Config::default())
     }
 }
 
@@ -86,12 +94,19 @@ pub struct ActionDecoderConfig {
     pub hidden_dim: i64,
 }
 
+impl From<&Config> for ActionDecoderConfig {
+    fn from(c: &Config) -> Self {
+        ActionDecoderConfig {
+            latent_action_dim: c.lam.latent_action_dim,
+            hidden_dim: c.decoder.hidden_dim,
+        }
+    }
+}
+
+/// The paper's values, as `config.rs` defines them.
 impl Default for ActionDecoderConfig {
     fn default() -> Self {
-        ActionDecoderConfig {
-            latent_action_dim: 128,
-            hidden_dim: 128,
-        }
+        Self::from(&Config::default())
     }
 }
 

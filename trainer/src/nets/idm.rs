@@ -12,7 +12,8 @@ use serde::{Deserialize, Serialize};
 use tch::{Tensor, nn};
 
 use super::encoder::{ResNetEncoder, ResNetSpec};
-use super::{FrameSize, NetError, PAPER_CHANNELS, RGB, check_input, check_min};
+use super::{FrameSize, NetError, RGB, check_input, check_min};
+use crate::config::Config;
 
 const NET: &str = "IDM";
 
@@ -27,15 +28,22 @@ pub struct IdmConfig {
     pub idm_encoder_channels: Vec<i64>,
 }
 
+impl From<&Config> for IdmConfig {
+    fn from(c: &Config) -> Self {
+        IdmConfig {
+            frame_stack: c.general.frame_stack as i64,
+            latent_action_dim: c.lam.latent_action_dim,
+            idm_encoder_scale: c.lam.idm_encoder_scale,
+            idm_encoder_num_res_blocks: c.lam.idm_encoder_num_res_blocks,
+            idm_encoder_channels: c.lam.idm_encoder_channels.clone(),
+        }
+    }
+}
+
+/// The paper's values, as `config.rs` defines them.
 impl Default for IdmConfig {
     fn default() -> Self {
-        IdmConfig {
-            frame_stack: 4,
-            latent_action_dim: 128,
-            idm_encoder_scale: 5,
-            idm_encoder_num_res_blocks: 1,
-            idm_encoder_channels: PAPER_CHANNELS.to_vec(),
-        }
+        Self::from(&Config::default())
     }
 }
 

@@ -39,9 +39,6 @@ pub use trans::{TransConfig, VitFdm, VitIdm};
 /// Colour channels of one frame.
 pub const RGB: i64 = 3;
 
-/// The paper's ResNet widths before scaling (all three tables).
-pub const PAPER_CHANNELS: [i64; 7] = [16, 16, 32, 32, 128, 128, 256];
-
 /// What went wrong building or running a net.
 #[derive(Debug, thiserror::Error)]
 pub enum NetError {

@@ -27,6 +27,7 @@ use tch::Tensor;
 use tch::nn::{self, Module};
 
 use super::{FrameSize, ImageShape, NetError, RGB, check_input, check_min, config_error, init};
+use crate::config::{Config, Preset};
 
 /// Hidden width of each block's MLP, as a multiple of the model width (ViT's).
 const MLP_RATIO: i64 = 4;
@@ -60,22 +61,30 @@ pub struct TransConfig {
     pub pre_norm: bool,
 }
 
+impl From<&Config> for TransConfig {
+    fn from(c: &Config) -> Self {
+        let lam = &c.lam;
+        TransConfig {
+            frame_stack: c.general.frame_stack as i64,
+            latent_action_dim: lam.latent_action_dim,
+            patch_size: lam.patch_size,
+            fdm_use_cross_attn: lam.fdm_use_cross_attn,
+            idm_hidden_dim: lam.idm_hidden_dim,
+            idm_num_layers: lam.idm_num_layers,
+            idm_num_heads: lam.idm_num_heads,
+            fdm_hidden_dim: lam.fdm_hidden_dim,
+            fdm_num_layers: lam.fdm_num_layers,
+            fdm_num_heads: lam.fdm_num_heads,
+            normalize_qk: lam.normalize_qk,
+            pre_norm: lam.pre_norm,
+        }
+    }
+}
+
+/// The paper's LAPO-Trans values, as `config.rs` defines them.
 impl Default for TransConfig {
     fn default() -> Self {
-        TransConfig {
-            frame_stack: 4,
-            latent_action_dim: 128,
-            patch_size: 32,
-            fdm_use_cross_attn: false,
-            idm_hidden_dim: 896,
-            idm_num_layers: 4,
-            idm_num_heads: 16,
-            fdm_hidden_dim: 256,
-            fdm_num_layers: 4,
-            fdm_num_heads: 8,
-            normalize_qk: false,
-            pre_norm: true,
-        }
+        Self::from(&Config::preset(Preset::LapoTrans))
     }
 }
 

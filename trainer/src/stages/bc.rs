@@ -7,27 +7,21 @@ use std::sync::Arc;
 use tch::{Device, nn};
 
 use super::lam::{BatchTensors, InverseModel};
-use super::{RunDir, StageProgress, StageState};
+use super::train_loop::{self, EpochBatches, Learner, Logged};
+use super::{RunDir, StageProgress};
 use crate::TrainerError;
 use crate::config::Config;
-use crate::data::{Prefetcher, Trajectories};
+use crate::data::Trajectories;
 use crate::nets::{ActorConfig, FrameSize, LatentActor};
-use crate::optim::{AdamW, learning_rate};
+use crate::optim::AdamW;
 
 pub const CHECKPOINT: &str = "bc";
 
 /// The actor of `config` for frames of `img_size`, under `p / "actor"`.
 pub fn actor(p: &nn::Path, config: &Config, img_size: usize) -> Result<LatentActor, TrainerError> {
-    let cfg = ActorConfig {
-        frame_stack: config.general.frame_stack as i64,
-        latent_action_dim: config.lam.latent_action_dim,
-        encoder_scale: config.bc.encoder_scale,
-        encoder_num_res_blocks: config.bc.encoder_num_res_blocks,
-        encoder_channels: config.bc.encoder_channels.clone(),
-    };
     Ok(LatentActor::new(
         &(p / "actor"),
-        &cfg,
+        &ActorConfig::from(config),
         FrameSize::square(img_size as i64),
     )?)
 }
@@ -49,7 +43,48 @@ pub fn frozen_idm(
 #[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
 pub struct BcSummary {
     pub steps: usize,
+    #[serde(with = "crate::run_folder::nan_as_null")]
     pub final_loss: f64,
+}
+
+/// The actor's part in the training loop.
+struct BcStage {
+    vs: nn::VarStore,
+    opt: AdamW,
+    actor: LatentActor,
+    idm: InverseModel,
+    batches: EpochBatches,
+    device: Device,
+}
+
+impl Learner for BcStage {
+    fn parts(&self) -> Vec<(&nn::VarStore, &AdamW)> {
+        vec![(&self.vs, &self.opt)]
+    }
+
+    fn parts_mut(&mut self) -> Vec<(&mut nn::VarStore, &mut AdamW)> {
+        vec![(&mut self.vs, &mut self.opt)]
+    }
+
+    fn begin(&mut self, step: usize) {
+        self.batches.begin(step);
+    }
+
+    fn step(&mut self, _: usize, lr: f64) -> Result<Option<Logged>, TrainerError> {
+        let Some(batch) = self.batches.next_batch() else {
+            return Ok(None);
+        };
+        let t = BatchTensors::new(&batch, self.device);
+        let target = tch::no_grad(|| self.idm.latent_actions(&t))?;
+        let loss = self
+            .actor
+            .forward(&t.stack)?
+            .mse_loss(&target, tch::Reduction::Mean);
+        self.opt.zero_grad();
+        loss.backward();
+        self.opt.step(lr);
+        Ok(Some(vec![("bc_loss", loss.double_value(&[]))]))
+    }
 }
 
 pub fn train(
@@ -62,60 +97,28 @@ pub fn train(
     let bc = &config.bc;
     tch::manual_seed(config.general.seed as i64 + 1);
     let (_idm_vs, idm) = frozen_idm(config, data.img_size, run, device)?;
-    let mut vs = nn::VarStore::new(device);
+    let vs = nn::VarStore::new(device);
     let actor = actor(&vs.root(), config, data.img_size)?;
-    let mut opt = AdamW::new(&vs, bc.weight_decay);
-    let per_epoch = (data.num_transitions() / bc.batch_size.max(1)).max(1);
-    let total = per_epoch * bc.num_epochs;
-    let warmup = per_epoch * bc.warmup_epochs;
-    let resumed = run.resume_step(CHECKPOINT, &mut [(&mut vs, &mut opt)])?;
-    let mut step = resumed.step;
-    let prefetch = Prefetcher::start(
+    let batches = EpochBatches::new(
         data.clone(),
         config.general.frame_stack,
         bc.batch_size,
         config.general.seed ^ 0xBC,
-        step / per_epoch,
         bc.num_epochs,
-        4,
     );
-    for _ in 0..step % per_epoch {
-        prefetch.next_batch();
-    }
-    progress.start("train-bc", total, step);
-    // A resumed run that is already done trains nothing and reports the
-    // loss its last step had.
-    let mut last_loss = resumed.state.last_loss();
-    while step < total && !run.should_stop(step) {
-        let Some(batch) = prefetch.next_batch() else {
-            break;
-        };
-        let t = BatchTensors::new(&batch, device);
-        let target = tch::no_grad(|| idm.latent_actions(&t))?;
-        let loss = actor
-            .forward(&t.stack)?
-            .mse_loss(&target, tch::Reduction::Mean);
-        opt.zero_grad();
-        loss.backward();
-        let lr = learning_rate(bc.learning_rate, step, warmup, total);
-        opt.step(lr);
-        step += 1;
-        last_loss = loss.double_value(&[]);
-        progress.step(step, last_loss, f64::NAN);
-        run.log_metrics(CHECKPOINT, step, &[("bc_loss", last_loss), ("lr", lr)])?;
-        if run.checkpoint_due(step) || step == total {
-            run.save_checkpoint(
-                CHECKPOINT,
-                step,
-                &[(&vs, &opt)],
-                &StageState::new(last_loss),
-            )?;
-        }
-    }
-    progress.finish();
+    let schedule = batches.schedule(CHECKPOINT, bc.warmup_epochs, bc.learning_rate);
+    let mut stage = BcStage {
+        opt: AdamW::new(&vs, bc.weight_decay),
+        vs,
+        actor,
+        idm,
+        batches,
+        device,
+    };
+    let finished = train_loop::train(&schedule, &mut stage, run, progress)?;
     let summary = BcSummary {
-        steps: step,
-        final_loss: last_loss,
+        steps: finished.steps,
+        final_loss: finished.last_loss,
     };
     run.write_json("bc_summary.json", &summary)?;
     Ok(summary)

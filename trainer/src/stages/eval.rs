@@ -112,8 +112,7 @@ pub fn evaluate(
         successes += usize::from(solved);
         progress.step(
             episode + 1,
-            successes as f64 / (episode + 1) as f64,
-            f64::NAN,
+            &[("success_rate", successes as f64 / (episode + 1) as f64)],
         );
     }
     progress.finish();

@@ -12,15 +12,16 @@ use std::sync::Arc;
 
 use tch::{Device, Kind, Tensor, nn};
 
-use super::{RunDir, StageProgress, StageState};
+use super::train_loop::{self, EpochBatches, Learner, Logged};
+use super::{RunDir, StageProgress};
 use crate::TrainerError;
 use crate::config::{Config, FdmTarget, LamArchitecture};
-use crate::data::{Batch, Prefetcher, Trajectories, frames_to_tensor};
+use crate::data::{Batch, Trajectories, frames_to_tensor};
 use crate::nets::{
     ActionProbe, FrameSize, Idm, IdmConfig, LatentFdm, LatentFdmConfig, PixelFdm, PixelFdmConfig,
     TransConfig, VitFdm, VitIdm,
 };
-use crate::optim::{AdamW, learning_rate};
+use crate::optim::AdamW;
 
 /// The IDM and FDM of one architecture and target.
 pub struct LatentActionModel {
@@ -38,25 +39,6 @@ enum Inverse {
     Vit(Box<VitIdm>),
 }
 
-/// The LAPO-Trans keys of `config`.
-fn trans_config(config: &Config) -> TransConfig {
-    let lam = &config.lam;
-    TransConfig {
-        frame_stack: config.general.frame_stack as i64,
-        latent_action_dim: lam.latent_action_dim,
-        patch_size: lam.patch_size,
-        fdm_use_cross_attn: lam.fdm_use_cross_attn,
-        idm_hidden_dim: lam.idm_hidden_dim,
-        idm_num_layers: lam.idm_num_layers,
-        idm_num_heads: lam.idm_num_heads,
-        fdm_hidden_dim: lam.fdm_hidden_dim,
-        fdm_num_layers: lam.fdm_num_layers,
-        fdm_num_heads: lam.fdm_num_heads,
-        normalize_qk: lam.normalize_qk,
-        pre_norm: lam.pre_norm,
-    }
-}
-
 impl InverseModel {
     /// Builds the IDM under `p / "idm"` (the same names as in the LAM's
     /// checkpoint, so its weights load into it).
@@ -66,18 +48,12 @@ impl InverseModel {
         Ok(Self(match lam.architecture {
             LamArchitecture::Resnet => Inverse::Resnet(Box::new(Idm::new(
                 &(p / "idm"),
-                &IdmConfig {
-                    frame_stack: config.general.frame_stack as i64,
-                    latent_action_dim: lam.latent_action_dim,
-                    idm_encoder_scale: lam.idm_encoder_scale,
-                    idm_encoder_num_res_blocks: lam.idm_encoder_num_res_blocks,
-                    idm_encoder_channels: lam.idm_encoder_channels.clone(),
-                },
+                &IdmConfig::from(config),
                 frame,
             )?)),
             LamArchitecture::Trans => Inverse::Vit(Box::new(VitIdm::new(
                 &(p / "idm"),
-                &trans_config(config),
+                &TransConfig::from(config),
                 frame,
             )?)),
         }))
@@ -109,7 +85,6 @@ impl LatentActionModel {
     ) -> Result<Self, TrainerError> {
         let lam = &config.lam;
         let frame = FrameSize::square(img_size as i64);
-        let trans = trans_config(config);
         let idm = InverseModel::new(p, config, img_size)?;
         let fdm = match (&lam.target, lam.architecture) {
             (FdmTarget::Embedding(key), _) => {
@@ -118,25 +93,16 @@ impl LatentActionModel {
                         "lam.target embedding:{key} needs embeddings in the dataset"
                     ))
                 })? as i64;
-                let cfg = LatentFdmConfig {
-                    latent_action_dim: lam.latent_action_dim,
-                    fdm_hidden_dim: lam.fdm_hidden_dim,
-                    fdm_num_layers: lam.fdm_num_layers,
-                    fdm_expand: lam.fdm_expand,
-                };
+                let cfg = LatentFdmConfig::from(config);
                 Forward::Latent(Box::new(LatentFdm::new(&(p / "fdm"), &cfg, dim, dim)?))
             }
             (_, LamArchitecture::Resnet) => {
-                let cfg = PixelFdmConfig {
-                    latent_action_dim: lam.latent_action_dim,
-                    fdm_encoder_scale: lam.fdm_encoder_scale,
-                    fdm_encoder_num_res_blocks: lam.fdm_encoder_num_res_blocks,
-                    fdm_encoder_channels: lam.fdm_encoder_channels.clone(),
-                };
+                let cfg = PixelFdmConfig::from(config);
                 Forward::Pixel(Box::new(PixelFdm::new(&(p / "fdm"), &cfg, frame, 1)?))
             }
             (_, LamArchitecture::Trans) => {
-                Forward::Vit(Box::new(VitFdm::new(&(p / "fdm"), &trans, frame, 1)?))
+                let cfg = TransConfig::from(config);
+                Forward::Vit(Box::new(VitFdm::new(&(p / "fdm"), &cfg, frame, 1)?))
             }
         };
         Ok(Self {
@@ -237,8 +203,11 @@ pub struct LamSummary {
     pub task: Option<String>,
     pub distractors_enabled: Option<bool>,
     pub steps: usize,
+    /// NaN (`null`) when training diverged.
+    #[serde(with = "crate::run_folder::nan_as_null")]
     pub final_fdm_loss: f64,
     /// The action probe's MSE over the whole dataset after training.
+    #[serde(with = "crate::run_folder::nan_as_null")]
     pub final_probe_mse: f64,
 }
 
@@ -346,6 +315,42 @@ impl LamLearner {
     }
 }
 
+/// The LAM's part in the training loop: its batches and its step.
+struct LamStage<'a> {
+    learner: &'a mut LamLearner,
+    batches: EpochBatches,
+    device: Device,
+}
+
+impl Learner for LamStage<'_> {
+    fn parts(&self) -> Vec<(&nn::VarStore, &AdamW)> {
+        let l = &*self.learner;
+        vec![(&l.vs, &l.opt), (&l.probe_vs, &l.probe_opt)]
+    }
+
+    fn parts_mut(&mut self) -> Vec<(&mut nn::VarStore, &mut AdamW)> {
+        let l = &mut *self.learner;
+        vec![(&mut l.vs, &mut l.opt), (&mut l.probe_vs, &mut l.probe_opt)]
+    }
+
+    fn begin(&mut self, step: usize) {
+        self.batches.begin(step);
+    }
+
+    fn step(&mut self, _: usize, lr: f64) -> Result<Option<Logged>, TrainerError> {
+        let Some(batch) = self.batches.next_batch() else {
+            return Ok(None);
+        };
+        let losses = self
+            .learner
+            .step(&BatchTensors::new(&batch, self.device), lr)?;
+        Ok(Some(vec![
+            ("fdm_loss", losses.fdm_loss),
+            ("probe_mse", losses.probe_mse),
+        ]))
+    }
+}
+
 /// Trains the LAM on the unlabelled split of `dataset`, into `run`.
 pub fn train(
     config: &Config,
@@ -362,62 +367,20 @@ pub fn train(
         data.embeddings.as_ref().map(|(d, _)| *d),
         device,
     )?;
-
-    let per_epoch = (data.num_transitions() / lam.batch_size.max(1)).max(1);
-    let total = per_epoch * lam.num_epochs;
-    let warmup = per_epoch * lam.warmup_epochs;
-    let l = &mut learner;
-    let resumed = run.resume_step(
-        CHECKPOINT,
-        &mut [(&mut l.vs, &mut l.opt), (&mut l.probe_vs, &mut l.probe_opt)],
-    )?;
-    let mut step = resumed.step;
-    let prefetch = Prefetcher::start(
+    let batches = EpochBatches::new(
         data.clone(),
         learner.frame_stack(),
         lam.batch_size,
         config.general.seed,
-        step / per_epoch,
         lam.num_epochs,
-        4,
     );
-    for _ in 0..step % per_epoch {
-        prefetch.next_batch();
-    }
-    progress.start("train-lam", total, step);
-    // A resumed run that is already done trains nothing and reports the
-    // loss its last step had.
-    let mut last_loss = resumed.state.last_loss();
-    while step < total && !run.should_stop(step) {
-        let Some(batch) = prefetch.next_batch() else {
-            break;
-        };
-        let t = BatchTensors::new(&batch, device);
-        let lr = learning_rate(lam.learning_rate, step, warmup, total);
-        let losses = learner.step(&t, lr)?;
-        step += 1;
-        last_loss = losses.fdm_loss;
-        progress.step(step, last_loss, losses.probe_mse);
-        run.log_metrics(
-            "lam",
-            step,
-            &[
-                ("fdm_loss", last_loss),
-                ("probe_mse", losses.probe_mse),
-                ("lr", lr),
-            ],
-        )?;
-        if run.checkpoint_due(step) || step == total {
-            let l = &learner;
-            run.save_checkpoint(
-                CHECKPOINT,
-                step,
-                &[(&l.vs, &l.opt), (&l.probe_vs, &l.probe_opt)],
-                &StageState::new(last_loss),
-            )?;
-        }
-    }
-    progress.finish();
+    let schedule = batches.schedule(CHECKPOINT, lam.warmup_epochs, lam.learning_rate);
+    let mut stage = LamStage {
+        learner: &mut learner,
+        batches,
+        device,
+    };
+    let finished = train_loop::train(&schedule, &mut stage, run, progress)?;
     let final_probe_mse = evaluate_probe(
         &learner.model,
         &learner.probe,
@@ -428,11 +391,11 @@ pub fn train(
     let summary = LamSummary {
         task: data.task.clone(),
         distractors_enabled: data.distractors_enabled,
-        steps: step,
-        final_fdm_loss: last_loss,
+        steps: finished.steps,
+        final_fdm_loss: finished.last_loss,
         final_probe_mse,
     };
-    run.write_json("lam_summary.json", &summary)?;
+    run.write_json(crate::run_folder::LAM_SUMMARY, &summary)?;
     Ok(summary)
 }
 

@@ -13,6 +13,7 @@ pub mod bc;
 pub mod decoder;
 pub mod eval;
 pub mod lam;
+pub mod train_loop;
 
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -24,11 +25,13 @@ use crate::TrainerError;
 use crate::config::Config;
 use crate::io::write_atomic;
 use crate::optim::AdamW;
+use crate::run_folder;
 
 /// Where a stage reports progress (a progress bar in the CLI).
 pub trait StageProgress {
     fn start(&self, stage: &str, total_steps: usize, done: usize);
-    fn step(&self, step: usize, loss: f64, probe_mse: f64);
+    /// `values`: what the stage logs for `step` (its loss first).
+    fn step(&self, step: usize, values: &[(&str, f64)]);
     fn finish(&self);
 }
 
@@ -37,7 +40,7 @@ pub struct Quiet;
 
 impl StageProgress for Quiet {
     fn start(&self, _: &str, _: usize, _: usize) {}
-    fn step(&self, _: usize, _: f64, _: f64) {}
+    fn step(&self, _: usize, _: &[(&str, f64)]) {}
     fn finish(&self) {}
 }
 
@@ -101,7 +104,7 @@ impl RunDir {
         max_steps: Option<usize>,
     ) -> Result<Self, TrainerError> {
         config.validate()?;
-        let config_path = root.join("config.toml");
+        let config_path = root.join(run_folder::CONFIG);
         if config_path.exists() {
             let saved = Config::load(&config_path)?;
             if &saved != config {
@@ -236,21 +239,22 @@ impl RunDir {
     /// line a kill left unparseable), atomically; the file is reopened on the
     /// next [`RunDir::log_metrics`].
     fn truncate_metrics(&self, stage: &str, step: usize) -> Result<(), TrainerError> {
-        let path = self.root.join("metrics.jsonl");
+        let path = self.root.join(run_folder::METRICS);
         let mut guard = self.metrics.lock().unwrap_or_else(|p| p.into_inner());
         let text = match std::fs::read_to_string(&path) {
             Ok(text) => text,
             Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(()),
             Err(e) => return Err(io_err(&path)(e)),
         };
-        let keep = |line: &str| match serde_json::from_str::<serde_json::Value>(line) {
-            Ok(v) => {
-                v["stage"].as_str() != Some(stage)
-                    || v["step"].as_u64().is_some_and(|s| s as usize <= step)
-            }
-            Err(_) => false,
-        };
-        let kept: Vec<&str> = text.lines().filter(|l| keep(l)).collect();
+        let kept: Vec<&str> = run_folder::parse_metrics(&text)
+            .into_iter()
+            .filter(|p| {
+                p.line
+                    .as_ref()
+                    .is_ok_and(|l| l.stage != stage || l.step as usize <= step)
+            })
+            .map(|p| p.text)
+            .collect();
         if kept.len() == text.lines().count() && (text.is_empty() || text.ends_with('\n')) {
             return Ok(());
         }
@@ -290,7 +294,7 @@ impl RunDir {
         step: usize,
         values: &[(&str, f64)],
     ) -> Result<(), TrainerError> {
-        let path = self.root.join("metrics.jsonl");
+        let path = self.root.join(run_folder::METRICS);
         let mut line = serde_json::json!({ "stage": stage, "step": step });
         for (k, v) in values {
             line[*k] = serde_json::json!(v);

@@ -6,7 +6,19 @@
 //! distractors as references (the paper's Fig. 5 and Fig. 11).
 //!
 //! This module holds what needs no server or GPU: the grid, the table rows,
-//! ranking, and the CSV/Markdown text. The binary runs the stages.
+//! ranking, and the CSV/Markdown text. A sweep runs in three steps that a
+//! cluster scheduler can spread: [`plan`] writes every run as one line of
+//! JSON, [`run`] does runs by index (idempotently; any number of processes
+//! at once), [`collect`] builds the table and plots from the run folders.
+//! `trainer sweep` is the three in a row.
+
+pub mod collect;
+pub mod plan;
+pub mod run;
+
+pub use collect::{Collected, collect};
+pub use plan::{PlanOptions, PlannedRun, SweepPlan, plan};
+pub use run::{RunTally, run};
 
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
@@ -29,6 +41,34 @@ pub enum SweepError {
     Report(#[from] crate::report::ReportError),
     #[error(transparent)]
     Write(#[from] crate::TrainerError),
+    /// Boxed: the pipeline's errors hold every stage's.
+    #[error(transparent)]
+    Pipeline(Box<crate::pipeline::PipelineError>),
+    #[error(transparent)]
+    Encode(#[from] crate::encode::EncodeError),
+    #[error(transparent)]
+    Env(#[from] promptlam_env::EnvError),
+    #[error(transparent)]
+    Folder(#[from] crate::run_folder::FolderError),
+    #[error("{}: {source}", .path.display())]
+    Io {
+        path: std::path::PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("{}:{line}: {source}", .path.display())]
+    Json {
+        path: std::path::PathBuf,
+        line: usize,
+        #[source]
+        source: serde_json::Error,
+    },
+}
+
+impl From<crate::pipeline::PipelineError> for SweepError {
+    fn from(e: crate::pipeline::PipelineError) -> Self {
+        Self::Pipeline(Box::new(e))
+    }
 }
 
 /// The values to sweep, as given on the command line.
@@ -84,7 +124,7 @@ where
 }
 
 /// One point of the grid: what the encode stage is asked for.
-#[derive(Debug, Clone, PartialEq, Eq)]
+#[derive(Debug, Clone, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 pub struct Combination {
     /// None for image encoders, which take no prompt.
     pub prompt: Option<PromptSpec>,
@@ -169,7 +209,7 @@ pub fn expand(spec: &GridSpec, promptable: bool, can_generate: bool) -> Grid {
 }
 
 /// What a row stands for: a grid combination of the model, or a reference.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub enum RowKind {
     Combination {
         model: String,
@@ -184,7 +224,8 @@ pub enum RowKind {
 #[derive(Debug, Clone, PartialEq)]
 pub struct Row {
     pub kind: RowKind,
-    /// task -> final probe MSE (tasks without a finished run are absent).
+    /// task -> final probe MSE (tasks without a finished run are absent;
+    /// NaN for a run that diverged).
     pub probe: BTreeMap<String, f64>,
 }
 
@@ -319,7 +360,11 @@ pub fn markdown(rows: &[Row], tasks: &[String], notes: &[String]) -> String {
     out.push_str(" mean | IQM |\n|---:|---|---|---:|---|---|---|");
     out.push_str(&"---:|".repeat(tasks.len() + 2));
     out.push('\n');
-    let opt = |v: Option<f64>| v.map_or_else(|| "—".to_string(), num);
+    let opt = |v: Option<f64>| match v {
+        None => "—".to_string(),
+        Some(v) if v.is_finite() => num(v),
+        Some(_) => "diverged".to_string(),
+    };
     for (i, row) in rows.iter().enumerate() {
         let bold = |t: String| {
             if row.is_reference() && !t.is_empty() && t != "—" {
@@ -364,7 +409,8 @@ pub fn write_outputs(
     let mut groups: Vec<Group> = Vec::new();
     for row in rows {
         let label = row.group();
-        let values = row.probe.values().copied();
+        // Diverged runs have no point to draw; the table shows them.
+        let values = row.probe.values().copied().filter(|v| v.is_finite());
         match groups.iter_mut().find(|g| g.label == label) {
             Some(g) => g.values.extend(values),
             None => groups.push(Group {
@@ -391,7 +437,7 @@ pub fn write_outputs(
         rows.iter()
             .filter(|r| r.is_reference() == reference)
             .filter_map(|r| {
-                r.mean().map(|value| Ranked {
+                r.mean().filter(|m| m.is_finite()).map(|value| Ranked {
                     label: r.label(),
                     colour: colour_of(r),
                     value,

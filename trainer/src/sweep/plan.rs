@@ -1,0 +1,401 @@
+//! `trainer sweep plan`: every run of a sweep written down before any runs,
+//! so that runs can be done in any order, by any number of processes or
+//! cluster jobs. `OUT/plan.jsonl` holds one [`PlannedRun`] per line (line N
+//! is index N); `OUT/plan.json` holds what the table needs besides the runs
+//! (the model, the notes, the tasks and rows, in order).
+
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use super::{Combination, GridSpec, RowKind, SweepError, expand};
+use crate::config::{Config, FdmTarget, Preset};
+use crate::encode::{self, Client, EncodeOptions, Representation, RetryPolicy};
+use crate::io::write_atomic;
+use crate::prompts::PromptSpec;
+
+/// The runs, one JSON object a line.
+pub const RUNS_FILE: &str = "plan.jsonl";
+/// The rest of the plan.
+pub const PLAN_FILE: &str = "plan.json";
+
+/// `trainer sweep plan`'s options.
+#[derive(Debug, Clone)]
+pub struct PlanOptions {
+    /// A task's dataset with distractors, one per task.
+    pub datasets: Vec<PathBuf>,
+    /// The same tasks collected without distractors (matched by task).
+    pub clean_datasets: Vec<PathBuf>,
+    pub servers: Vec<String>,
+    /// Folder for the plan, `runs/<task>/<name>/`, the table and plots.
+    pub out: PathBuf,
+    pub grid: GridSpec,
+    pub limit_trajectories: usize,
+    /// Config of the LAPO+VLM runs; the LAPO references take lapo-resnet
+    /// with the same overrides.
+    pub preset: Preset,
+    pub overrides: Vec<String>,
+    pub checkpoint_every: usize,
+    /// Frames per encode request and requests in flight.
+    pub batch_size: usize,
+    pub concurrency: usize,
+    /// The served model has random weights: the table says so.
+    pub random_weights: bool,
+}
+
+/// Embeddings a run needs, and the one pass that stores them: every
+/// representation of the run's prompt and source (all layers and reduces),
+/// so the other runs of that pass find theirs.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PlannedEncode {
+    /// The key the run trains on.
+    pub key: String,
+    pub prompt: Option<PromptSpec>,
+    pub representations: Vec<Representation>,
+    pub batch_size: usize,
+    pub concurrency: usize,
+}
+
+impl PlannedEncode {
+    pub fn options(&self, limit_trajectories: usize) -> EncodeOptions {
+        EncodeOptions {
+            prompt: self.prompt.clone(),
+            representations: self.representations.clone(),
+            batch_size: self.batch_size,
+            concurrency: self.concurrency,
+            limit_trajectories: Some(limit_trajectories),
+        }
+    }
+}
+
+/// One run of a sweep: what to encode, what to train, where.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PlannedRun {
+    pub index: usize,
+    pub task: String,
+    pub dataset: PathBuf,
+    /// Its row in [`SweepPlan::rows`].
+    pub row: usize,
+    /// The run folder, relative to the sweep's folder.
+    pub run_dir: PathBuf,
+    /// `None` for the LAPO references.
+    pub encode: Option<PlannedEncode>,
+    /// The LAM's config, target included.
+    pub config: Config,
+    pub limit_trajectories: usize,
+    pub checkpoint_every: usize,
+}
+
+/// `plan.json`: all of a plan but its runs.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PlanHeader {
+    pub model: String,
+    /// Paragraphs above the table.
+    pub notes: Vec<String>,
+    /// The table's task columns, in order.
+    pub tasks: Vec<String>,
+    pub rows: Vec<RowKind>,
+    /// Where `sweep run` encodes (unless given others).
+    pub servers: Vec<String>,
+    pub random_weights: bool,
+    pub runs: usize,
+}
+
+/// A whole plan.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SweepPlan {
+    pub header: PlanHeader,
+    pub runs: Vec<PlannedRun>,
+}
+
+fn preset_with(preset: Preset, overrides: &[String]) -> Result<Config, SweepError> {
+    let mut config = Config::preset(preset);
+    for assignment in overrides {
+        config.set(assignment)?;
+    }
+    Ok(config)
+}
+
+/// (task, dataset, clean dataset) from the datasets' attributes.
+type TaskData = (String, PathBuf, Option<PathBuf>);
+
+fn match_tasks(options: &PlanOptions) -> Result<Vec<TaskData>, SweepError> {
+    let mut tasks: Vec<TaskData> = Vec::new();
+    for path in &options.datasets {
+        let task = encode::dataset_task(path)?.to_string();
+        if tasks.iter().any(|t| t.0 == task) {
+            return Err(SweepError::Options(format!(
+                "two --dataset files hold task {task}"
+            )));
+        }
+        tasks.push((task, path.clone(), None));
+    }
+    for path in &options.clean_datasets {
+        let task = encode::dataset_task(path)?.to_string();
+        let Some(entry) = tasks.iter_mut().find(|t| t.0 == task) else {
+            return Err(SweepError::Options(format!(
+                "--clean-dataset {} is task {task}, which no --dataset has",
+                path.display()
+            )));
+        };
+        if entry.2.is_some() {
+            return Err(SweepError::Options(format!(
+                "two --clean-dataset files hold task {task}"
+            )));
+        }
+        entry.2 = Some(path.clone());
+    }
+    Ok(tasks)
+}
+
+/// Expands the grid for the served model and writes the plan into
+/// `options.out` (replacing an earlier plan; run folders are kept, so
+/// finished runs stay finished).
+pub fn plan(options: &PlanOptions) -> Result<SweepPlan, SweepError> {
+    let vlm_config = preset_with(options.preset, &options.overrides)?;
+    let mut lapo_config = preset_with(Preset::LapoResnet, &options.overrides)?;
+    lapo_config.lam.target = FdmTarget::Next;
+    let client = Client::new(&options.servers, RetryPolicy::default())
+        .map_err(crate::encode::EncodeError::from)?;
+    let model = client.model().map_err(crate::encode::EncodeError::from)?;
+    let mut notes = vec![format!(
+        "Model `{}` (revision {}, {}), {} trajectories per task.",
+        model.name,
+        model.revision.as_deref().unwrap_or("none"),
+        model.model_type,
+        options.limit_trajectories
+    )];
+    if options.random_weights {
+        notes.push(format!(
+            "**The model `{}` has random weights: these numbers come from random weights and mean nothing.**",
+            model.name
+        ));
+    }
+    let grid = expand(&options.grid, model.promptable, model.can_generate);
+    notes.extend(grid.notes.iter().cloned());
+    let tasks = match_tasks(options)?;
+    if options.clean_datasets.is_empty() {
+        notes.push(
+            "No --clean-dataset given: the LAPO reference without distractors is left out.".into(),
+        );
+    }
+
+    let mut rows: Vec<RowKind> = grid
+        .combinations
+        .iter()
+        .map(|c| RowKind::Combination {
+            model: model.name.clone(),
+            combination: c.clone(),
+        })
+        .collect();
+    let lapo_row = rows.len();
+    rows.push(RowKind::Reference { distractors: true });
+    let clean_row = (!options.clean_datasets.is_empty()).then(|| {
+        rows.push(RowKind::Reference { distractors: false });
+        rows.len() - 1
+    });
+
+    let mut runs = Vec::new();
+    let mut add = |task: &str, dataset: &Path, row, name: &str, encode, config: Config| {
+        runs.push(PlannedRun {
+            index: runs.len(),
+            task: task.to_string(),
+            dataset: dataset.to_path_buf(),
+            row,
+            run_dir: Path::new("runs").join(task).join(name),
+            encode,
+            config,
+            limit_trajectories: options.limit_trajectories,
+            checkpoint_every: options.checkpoint_every,
+        });
+    };
+    for (task, dataset, clean) in &tasks {
+        let task_id = task.parse()?;
+        for (row, c) in grid.combinations.iter().enumerate() {
+            let single = EncodeOptions {
+                prompt: c.prompt.clone(),
+                representations: vec![c.representation()],
+                batch_size: options.batch_size,
+                concurrency: options.concurrency,
+                limit_trajectories: Some(options.limit_trajectories),
+            };
+            let key = encode::plan(&client, &single, task_id)?.key().to_string();
+            let encode = PlannedEncode {
+                key: key.clone(),
+                prompt: c.prompt.clone(),
+                representations: shared_pass(&grid.combinations, c),
+                batch_size: options.batch_size,
+                concurrency: options.concurrency,
+            };
+            let mut config = vlm_config.clone();
+            config.lam.target = FdmTarget::Embedding(key.clone());
+            add(task, dataset, row, &key, Some(encode), config);
+        }
+        add(task, dataset, lapo_row, "lapo", None, lapo_config.clone());
+        if let (Some(clean), Some(row)) = (clean, clean_row) {
+            add(task, clean, row, "lapo-clean", None, lapo_config.clone());
+        }
+    }
+    let plan = SweepPlan {
+        header: PlanHeader {
+            model: model.name.clone(),
+            notes,
+            tasks: tasks.into_iter().map(|t| t.0).collect(),
+            rows,
+            servers: options.servers.clone(),
+            random_weights: options.random_weights,
+            runs: runs.len(),
+        },
+        runs,
+    };
+    write(&options.out, &plan)?;
+    Ok(plan)
+}
+
+/// The representations one encode pass stores for `c`: those of every
+/// combination with its prompt and source.
+fn shared_pass(combinations: &[Combination], c: &Combination) -> Vec<Representation> {
+    combinations
+        .iter()
+        .filter(|o| o.prompt == c.prompt && o.source == c.source)
+        .map(Combination::representation)
+        .collect()
+}
+
+fn json_err(path: &Path, line: usize) -> impl Fn(serde_json::Error) -> SweepError + '_ {
+    move |source| SweepError::Json {
+        path: path.to_path_buf(),
+        line,
+        source,
+    }
+}
+
+/// Writes `plan` into `out`, each file atomically.
+pub fn write(out: &Path, plan: &SweepPlan) -> Result<(), SweepError> {
+    let mut lines = String::new();
+    for run in &plan.runs {
+        lines.push_str(&serde_json::to_string(run).map_err(json_err(out, run.index + 1))?);
+        lines.push('\n');
+    }
+    write_atomic(&out.join(RUNS_FILE), lines.as_bytes())?;
+    let header = serde_json::to_vec_pretty(&plan.header).map_err(json_err(out, 0))?;
+    write_atomic(&out.join(PLAN_FILE), &header)?;
+    Ok(())
+}
+
+/// Reads the plan in `out`.
+pub fn read(out: &Path) -> Result<SweepPlan, SweepError> {
+    let read = |name: &str| {
+        let path = out.join(name);
+        std::fs::read_to_string(&path).map_err(|source| SweepError::Io { path, source })
+    };
+    let header_path = out.join(PLAN_FILE);
+    let header: PlanHeader =
+        serde_json::from_str(&read(PLAN_FILE)?).map_err(json_err(&header_path, 1))?;
+    let runs_path = out.join(RUNS_FILE);
+    let runs = read(RUNS_FILE)?
+        .lines()
+        .enumerate()
+        .map(|(i, line)| {
+            let run: PlannedRun =
+                serde_json::from_str(line).map_err(json_err(&runs_path, i + 1))?;
+            if run.index != i || run.row >= header.rows.len() {
+                return Err(SweepError::Options(format!(
+                    "{}:{}: run {} of row {} does not belong at this line of a plan with {} rows",
+                    runs_path.display(),
+                    i + 1,
+                    run.index,
+                    run.row,
+                    header.rows.len()
+                )));
+            }
+            Ok(run)
+        })
+        .collect::<Result<Vec<_>, _>>()?;
+    if runs.len() != header.runs {
+        return Err(SweepError::Options(format!(
+            "{} has {} runs but {} says {}: was the plan cut off?",
+            runs_path.display(),
+            runs.len(),
+            header_path.display(),
+            header.runs
+        )));
+    }
+    Ok(SweepPlan { header, runs })
+}
+
+#[cfg(test)]
+pub(crate) mod tests {
+    use super::*;
+    use crate::encode::{Reduce, Source};
+
+    /// A plan of two rows (one combination, LAPO) on two tasks, as
+    /// `plan` would write it for `out`.
+    pub(crate) fn two_task_plan() -> SweepPlan {
+        let combination = Combination {
+            prompt: None,
+            layer: -2,
+            source: Source::Prompt,
+            reduce: Reduce::Mean,
+        };
+        let mut runs = Vec::new();
+        for task in ["reach", "push"] {
+            for (row, name) in [(0, "key"), (1, "lapo")] {
+                runs.push(PlannedRun {
+                    index: runs.len(),
+                    task: task.into(),
+                    dataset: PathBuf::from(format!("{task}.h5")),
+                    row,
+                    run_dir: Path::new("runs").join(task).join(name),
+                    encode: (row == 0).then(|| PlannedEncode {
+                        key: "key".into(),
+                        prompt: None,
+                        representations: vec![combination.representation()],
+                        batch_size: 8,
+                        concurrency: 2,
+                    }),
+                    config: Config::preset(Preset::LapoResnet),
+                    limit_trajectories: 2,
+                    checkpoint_every: 500,
+                });
+            }
+        }
+        SweepPlan {
+            header: PlanHeader {
+                model: "m".into(),
+                notes: vec!["a note".into()],
+                tasks: vec!["reach".into(), "push".into()],
+                rows: vec![
+                    RowKind::Combination {
+                        model: "m".into(),
+                        combination,
+                    },
+                    RowKind::Reference { distractors: true },
+                ],
+                servers: vec!["http://127.0.0.1:1".into()],
+                random_weights: false,
+                runs: runs.len(),
+            },
+            runs,
+        }
+    }
+
+    #[test]
+    fn a_plan_reads_back_as_written_and_a_cut_plan_is_refused() {
+        let out = std::env::temp_dir().join(format!("sweep-plan-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&out);
+        let plan = two_task_plan();
+        write(&out, &plan).unwrap();
+        assert_eq!(read(&out).unwrap(), plan);
+        let text = std::fs::read_to_string(out.join(RUNS_FILE)).unwrap();
+        assert_eq!(text.lines().count(), 4);
+        let first: serde_json::Value = serde_json::from_str(text.lines().next().unwrap()).unwrap();
+        assert_eq!(first["run_dir"], "runs/reach/key");
+        assert_eq!(first["encode"]["representations"][0]["source"], "prompt");
+        let cut: String = text.lines().take(3).map(|l| format!("{l}\n")).collect();
+        std::fs::write(out.join(RUNS_FILE), cut).unwrap();
+        let err = read(&out).unwrap_err().to_string();
+        assert!(err.contains("3 runs") && err.contains("says 4"), "{err}");
+        std::fs::remove_dir_all(&out).unwrap();
+    }
+}
