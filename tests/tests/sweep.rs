@@ -1,7 +1,8 @@
 //! `trainer sweep` end to end with the real binaries: embed-server on the
 //! tiny random-weight DINOv2 (an image encoder, so the grid collapses to
 //! layer × reduce), two tiny tasks with and without distractors, the ranked
-//! table and both plots, and a second invocation that skips every run.
+//! table and both plots, a second invocation that skips every run, and the
+//! same sweep as `plan`, two `run` processes and `collect`.
 
 use std::path::Path;
 use std::process::Command;
@@ -53,11 +54,14 @@ fn sweep_ranks_the_grid_with_references_and_resumes() {
         data.extend([("--dataset", noisy), ("--clean-dataset", clean)]);
     }
     let out = dir.join("sweep");
-    let sweep = || {
+    // `trainer sweep` or `trainer sweep plan` (`step`) into `out`.
+    let sweep_into = |step: &[&str], out: &Path| {
         let mut cmd = Command::new(bin_path("trainer"));
-        cmd.args(["sweep", "--device", "cpu", "--server", &server.base_url])
+        cmd.arg("sweep")
+            .args(step)
+            .args(["--device", "cpu", "--server", &server.base_url])
             .args(["--random-weights", "--limit-trajectories", "2", "--out"])
-            .arg(&out);
+            .arg(out);
         for (flag, path) in &data {
             cmd.arg(flag).arg(path);
         }
@@ -75,6 +79,7 @@ fn sweep_ranks_the_grid_with_references_and_resumes() {
         }
         run(&mut cmd)
     };
+    let sweep = || sweep_into(&[], &out);
     let first = sweep();
     assert!(
         first.contains("numbers come from random weights and mean nothing"),
@@ -143,6 +148,60 @@ fn sweep_ranks_the_grid_with_references_and_resumes() {
     );
     assert!(started.elapsed().as_secs() < 30, "{:?}", started.elapsed());
     assert_eq!(std::fs::read_to_string(out.join("sweep.csv")).unwrap(), csv);
+
+    // The same sweep planned, run by two processes at once with interleaved
+    // indices, then collected, gives the same table (the datasets hold the
+    // embeddings already, so both train on the same vectors).
+    let spread = dir.join("spread");
+    let planned = sweep_into(&["plan"], &spread);
+    assert!(planned.contains("12 runs planned"), "{planned}");
+    let plan = std::fs::read_to_string(spread.join("plan.jsonl")).unwrap();
+    assert_eq!(plan.lines().count(), 12, "{plan}");
+    let workers: Vec<_> = ["0,2,4,6,8,10", "1,3,5,7,9,11"]
+        .iter()
+        .map(|indices| {
+            Command::new(bin_path("trainer"))
+                .args([
+                    "sweep", "run", "--device", "cpu", "--index", indices, "--out",
+                ])
+                .arg(&spread)
+                .stdout(std::process::Stdio::piped())
+                .stderr(std::process::Stdio::piped())
+                .spawn()
+                .expect("start")
+        })
+        .collect();
+    for worker in workers {
+        let done = worker.wait_with_output().unwrap();
+        let stdout = String::from_utf8_lossy(&done.stdout);
+        assert!(
+            done.status.success() && stdout.contains("6 runs: 6 trained, 0 skipped"),
+            "{stdout}\n{}",
+            String::from_utf8_lossy(&done.stderr)
+        );
+    }
+    let collected = run(Command::new(bin_path("trainer"))
+        .args(["sweep", "collect", "--out"])
+        .arg(&spread));
+    assert!(
+        collected.contains("12 of 12 runs finished (0 diverged, 0 missing)"),
+        "{collected}"
+    );
+    assert_eq!(
+        std::fs::read_to_string(spread.join("sweep.csv")).unwrap(),
+        csv
+    );
+    assert_eq!(
+        std::fs::read_to_string(spread.join("sweep.md")).unwrap(),
+        md
+    );
+    // Run again, an index is done: nothing is trained.
+    let again = run(Command::new(bin_path("trainer"))
+        .args([
+            "sweep", "run", "--device", "cpu", "--index", "0..3", "--out",
+        ])
+        .arg(&spread));
+    assert!(again.contains("3 runs: 0 trained, 3 skipped"), "{again}");
     drop(server);
     std::fs::remove_dir_all(&dir).unwrap();
 }

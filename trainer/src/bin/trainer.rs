@@ -274,8 +274,9 @@ enum Command {
 struct SweepCommand {
     #[command(subcommand)]
     step: Option<SweepStep>,
+    /// The one-command sweep's options (absent with a step).
     #[command(flatten)]
-    all: SweepArgs,
+    all: Option<SweepArgs>,
 }
 
 #[derive(Subcommand)]
@@ -409,7 +410,9 @@ fn print_tally(tally: &sweep::RunTally) {
 fn run_sweep(command: &SweepCommand) -> anyhow::Result<()> {
     match &command.step {
         None => {
-            let args = &command.all;
+            let Some(args) = &command.all else {
+                anyhow::bail!("give the sweep's options, or a step: plan, run or collect");
+            };
             let options = args.options()?;
             let device = args.device.resolve()?;
             let plan = sweep::plan(&options)?;
