@@ -37,21 +37,36 @@ pub fn bin_path(name: &str) -> PathBuf {
 }
 
 /// Tiny random-weight models made by `tests/parity/make_tiny_models.py` with
-/// transformers (clip/, clip_vision/, siglip/, siglip_vision/, dinov2/, ...),
-/// built once per version of the script and shared by the test binaries:
-/// made in a temporary folder, then renamed into place.
+/// transformers (clip/, clip_vision/, siglip/, siglip_vision/, dinov2/, ...).
 pub fn tiny_models() -> PathBuf {
-    let script = workspace_root().join("tests/parity/make_tiny_models.py");
-    let source = std::fs::read(&script).expect("read make_tiny_models.py");
+    made_by_script("make_tiny_models.py", "dinov2/config.json")
+}
+
+/// The tiny Qwen-VL checkpoints, LoRA adapter and reference outputs made by
+/// `tests/parity/make_qwen_vl.py` (qwen2_vl/, qwen2_5_vl/, lora/, refs/, ...).
+pub fn qwen_vl_models() -> PathBuf {
+    made_by_script("make_qwen_vl.py", "refs/cases.json")
+}
+
+/// The output folder of `tests/parity/SCRIPT`, built once per version of the
+/// script and shared by the test binaries: made in a temporary folder, then
+/// renamed into place once `marker` exists in it.
+fn made_by_script(script: &str, marker: &str) -> PathBuf {
+    let script = workspace_root().join("tests/parity").join(script);
+    let source = std::fs::read(&script).expect("read the parity script");
     let hash = source.iter().fold(0xcbf29ce484222325u64, |h, b| {
         (h ^ *b as u64).wrapping_mul(0x100000001b3)
     });
-    let dir = std::env::temp_dir().join(format!("promptlam-tiny-models-{hash:016x}"));
-    if dir.join("dinov2/config.json").exists() {
+    let stem = script
+        .file_stem()
+        .map(|s| s.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    let dir = std::env::temp_dir().join(format!("promptlam-{stem}-{hash:016x}"));
+    if dir.join(marker).exists() {
         return dir;
     }
     let staging = std::env::temp_dir().join(format!(
-        "promptlam-tiny-models-{hash:016x}.{}.{:?}",
+        "promptlam-{stem}-{hash:016x}.{}.{:?}",
         std::process::id(),
         std::thread::current().id()
     ));
@@ -71,8 +86,8 @@ pub fn tiny_models() -> PathBuf {
         let _ = std::fs::remove_dir_all(&staging);
     }
     assert!(
-        dir.join("dinov2/config.json").exists(),
-        "no models in {}",
+        dir.join(marker).exists(),
+        "no {marker} in {}",
         dir.display()
     );
     dir

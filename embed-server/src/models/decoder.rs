@@ -194,6 +194,16 @@ pub(crate) struct KvCache {
 }
 
 impl KvCache {
+    /// Layer `i`'s keys and values, once a forward filled it.
+    pub fn layer(&self, i: usize) -> Option<&(Tensor, Tensor)> {
+        self.layers.get(i)
+    }
+
+    /// The keys and values of every layer after a forward.
+    pub fn replace(&mut self, layers: Vec<(Tensor, Tensor)>) {
+        self.layers = layers;
+    }
+
     /// Keeps the batch rows `rows` (indices into dim 0), in that order.
     pub fn select_rows(&mut self, rows: &Tensor) -> candle_core::Result<()> {
         for (k, v) in &mut self.layers {
@@ -398,13 +408,13 @@ impl Decoder {
                     m
                 }
             };
-            let past = cache.as_deref().and_then(|c| c.layers.get(i));
+            let past = cache.as_deref().and_then(|c| c.layer(i));
             let (next, present) = layer.forward(&x, rope, &mask, past)?;
             presents.push(present);
             x = next;
         }
         if let Some(cache) = cache {
-            cache.layers = presents;
+            cache.replace(presents);
         }
         if run < n {
             if taps.contains(run) {

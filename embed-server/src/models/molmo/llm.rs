@@ -14,32 +14,8 @@ use candle_nn::{Linear, VarBuilder};
 
 use super::{LlmConfig, RopeImpl};
 use crate::models::Taps;
-
-/// RMSNorm as the reference computes it: normalise in `f32`, cast back, then
-/// scale by the weight in the model's dtype.
-struct RmsNorm {
-    weight: Tensor,
-    eps: f64,
-}
-
-impl RmsNorm {
-    fn load(size: usize, eps: f64, vb: VarBuilder) -> candle_core::Result<Self> {
-        Ok(Self {
-            weight: vb.get(size, "weight")?,
-            eps,
-        })
-    }
-
-    fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
-        let dtype = x.dtype();
-        let x = x.to_dtype(DType::F32)?;
-        let var = x.sqr()?.mean_keepdim(D::Minus1)?;
-        let x = x
-            .broadcast_div(&(var + self.eps)?.sqrt()?)?
-            .to_dtype(dtype)?;
-        x.broadcast_mul(&self.weight)
-    }
-}
+pub(crate) use crate::models::decoder::KvCache;
+use crate::models::decoder::RmsNorm;
 
 /// `cos` / `sin` of every position below `max_position_embeddings`, `f32`.
 struct Rope {
@@ -84,23 +60,6 @@ impl Rope {
             RopeImpl::Interleave => candle_nn::rotary_emb::rope_i(&x, &cos, &sin)?,
         };
         y.to_dtype(dtype)
-    }
-}
-
-/// Keys and values of earlier positions, per block, after RoPE.
-#[derive(Default)]
-pub(crate) struct KvCache {
-    layers: Vec<(Tensor, Tensor)>,
-}
-
-impl KvCache {
-    /// Keeps the batch rows `rows` (indices into dim 0), in that order.
-    pub fn select_rows(&mut self, rows: &Tensor) -> candle_core::Result<()> {
-        for (k, v) in &mut self.layers {
-            *k = k.index_select(rows, 0)?;
-            *v = v.index_select(rows, 0)?;
-        }
-        Ok(())
     }
 }
 
@@ -164,7 +123,7 @@ impl Block {
         rope: &Rope,
         positions: &Tensor,
         mask: Option<&Tensor>,
-        cache: Option<&mut (Tensor, Tensor)>,
+        cache: Option<&(Tensor, Tensor)>,
     ) -> candle_core::Result<(Tensor, (Tensor, Tensor))> {
         let (b, t, d) = x.dims3()?;
         let attn_in = if self.norm_after {
@@ -193,8 +152,8 @@ impl Block {
         let mut k = rope.apply(&split(k, self.kv_heads)?, positions)?;
         let mut v = split(v, self.kv_heads)?;
         if let Some((pk, pv)) = cache {
-            k = Tensor::cat(&[&*pk, &k], 2)?;
-            v = Tensor::cat(&[&*pv, &v], 2)?;
+            k = Tensor::cat(&[pk, &k], 2)?;
+            v = Tensor::cat(&[pv, &v], 2)?;
         }
         let present = (k.clone(), v.clone());
         // Grouped-query attention: each key/value head serves `rep` queries.
@@ -307,7 +266,7 @@ impl Llm {
         x: Tensor,
         positions: &Tensor,
         mask: Option<&Tensor>,
-        mut cache: Option<&mut KvCache>,
+        cache: Option<&mut KvCache>,
         taps: &Taps,
     ) -> candle_core::Result<(Vec<Tensor>, Option<Tensor>)> {
         let n = self.blocks.len();
@@ -323,13 +282,13 @@ impl Llm {
             if taps.contains(i) {
                 kept.push(x.clone());
             }
-            let past = cache.as_deref_mut().and_then(|c| c.layers.get_mut(i));
+            let past = cache.as_deref().and_then(|c| c.layer(i));
             let (next, present) = block.forward(&x, &self.rope, positions, mask, past)?;
             presents.push(present);
             x = next;
         }
         if let Some(cache) = cache {
-            cache.layers = presents;
+            cache.replace(presents);
         }
         if run < n {
             if taps.contains(run) {

@@ -594,20 +594,10 @@ impl EmbedModel for Molmo {
         batch: &[Answer<'_, MolmoInputs>],
         taps: &Taps,
     ) -> Result<Vec<Result<BatchHiddenStates>>> {
-        Ok(self
-            .generate_batch(batch, taps)?
-            .into_iter()
-            .map(|answer| {
-                let answer = answer?;
-                let n = answer.token_ids.len();
-                let layers = answer
-                    .hidden_states
-                    .iter()
-                    .map(|h| h.unsqueeze(0))
-                    .collect::<candle_core::Result<Vec<_>>>()?;
-                BatchHiddenStates::right_padded(taps.clone(), layers, &[n])
-            })
-            .collect())
+        Ok(crate::models::greedy::as_hidden_states(
+            self.generate_batch(batch, taps)?,
+            taps,
+        ))
     }
 }
 
