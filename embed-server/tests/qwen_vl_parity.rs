@@ -331,3 +331,23 @@ fn real_vocabulary_ids_equal_the_processors() {
         assert_eq!(input.input_ids, case.ids, "{}", case.prompt);
     }
 }
+
+/// The config's parameter count is the checkpoint's (what the bf16 memory
+/// of the real checkpoints in the README is computed from).
+#[test]
+fn parameter_count_is_the_checkpoints() {
+    for kind in ["qwen2_vl", "qwen2_5_vl"] {
+        let dir = fixture().dir.join(kind);
+        let tensors =
+            candle_core::safetensors::load(dir.join("model.safetensors"), &Device::Cpu).unwrap();
+        let mut stored: usize = tensors.values().map(|t| t.elem_count()).sum();
+        let model = load(kind);
+        let config = model.config();
+        if config.decoder.tie_word_embeddings && !tensors.contains_key("lm_head.weight") {
+            // Tied: no second copy stored, none counted.
+        } else if config.decoder.tie_word_embeddings {
+            stored -= tensors["lm_head.weight"].elem_count();
+        }
+        assert_eq!(config.parameter_count(), stored, "{kind}");
+    }
+}

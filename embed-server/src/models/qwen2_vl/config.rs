@@ -187,6 +187,32 @@ pub struct QwenVlConfig {
 }
 
 impl QwenVlConfig {
+    /// Parameters of the checkpoint this config describes (vision tower,
+    /// merger, decoder and `lm_head` unless tied).
+    pub fn parameter_count(&self) -> usize {
+        let v = &self.vision;
+        let (e, i) = (v.width, v.intermediate_size);
+        let norm = match v.generation {
+            Generation::Qwen2Vl => 2 * e,
+            Generation::Qwen25Vl => e,
+        };
+        let mlp = match v.generation {
+            Generation::Qwen2Vl => 2 * e * i + i + e,
+            Generation::Qwen25Vl => 3 * e * i + 2 * i + e,
+        };
+        let block = 2 * norm + 3 * e * e + 3 * e + e * e + e + mlp;
+        let wide = e * v.spatial_merge_size * v.spatial_merge_size;
+        let merger = norm + wide * wide + wide + wide * v.out_width + v.out_width;
+        let vision = e * v.patch_values() + v.depth * block + merger;
+        let t = &self.decoder;
+        let (d, kv) = (t.hidden_size, t.num_key_value_heads * t.head_dim);
+        let q = t.num_attention_heads * t.head_dim;
+        let layer = 2 * d + (d * q + q) + 2 * (d * kv + kv) + q * d + 3 * d * t.intermediate_size;
+        let embed = t.vocab_size * d;
+        let head = if t.tie_word_embeddings { 0 } else { embed };
+        vision + embed + t.sliding_windows.len() * layer + d + head
+    }
+
     /// Parses `config.json`; `Err` says what is unsupported or inconsistent.
     pub fn from_value(value: &serde_json::Value) -> Result<Self, String> {
         let top: RawTop = serde_json::from_value(value.clone()).map_err(|e| e.to_string())?;
@@ -398,6 +424,29 @@ mod tests {
         assert_eq!(c.eos_token_ids, vec![151645]);
         assert!(c.decoder.sliding_windows.iter().all(Option::is_none));
         assert!(!c.decoder.tie_word_embeddings);
+    }
+
+    /// Qwen2-VL-7B-Instruct's and Qwen2.5-VL-7B-Instruct's published
+    /// configs give their model cards' 8.29B parameters (15.4 GiB in bf16).
+    #[test]
+    fn parameter_counts_of_the_7b_checkpoints() {
+        let text = serde_json::json!({
+            "hidden_size": 3584, "intermediate_size": 18944, "num_hidden_layers": 28,
+            "num_attention_heads": 28, "num_key_value_heads": 4, "vocab_size": 152064,
+            "rope_scaling": {"type": "mrope", "mrope_section": [16, 24, 24]}
+        });
+        let mut q2 = text.clone();
+        q2["model_type"] = "qwen2_vl".into();
+        q2["vision_config"] = serde_json::json!({"depth": 32, "embed_dim": 1280, "mlp_ratio": 4,
+            "num_heads": 16, "hidden_size": 3584});
+        let mut q25 = text;
+        q25["model_type"] = "qwen2_5_vl".into();
+        q25["vision_config"] = serde_json::json!({"depth": 32, "hidden_size": 1280,
+            "intermediate_size": 3420, "num_heads": 16, "out_hidden_size": 3584});
+        for config in [q2, q25] {
+            let n = QwenVlConfig::from_value(&config).unwrap().parameter_count() as f64;
+            assert!((n / 8.29e9 - 1.0).abs() < 0.005, "{n}");
+        }
     }
 
     #[test]

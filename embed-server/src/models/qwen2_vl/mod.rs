@@ -150,6 +150,12 @@ impl QwenVl {
         let vision = VisionTower::load(&config.vision, vb.pp("visual"), dtype)?;
         let decoder = Decoder::load(&config.decoder, vb.pp("model"), vb.clone())?;
         let eos = generation_eos(dir)?.unwrap_or_else(|| config.eos_token_ids.clone());
+        let parameters = config.parameter_count();
+        tracing::info!(
+            parameters,
+            gib = (parameters * dtype.size_in_bytes()) as f64 / (1u64 << 30) as f64,
+            "Qwen-VL weights"
+        );
         // The largest square image the processor keeps.
         let side = (images.max_pixels as f64).sqrt() as u32;
         let (h, w) = images.target_size(side, side)?;
