@@ -305,6 +305,33 @@ mod tests {
     use super::*;
 
     #[test]
+    fn an_adapter_folder_resolves_to_its_base_and_itself() {
+        let root = std::env::temp_dir().join(format!("hub-adapter-{}", std::process::id()));
+        let (base, adapter) = (root.join("base"), root.join("adapter"));
+        std::fs::create_dir_all(&base).unwrap();
+        std::fs::create_dir_all(&adapter).unwrap();
+        std::fs::write(base.join("config.json"), "{}").unwrap();
+        let config = adapter.join("adapter_config.json");
+        std::fs::write(&config, r#"{"base_model_name_or_path": "../base"}"#).unwrap();
+        let source = resolve(adapter.to_str().unwrap(), None).unwrap();
+        assert_eq!(source.adapter.as_deref(), Some(adapter.as_path()));
+        assert!(source.dir.join("config.json").is_file(), "{:?}", source.dir);
+        assert_eq!(source.name, "adapter");
+        // No base named, or a base that is itself an adapter: refused.
+        std::fs::write(&config, "{}").unwrap();
+        assert!(matches!(
+            resolve(adapter.to_str().unwrap(), None),
+            Err(HubError::AdapterWithoutBase { .. })
+        ));
+        std::fs::write(&config, r#"{"base_model_name_or_path": "."}"#).unwrap();
+        assert!(matches!(
+            resolve(adapter.to_str().unwrap(), None),
+            Err(HubError::NestedAdapter { .. })
+        ));
+        std::fs::remove_dir_all(&root).unwrap();
+    }
+
+    #[test]
     fn local_folders_and_bad_specs() {
         let dir = std::env::temp_dir().join(format!("hub-local-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();

@@ -214,6 +214,59 @@ impl KvCache {
     }
 }
 
+/// Runs a decoder's `layers` over `x` (hidden state 0), keeping the tapped
+/// entries of the `hidden_states` tuple (`L + 1` long; entry `L` is
+/// `final_norm` of the last layer's output) and, when every layer ran, that
+/// normed final state. With a `cache` every layer runs and its keys and
+/// values are replaced; without one the layers past the deepest tap are
+/// skipped. `layer(i, layer, x, past)` runs one layer.
+pub(crate) fn run_layers<L>(
+    layers: &[L],
+    x: Tensor,
+    cache: Option<&mut KvCache>,
+    taps: &Taps,
+    final_norm: &RmsNorm,
+    mut layer: impl FnMut(
+        usize,
+        &L,
+        &Tensor,
+        Option<&(Tensor, Tensor)>,
+    ) -> candle_core::Result<(Tensor, (Tensor, Tensor))>,
+) -> candle_core::Result<(Vec<Tensor>, Option<Tensor>)> {
+    let n = layers.len();
+    let run = if cache.is_some() {
+        n
+    } else {
+        taps.deepest().map_or(0, |d| d.min(n))
+    };
+    let mut kept = Vec::with_capacity(taps.indices().len());
+    let mut presents = Vec::with_capacity(run);
+    let mut x = x;
+    for (i, l) in layers[..run].iter().enumerate() {
+        if taps.contains(i) {
+            kept.push(x.clone());
+        }
+        let past = cache.as_deref().and_then(|c| c.layer(i));
+        let (next, present) = layer(i, l, &x, past)?;
+        presents.push(present);
+        x = next;
+    }
+    if let Some(cache) = cache {
+        cache.replace(presents);
+    }
+    if run < n {
+        if taps.contains(run) {
+            kept.push(x);
+        }
+        return Ok((kept, None));
+    }
+    let last = final_norm.forward(&x)?;
+    if taps.contains(n) {
+        kept.push(last.clone());
+    }
+    Ok((kept, Some(last)))
+}
+
 struct Attention {
     q_proj: Linear,
     k_proj: Linear,
@@ -385,48 +438,26 @@ impl Decoder {
         cache: Option<&mut KvCache>,
         taps: &Taps,
     ) -> candle_core::Result<(Vec<Tensor>, Option<Tensor>)> {
-        let n = self.layers.len();
-        let run = if cache.is_some() {
-            n
-        } else {
-            taps.deepest().map_or(0, |d| d.min(n))
-        };
         let device = x.device().clone();
         let mut masks: Vec<(Option<usize>, Tensor)> = Vec::new();
-        let mut kept = Vec::with_capacity(taps.indices().len());
-        let mut presents = Vec::with_capacity(run);
-        let mut x = x;
-        for (i, layer) in self.layers[..run].iter().enumerate() {
-            if taps.contains(i) {
-                kept.push(x.clone());
-            }
-            let mask = match masks.iter().find(|(w, _)| *w == layer.window) {
-                Some((_, m)) => m.clone(),
-                None => {
-                    let m = index.mask(layer.window, &device)?;
-                    masks.push((layer.window, m.clone()));
-                    m
-                }
-            };
-            let past = cache.as_deref().and_then(|c| c.layer(i));
-            let (next, present) = layer.forward(&x, rope, &mask, past)?;
-            presents.push(present);
-            x = next;
-        }
-        if let Some(cache) = cache {
-            cache.replace(presents);
-        }
-        if run < n {
-            if taps.contains(run) {
-                kept.push(x);
-            }
-            return Ok((kept, None));
-        }
-        let last = self.norm.forward(&x)?;
-        if taps.contains(n) {
-            kept.push(last.clone());
-        }
-        Ok((kept, Some(last)))
+        run_layers(
+            &self.layers,
+            x,
+            cache,
+            taps,
+            &self.norm,
+            |_, layer, x, past| {
+                let mask = match masks.iter().find(|(w, _)| *w == layer.window) {
+                    Some((_, m)) => m.clone(),
+                    None => {
+                        let m = index.mask(layer.window, &device)?;
+                        masks.push((layer.window, m.clone()));
+                        m
+                    }
+                };
+                layer.forward(x, rope, &mask, past)
+            },
+        )
     }
 
     /// Width of the logits.

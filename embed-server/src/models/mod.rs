@@ -368,6 +368,45 @@ pub trait EmbedModel: Send + Sync + 'static {
     }
 }
 
+/// For families whose every item is an image and a prompt together: both
+/// parts, or why not.
+pub(crate) fn image_and_prompt<'a>(
+    info: &ModelInfo,
+    image: Option<&'a DynamicImage>,
+    prompt: Option<&'a str>,
+) -> Result<(&'a DynamicImage, &'a str)> {
+    match (image, prompt) {
+        (Some(image), Some(prompt)) => Ok((image, prompt)),
+        _ => Err(ModelError::NeedsImageAndPrompt {
+            model_type: info.model_type.clone(),
+        }),
+    }
+}
+
+/// A processed image + prompt for the language model, refused when longer
+/// than its `max_tokens` positions.
+pub(crate) fn language_item<I>(input: I, len: usize, max_tokens: usize) -> Result<Prepared<I>> {
+    if len > max_tokens {
+        return Err(ModelError::PromptTooLong { max_tokens });
+    }
+    Ok(Prepared {
+        input,
+        tower: Tower::Language,
+        tokens: len,
+    })
+}
+
+/// Promptable families run only the language tower.
+pub(crate) fn expect_language(info: &ModelInfo, tower: Tower) -> Result<()> {
+    if tower == Tower::Language {
+        Ok(())
+    } else {
+        Err(ModelError::NeedsImageAndPrompt {
+            model_type: info.model_type.clone(),
+        })
+    }
+}
+
 pub(crate) fn no_text_tower(info: &ModelInfo) -> ModelError {
     ModelError::NoTextTower {
         model_type: info.model_type.clone(),

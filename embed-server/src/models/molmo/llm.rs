@@ -15,7 +15,7 @@ use candle_nn::{Linear, VarBuilder};
 use super::{LlmConfig, RopeImpl};
 use crate::models::Taps;
 pub(crate) use crate::models::decoder::KvCache;
-use crate::models::decoder::RmsNorm;
+use crate::models::decoder::{RmsNorm, run_layers};
 
 /// `cos` / `sin` of every position below `max_position_embeddings`, `f32`.
 struct Rope {
@@ -269,38 +269,14 @@ impl Llm {
         cache: Option<&mut KvCache>,
         taps: &Taps,
     ) -> candle_core::Result<(Vec<Tensor>, Option<Tensor>)> {
-        let n = self.blocks.len();
-        let run = if cache.is_some() {
-            n
-        } else {
-            taps.deepest().map_or(0, |d| d.min(n))
-        };
-        let mut kept = Vec::with_capacity(taps.indices().len());
-        let mut x = x;
-        let mut presents = Vec::with_capacity(run);
-        for (i, block) in self.blocks[..run].iter().enumerate() {
-            if taps.contains(i) {
-                kept.push(x.clone());
-            }
-            let past = cache.as_deref().and_then(|c| c.layer(i));
-            let (next, present) = block.forward(&x, &self.rope, positions, mask, past)?;
-            presents.push(present);
-            x = next;
-        }
-        if let Some(cache) = cache {
-            cache.replace(presents);
-        }
-        if run < n {
-            if taps.contains(run) {
-                kept.push(x);
-            }
-            return Ok((kept, None));
-        }
-        let last = self.ln_f.forward(&x)?;
-        if taps.contains(n) {
-            kept.push(last.clone());
-        }
-        Ok((kept, Some(last)))
+        run_layers(
+            &self.blocks,
+            x,
+            cache,
+            taps,
+            &self.ln_f,
+            |_, block, x, past| block.forward(x, &self.rope, positions, mask, past),
+        )
     }
 
     /// Width of the logits (`embedding_size`).

@@ -32,7 +32,7 @@ pub use processor::{MolmoInputs, MolmoProcessor, ProcessorConfig, SpecialTokens,
 use super::layers::{Activation, additive_mask};
 use super::{
     Answer, BatchHiddenStates, EmbedModel, ImageSize, ModelError, ModelInfo, Prepared, Result,
-    Taps, Tower, parse_config, read_json,
+    Taps, Tower, expect_language, image_and_prompt, language_item, parse_config, read_json,
 };
 use connector::Connector;
 use llm::Llm;
@@ -556,21 +556,10 @@ impl EmbedModel for Molmo {
         image: Option<&DynamicImage>,
         prompt: Option<&str>,
     ) -> Result<Prepared<MolmoInputs>> {
-        let (Some(image), Some(prompt)) = (image, prompt) else {
-            return Err(ModelError::NeedsImageAndPrompt {
-                model_type: self.info.model_type.clone(),
-            });
-        };
+        let (image, prompt) = image_and_prompt(&self.info, image, prompt)?;
         let inputs = self.process(image, prompt)?;
-        let max_tokens = self.config.llm.max_position_embeddings;
-        if inputs.seq_len() > max_tokens {
-            return Err(ModelError::PromptTooLong { max_tokens });
-        }
-        Ok(Prepared {
-            tokens: inputs.seq_len(),
-            input: inputs,
-            tower: Tower::Language,
-        })
+        let len = inputs.seq_len();
+        language_item(inputs, len, self.config.llm.max_position_embeddings)
     }
 
     fn forward(
@@ -579,11 +568,7 @@ impl EmbedModel for Molmo {
         batch: &[&MolmoInputs],
         taps: &Taps,
     ) -> Result<BatchHiddenStates> {
-        if tower != Tower::Language {
-            return Err(ModelError::NeedsImageAndPrompt {
-                model_type: self.info.model_type.clone(),
-            });
-        }
+        expect_language(&self.info, tower)?;
         self.tapped_hidden_states(batch, taps)
     }
 

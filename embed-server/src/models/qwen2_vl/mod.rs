@@ -31,7 +31,7 @@ use super::lora::{Adapter, LoraInfo};
 use super::weights::LazySafetensors;
 use super::{
     Answer, BatchHiddenStates, EmbedModel, ImageSize, ModelError, ModelInfo, Prepared, Result,
-    Taps, Tower, read_json,
+    Taps, Tower, expect_language, image_and_prompt, language_item, read_json,
 };
 use processor::{QwenPrompter, mrope_positions};
 use vision::VisionTower;
@@ -439,21 +439,10 @@ impl EmbedModel for QwenVl {
         image: Option<&DynamicImage>,
         prompt: Option<&str>,
     ) -> Result<Prepared<QwenVlInput>> {
-        let (Some(image), Some(prompt)) = (image, prompt) else {
-            return Err(ModelError::NeedsImageAndPrompt {
-                model_type: self.info.model_type.clone(),
-            });
-        };
+        let (image, prompt) = image_and_prompt(&self.info, image, prompt)?;
         let input = self.process(image, prompt)?;
-        let max_tokens = self.config.max_position_embeddings;
-        if input.seq_len() > max_tokens {
-            return Err(ModelError::PromptTooLong { max_tokens });
-        }
-        Ok(Prepared {
-            tokens: input.seq_len(),
-            input,
-            tower: Tower::Language,
-        })
+        let len = input.seq_len();
+        language_item(input, len, self.config.max_position_embeddings)
     }
 
     fn forward(
@@ -462,11 +451,7 @@ impl EmbedModel for QwenVl {
         batch: &[&QwenVlInput],
         taps: &Taps,
     ) -> Result<BatchHiddenStates> {
-        if tower != Tower::Language {
-            return Err(ModelError::NeedsImageAndPrompt {
-                model_type: self.info.model_type.clone(),
-            });
-        }
+        expect_language(&self.info, tower)?;
         self.tapped_hidden_states(batch, taps)
     }
 
