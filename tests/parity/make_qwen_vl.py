@@ -53,6 +53,8 @@ from transformers import (
     Qwen2VLVideoProcessor,
 )
 
+from make_tiny_models import perturb  # seeded noise on every parameter
+
 SEED = 4321
 ROOT = Path(__file__).resolve().parents[2]
 FIXTURES = ROOT.parent / "shared" / "fixtures"
@@ -130,14 +132,6 @@ PAPER_PROMPTS = [
     "Point to the robotic arm gripper.",
     "Describe the image.",
 ]
-
-
-def perturb(model: torch.nn.Module, seed: int) -> None:
-    """Seeded noise on every parameter, so no norm is 1 and no bias 0."""
-    gen = torch.Generator().manual_seed(seed)
-    with torch.no_grad():
-        for _, p in sorted(model.named_parameters()):
-            p.add_(torch.randn(p.shape, generator=gen) * 0.1)
 
 
 def tiny_tokenizer() -> PreTrainedTokenizerFast:
