@@ -196,6 +196,71 @@ impl ChatTemplate {
     }
 }
 
+/// The text side of a chat VLM's processor: the chat template, the
+/// tokenizer, and the ids that place the image (its placeholder token
+/// repeated once per image feature).
+pub struct ImagePrompter {
+    template: ChatTemplate,
+    tokenizer: tokenizers::Tokenizer,
+    image_token_id: u32,
+}
+
+impl ImagePrompter {
+    /// The template and `tokenizer.json` of the checkpoint in `dir`, whose
+    /// image placeholder token is `image_token_id`.
+    pub fn load(dir: &Path, image_token_id: u32) -> Result<Self> {
+        let template = ChatTemplate::load(dir)?.ok_or_else(|| ModelError::Config {
+            path: dir.to_path_buf(),
+            message: "no chat template (chat_template.jinja, chat_template.json or tokenizer_config.json's chat_template): a chat VLM checkpoint ships one".into(),
+        })?;
+        let path = dir.join("tokenizer.json");
+        let tokenizer =
+            tokenizers::Tokenizer::from_file(&path).map_err(|e| ModelError::Tokenizer {
+                dir: dir.to_path_buf(),
+                message: e.to_string(),
+            })?;
+        let prompter = Self {
+            template,
+            tokenizer,
+            image_token_id,
+        };
+        // The template must place the image, or no prompt could carry it.
+        let probe = prompter.ids("Describe the image.", 1)?;
+        if !probe.contains(&image_token_id) {
+            return Err(ModelError::Config {
+                path: dir.to_path_buf(),
+                message: format!(
+                    "the chat template renders no image token (id {}) for an image turn",
+                    image_token_id
+                ),
+            });
+        }
+        Ok(prompter)
+    }
+
+    /// The ids of one user turn (image, then `prompt`), each image token
+    /// expanded to `image_tokens` copies.
+    pub fn ids(&self, prompt: &str, image_tokens: usize) -> Result<Vec<u32>> {
+        let text = self.template.render_user_turn(prompt)?;
+        let encoding =
+            self.tokenizer
+                .encode(text.as_str(), true)
+                .map_err(|e| ModelError::Tokenizer {
+                    dir: Default::default(),
+                    message: e.to_string(),
+                })?;
+        let mut ids = Vec::with_capacity(encoding.len() + image_tokens);
+        for &id in encoding.get_ids() {
+            if id == self.image_token_id {
+                ids.extend(std::iter::repeat_n(id, image_tokens));
+            } else {
+                ids.push(id);
+            }
+        }
+        Ok(ids)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -1,7 +1,8 @@
 //! The Llama-style decoder the chat families share: pre-norm blocks of
 //! grouped-query attention (optional q/k/v bias, optional sliding window per
 //! layer) and a SwiGLU MLP, RMSNorm, rotary positions supplied by the family
-//! as angles per position (plain RoPE, Qwen-VL's M-RoPE, ...), a KV cache
+//! as angles per position (plain RoPE with default, linear or llama3
+//! frequencies, Qwen-VL's M-RoPE, ...), a KV cache
 //! for greedy decoding, and the `hidden_states` tuple tapped layer by layer.
 //!
 //! Weight names are those of transformers' Llama/Mistral/Qwen2 modules under
@@ -30,6 +31,11 @@ pub struct DecoderConfig {
     pub hidden_act: Activation,
     /// Whether q/k/v projections have a bias (Qwen2: yes; Llama: no).
     pub qkv_bias: bool,
+    /// Whether the attention output projection has a bias (Llama's
+    /// `attention_bias` sets it with the q/k/v ones; Qwen2 never).
+    pub o_bias: bool,
+    /// Whether the MLP projections have biases (Llama's `mlp_bias`).
+    pub mlp_bias: bool,
     /// Per layer: the sliding window, or `None` for full attention.
     pub sliding_windows: Vec<Option<usize>>,
     pub vocab_size: usize,
@@ -94,11 +100,80 @@ impl RopeAngles {
     }
 }
 
+impl RopeAngles {
+    /// Plain 1-D RoPE: position `positions[i]` (row-major `B x T`) at every
+    /// frequency of `inv_freq`.
+    pub fn from_positions(
+        inv_freq: &[f32],
+        positions: &[u32],
+        b: usize,
+        t: usize,
+        device: &Device,
+    ) -> candle_core::Result<Self> {
+        let angles: Vec<f32> = positions
+            .iter()
+            .flat_map(|&p| inv_freq.iter().map(move |f| p as f32 * f))
+            .collect();
+        Self::from_angles(&angles, b, t, device)
+    }
+}
+
 /// `1 / theta^(2i / dim)` for `i < dim / 2`, in `f32` as transformers does.
 pub(crate) fn inverse_frequencies(theta: f64, dim: usize) -> Vec<f32> {
     (0..dim / 2)
         .map(|i| 1.0 / (theta as f32).powf((2 * i) as f32 / dim as f32))
         .collect()
+}
+
+/// The `rope_type`s of transformers' `ROPE_INIT_FUNCTIONS` that keep the
+/// cos/sin unscaled (`attention_factor` 1), which is all the served
+/// decoders use.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum RopeScaling {
+    Default,
+    /// Positions divided by `factor` (`linear`).
+    Linear {
+        factor: f32,
+    },
+    /// Llama 3.1's frequency-dependent interpolation (`llama3`).
+    Llama3 {
+        factor: f32,
+        low_freq_factor: f32,
+        high_freq_factor: f32,
+        original_max_position_embeddings: f32,
+    },
+}
+
+/// A decoder's rotary frequencies: `theta`, `head_dim` and the scaling, as
+/// `_compute_{default,linear_scaling,llama3}_rope_parameters` compute them
+/// in `f32`.
+pub(crate) fn scaled_inverse_frequencies(theta: f64, dim: usize, scaling: RopeScaling) -> Vec<f32> {
+    let inv = inverse_frequencies(theta, dim);
+    match scaling {
+        RopeScaling::Default => inv,
+        RopeScaling::Linear { factor } => inv.into_iter().map(|f| f / factor).collect(),
+        RopeScaling::Llama3 {
+            factor,
+            low_freq_factor: low,
+            high_freq_factor: high,
+            original_max_position_embeddings: old,
+        } => {
+            let (low_wavelen, high_wavelen) = (old / low, old / high);
+            inv.into_iter()
+                .map(|f| {
+                    let wavelen = (2.0 * std::f64::consts::PI) as f32 / f;
+                    if wavelen < high_wavelen {
+                        f
+                    } else if wavelen > low_wavelen {
+                        f / factor
+                    } else {
+                        let smooth = (old / wavelen - low) / (high - low);
+                        (1.0 - smooth) * f / factor + smooth * f
+                    }
+                })
+                .collect()
+        }
+    }
 }
 
 /// Eager attention: `q` `[B, H, T, hd]`, `k`/`v` `[B, H, K, hd]`, an
@@ -204,6 +279,14 @@ impl KvCache {
     }
 }
 
+fn linear(i: usize, o: usize, bias: bool, vb: VarBuilder) -> candle_core::Result<Linear> {
+    if bias {
+        candle_nn::linear(i, o, vb)
+    } else {
+        candle_nn::linear_no_bias(i, o, vb)
+    }
+}
+
 struct Attention {
     q_proj: Linear,
     k_proj: Linear,
@@ -217,18 +300,12 @@ struct Attention {
 impl Attention {
     fn load(c: &DecoderConfig, vb: VarBuilder) -> candle_core::Result<Self> {
         let (d, hd) = (c.hidden_size, c.head_dim);
-        let proj = |out: usize, name: &str| {
-            if c.qkv_bias {
-                candle_nn::linear(d, out, vb.pp(name))
-            } else {
-                candle_nn::linear_no_bias(d, out, vb.pp(name))
-            }
-        };
+        let qkv = |out: usize, name: &str| linear(d, out, c.qkv_bias, vb.pp(name));
         Ok(Self {
-            q_proj: proj(c.num_attention_heads * hd, "q_proj")?,
-            k_proj: proj(c.num_key_value_heads * hd, "k_proj")?,
-            v_proj: proj(c.num_key_value_heads * hd, "v_proj")?,
-            o_proj: candle_nn::linear_no_bias(c.num_attention_heads * hd, d, vb.pp("o_proj"))?,
+            q_proj: qkv(c.num_attention_heads * hd, "q_proj")?,
+            k_proj: qkv(c.num_key_value_heads * hd, "k_proj")?,
+            v_proj: qkv(c.num_key_value_heads * hd, "v_proj")?,
+            o_proj: linear(c.num_attention_heads * hd, d, c.o_bias, vb.pp("o_proj"))?,
             heads: c.num_attention_heads,
             kv_heads: c.num_key_value_heads,
             head_dim: hd,
@@ -290,9 +367,9 @@ impl Layer {
                 c.rms_norm_eps,
                 vb.pp("post_attention_layernorm"),
             )?,
-            gate_proj: candle_nn::linear_no_bias(d, i, mlp.pp("gate_proj"))?,
-            up_proj: candle_nn::linear_no_bias(d, i, mlp.pp("up_proj"))?,
-            down_proj: candle_nn::linear_no_bias(i, d, mlp.pp("down_proj"))?,
+            gate_proj: linear(d, i, c.mlp_bias, mlp.pp("gate_proj"))?,
+            up_proj: linear(d, i, c.mlp_bias, mlp.pp("up_proj"))?,
+            down_proj: linear(i, d, c.mlp_bias, mlp.pp("down_proj"))?,
             act: c.hidden_act,
             window,
         })
@@ -471,6 +548,26 @@ mod tests {
         // A window of 3 at own index 3 sees own indices 1..=3.
         let w = mask_rows(&index, Some(3));
         assert_eq!(w[0][0], vec![false, true, false, false, true, true]);
+    }
+
+    #[test]
+    fn llama3_scaling_keeps_high_divides_low_and_blends_the_middle() {
+        let scaling = RopeScaling::Llama3 {
+            factor: 8.0,
+            low_freq_factor: 1.0,
+            high_freq_factor: 4.0,
+            original_max_position_embeddings: 64.0,
+        };
+        let plain = inverse_frequencies(500000.0, 16);
+        let f = scaled_inverse_frequencies(500000.0, 16, scaling);
+        // Wavelengths 6.3 (< 16: kept), 32.5 (blended), 168+ (> 64: / 8).
+        assert_eq!(f[0], plain[0]);
+        assert!(f[1] < plain[1] && f[1] > plain[1] / 8.0);
+        for i in 2..8 {
+            assert!((f[i] - plain[i] / 8.0).abs() <= f32::EPSILON * plain[i]);
+        }
+        let linear = scaled_inverse_frequencies(10000.0, 8, RopeScaling::Linear { factor: 2.0 });
+        assert_eq!(linear[1], inverse_frequencies(10000.0, 8)[1] / 2.0);
     }
 
     #[test]

@@ -11,6 +11,7 @@
 //! [`load`] reads `config.json` in a model folder and picks the family by its
 //! `model_type`.
 
+pub mod causal_lm;
 pub mod chat;
 pub mod clip;
 pub mod decoder;

@@ -8,24 +8,8 @@
 use serde::Deserialize;
 
 use crate::models::Activation;
+use crate::models::causal_lm::{OneOrMany, qwen2_sliding_windows};
 use crate::models::decoder::DecoderConfig;
-
-/// An int, or a list of ints (`eos_token_id`).
-#[derive(Debug, Clone, Deserialize, PartialEq)]
-#[serde(untagged)]
-pub(crate) enum OneOrMany {
-    One(u32),
-    Many(Vec<u32>),
-}
-
-impl OneOrMany {
-    pub fn to_vec(&self) -> Vec<u32> {
-        match self {
-            Self::One(i) => vec![*i],
-            Self::Many(v) => v.clone(),
-        }
-    }
-}
 
 #[derive(Debug, Clone, Default, Deserialize)]
 struct RawRope {
@@ -251,25 +235,12 @@ impl QwenVlConfig {
             None
         };
         let n = text.num_hidden_layers;
-        let sliding_windows = match &text.layer_types {
-            Some(types) if types.len() != n => {
-                return Err(format!(
-                    "layer_types has {} entries for {n} layers",
-                    types.len()
-                ));
-            }
-            Some(types) => types
-                .iter()
-                .map(|t| match t.as_str() {
-                    "full_attention" => Ok(None),
-                    "sliding_attention" => Ok(window),
-                    other => Err(format!("layer type `{other}` is not implemented")),
-                })
-                .collect::<Result<Vec<_>, _>>()?,
-            None => (0..n)
-                .map(|i| window.filter(|_| i >= text.max_window_layers))
-                .collect(),
-        };
+        let sliding_windows = qwen2_sliding_windows(
+            n,
+            window,
+            text.max_window_layers,
+            text.layer_types.as_deref(),
+        )?;
         let decoder = DecoderConfig {
             hidden_size: text.hidden_size,
             intermediate_size: text.intermediate_size,
@@ -279,6 +250,8 @@ impl QwenVlConfig {
             rms_norm_eps: text.rms_norm_eps,
             hidden_act: text.hidden_act,
             qkv_bias: true,
+            o_bias: false,
+            mlp_bias: false,
             sliding_windows,
             vocab_size: text.vocab_size,
             tie_word_embeddings: top

@@ -25,6 +25,8 @@ use image::DynamicImage;
 pub use config::{Generation, QwenVlConfig};
 pub use processor::{ImagePatches, QwenImageProcessor, smart_resize};
 
+use super::causal_lm::generation_eos;
+use super::chat::ImagePrompter;
 use super::decoder::{Decoder, KvCache, RopeAngles, SeqIndex, inverse_frequencies};
 use super::greedy::{self, GreedyDecoder};
 use super::lora::{Adapter, LoraInfo};
@@ -33,7 +35,7 @@ use super::{
     Answer, BatchHiddenStates, EmbedModel, ImageSize, ModelError, ModelInfo, Prepared, Result,
     Taps, Tower, read_json,
 };
-use processor::{QwenPrompter, mrope_positions};
+use processor::mrope_positions;
 use vision::VisionTower;
 
 /// One item, processed.
@@ -57,7 +59,7 @@ impl QwenVlInput {
 pub struct QwenVl {
     config: QwenVlConfig,
     images: QwenImageProcessor,
-    prompter: QwenPrompter,
+    prompter: ImagePrompter,
     vision: VisionTower,
     decoder: Decoder,
     inv_freq: Vec<f32>,
@@ -125,7 +127,7 @@ impl QwenVl {
                 ),
             });
         }
-        let prompter = QwenPrompter::load(dir, &config)?;
+        let prompter = ImagePrompter::load(dir, config.image_token_id)?;
         let lazy = LazySafetensors::open(dir)?;
         let new_names = lazy.names().any(|n| n.starts_with("model.visual."));
         let to_file = move |hub: &str| {
@@ -325,20 +327,6 @@ impl QwenVl {
     ) -> Result<Vec<Result<greedy::Generated>>> {
         greedy::generate(self, batch, taps)
     }
-}
-
-/// `eos_token_id` of `generation_config.json`, which transformers' generate
-/// stops at (it may list several).
-fn generation_eos(dir: &Path) -> Result<Option<Vec<u32>>> {
-    let path = dir.join("generation_config.json");
-    if !path.is_file() {
-        return Ok(None);
-    }
-    let value = read_json(&path)?;
-    Ok(value
-        .get("eos_token_id")
-        .and_then(|v| serde_json::from_value::<config::OneOrMany>(v.clone()).ok())
-        .map(|e| e.to_vec()))
 }
 
 impl GreedyDecoder for QwenVl {

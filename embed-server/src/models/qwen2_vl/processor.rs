@@ -12,8 +12,6 @@ use candle_core::{Device, Tensor};
 use image::DynamicImage;
 use serde::Deserialize;
 
-use super::config::QwenVlConfig;
-use crate::models::chat::ChatTemplate;
 use crate::models::{ModelError, Result, read_json};
 use crate::preprocess::{
     Filter, ImageProcessor, OPENAI_CLIP_MEAN, OPENAI_CLIP_STD, ProcessorKind, ResizeTo,
@@ -283,68 +281,6 @@ pub fn smart_resize(
         w_bar = (w * beta / f).ceil() * f;
     }
     Ok((h_bar as u32, w_bar as u32))
-}
-
-/// The text side: the chat template, the tokenizer, and the ids that place
-/// the image.
-pub struct QwenPrompter {
-    template: ChatTemplate,
-    tokenizer: tokenizers::Tokenizer,
-    image_token_id: u32,
-}
-
-impl QwenPrompter {
-    pub fn load(dir: &Path, config: &QwenVlConfig) -> Result<Self> {
-        let template = ChatTemplate::load(dir)?.ok_or_else(|| ModelError::Config {
-            path: dir.to_path_buf(),
-            message: "no chat template (chat_template.jinja, chat_template.json or tokenizer_config.json's chat_template): a Qwen-VL checkpoint ships one".into(),
-        })?;
-        let path = dir.join("tokenizer.json");
-        let tokenizer =
-            tokenizers::Tokenizer::from_file(&path).map_err(|e| ModelError::Tokenizer {
-                dir: dir.to_path_buf(),
-                message: e.to_string(),
-            })?;
-        let prompter = Self {
-            template,
-            tokenizer,
-            image_token_id: config.image_token_id,
-        };
-        // The template must place the image, or no prompt could carry it.
-        let probe = prompter.ids("Describe the image.", 1)?;
-        if !probe.contains(&config.image_token_id) {
-            return Err(ModelError::Config {
-                path: dir.to_path_buf(),
-                message: format!(
-                    "the chat template renders no image token (id {}) for an image turn",
-                    config.image_token_id
-                ),
-            });
-        }
-        Ok(prompter)
-    }
-
-    /// The ids of one user turn (image, then `prompt`), each image token
-    /// expanded to `image_tokens` copies.
-    pub fn ids(&self, prompt: &str, image_tokens: usize) -> Result<Vec<u32>> {
-        let text = self.template.render_user_turn(prompt)?;
-        let encoding =
-            self.tokenizer
-                .encode(text.as_str(), true)
-                .map_err(|e| ModelError::Tokenizer {
-                    dir: Default::default(),
-                    message: e.to_string(),
-                })?;
-        let mut ids = Vec::with_capacity(encoding.len() + image_tokens);
-        for &id in encoding.get_ids() {
-            if id == self.image_token_id {
-                ids.extend(std::iter::repeat_n(id, image_tokens));
-            } else {
-                ids.push(id);
-            }
-        }
-        Ok(ids)
-    }
 }
 
 /// `get_rope_index` for one sequence: `(t, h, w)` positions of every token
