@@ -18,6 +18,7 @@ pub mod decoder;
 pub mod dinov2;
 pub mod greedy;
 mod layers;
+pub mod llava;
 pub mod lora;
 pub mod molmo;
 pub mod qwen2_vl;
@@ -51,6 +52,8 @@ pub const SUPPORTED_MODEL_TYPES: &[&str] = &[
     "molmo",
     "qwen2_vl",
     "qwen2_5_vl",
+    "llava_next",
+    "llava_onevision",
 ];
 
 /// The families that take a LoRA adapter (merged at load).
@@ -413,6 +416,7 @@ pub fn load(
         "dinov2" => Box::new(dinov2::Dinov2::load(dir, &config, device, dtype)?),
         "molmo" => Box::new(molmo::Molmo::load(dir, device, dtype)?),
         "qwen2_vl" | "qwen2_5_vl" => Box::new(qwen2_vl::QwenVl::load(dir, adapter, device, dtype)?),
+        "llava_next" | "llava_onevision" => Box::new(llava::Llava::load(dir, device, dtype)?),
         other => {
             return Err(ModelError::UnknownModelType {
                 found: other.to_string(),

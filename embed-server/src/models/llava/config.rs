@@ -1,0 +1,312 @@
+//! `config.json` of `llava_next` and `llava_onevision` checkpoints: a vision
+//! tower (`clip_vision_model` or `siglip_vision_model`), a causal LM
+//! `text_config` (see [`crate::models::causal_lm`]) and the keys that
+//! compose them, with transformers' defaults (`LlavaNextConfig`,
+//! `LlavaOnevisionConfig`). The hub and transformers 5 write the same nested
+//! layout; they differ in the rotary keys, which `causal_lm` reads both ways.
+
+use serde::Deserialize;
+
+use crate::models::Activation;
+use crate::models::causal_lm::CausalLmConfig;
+use crate::models::clip::ClipVisionConfig;
+use crate::models::siglip::SiglipVisionConfig;
+
+/// Which vision tower.
+#[derive(Debug, Clone, PartialEq)]
+pub enum VisionConfig {
+    Clip(ClipVisionConfig),
+    Siglip(SiglipVisionConfig),
+}
+
+impl VisionConfig {
+    pub fn hidden_size(&self) -> usize {
+        match self {
+            Self::Clip(c) => c.hidden_size,
+            Self::Siglip(c) => c.hidden_size,
+        }
+    }
+
+    pub fn num_hidden_layers(&self) -> usize {
+        match self {
+            Self::Clip(c) => c.num_hidden_layers,
+            Self::Siglip(c) => c.num_hidden_layers,
+        }
+    }
+
+    /// The square input of the tower, in pixels.
+    pub fn image_size(&self) -> usize {
+        match self {
+            Self::Clip(c) => c.image_size,
+            Self::Siglip(c) => c.image_size,
+        }
+    }
+
+    /// Patches per side (the convolution drops what is left over).
+    pub fn grid(&self) -> usize {
+        match self {
+            Self::Clip(c) => c.image_size / c.patch_size.max(1),
+            Self::Siglip(c) => c.image_size / c.patch_size.max(1),
+        }
+    }
+
+    /// Tokens the tower gives per tile (CLIP adds a class token).
+    fn tokens(&self) -> usize {
+        let g = self.grid();
+        match self {
+            Self::Clip(_) => g * g + 1,
+            Self::Siglip(_) => g * g,
+        }
+    }
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(untagged)]
+enum OneOrManyLayers {
+    One(i64),
+    Many(Vec<i64>),
+}
+
+#[derive(Debug, Clone, Deserialize)]
+struct RawTop {
+    model_type: String,
+    text_config: Option<serde_json::Value>,
+    vision_config: Option<serde_json::Value>,
+    image_token_index: Option<u32>,
+    image_token_id: Option<u32>,
+    projector_hidden_act: Option<Activation>,
+    vision_feature_select_strategy: Option<String>,
+    vision_feature_layer: Option<OneOrManyLayers>,
+    multimodal_projector_bias: Option<bool>,
+    tie_word_embeddings: Option<bool>,
+    image_grid_pinpoints: Option<Vec<[u32; 2]>>,
+    vision_aspect_ratio: Option<String>,
+}
+
+/// A `llava_next` / `llava_onevision` checkpoint, resolved.
+#[derive(Debug, Clone, PartialEq)]
+pub struct LlavaConfig {
+    pub model_type: String,
+    pub vision: VisionConfig,
+    pub text: CausalLmConfig,
+    pub image_token_id: u32,
+    pub projector_act: Activation,
+    pub projector_bias: bool,
+    /// Indices into the tower's `hidden_states` (resolved, in config
+    /// order): their features are concatenated.
+    pub feature_layers: Vec<usize>,
+    /// `vision_feature_select_strategy == "default"`: drop the class token.
+    pub drop_cls: bool,
+    /// `(height, width)` resolutions the image may be tiled to.
+    pub pinpoints: Vec<(u32, u32)>,
+    /// OneVision's `anyres_max_N`: the tile grid's features are scaled down
+    /// to about `N` tiles' worth when larger.
+    pub max_tiles: Option<usize>,
+}
+
+impl LlavaConfig {
+    /// Parses `config.json`; `Err` says what is unsupported or inconsistent.
+    pub fn from_value(value: &serde_json::Value) -> Result<Self, String> {
+        let top: RawTop = serde_json::from_value(value.clone()).map_err(|e| e.to_string())?;
+        let onevision = match top.model_type.as_str() {
+            "llava_next" => false,
+            "llava_onevision" => true,
+            other => return Err(format!("model_type `{other}` is not a LLaVA-NeXT model")),
+        };
+        let vision_value = top
+            .vision_config
+            .clone()
+            .ok_or("no vision_config: the vision tower is unknown")?;
+        let parse = |what: &str| format!("vision_config ({what}): ");
+        let vision = match vision_value.get("model_type").and_then(|t| t.as_str()) {
+            Some("siglip_vision_model") => VisionConfig::Siglip(
+                serde_json::from_value(vision_value)
+                    .map_err(|e| parse("siglip") + &e.to_string())?,
+            ),
+            Some("clip_vision_model") => VisionConfig::Clip(
+                serde_json::from_value(vision_value).map_err(|e| parse("clip") + &e.to_string())?,
+            ),
+            // transformers' sub-config default.
+            None if !onevision => VisionConfig::Clip(
+                serde_json::from_value(vision_value).map_err(|e| parse("clip") + &e.to_string())?,
+            ),
+            None => VisionConfig::Siglip(
+                serde_json::from_value(vision_value)
+                    .map_err(|e| parse("siglip") + &e.to_string())?,
+            ),
+            Some(other) => {
+                return Err(format!(
+                    "vision tower `{other}` is not implemented (clip_vision_model, siglip_vision_model)"
+                ));
+            }
+        };
+        let (patch, image) = match &vision {
+            VisionConfig::Clip(c) => (c.patch_size, c.image_size),
+            VisionConfig::Siglip(c) => (c.patch_size, c.image_size),
+        };
+        if patch == 0 || image < patch {
+            return Err(format!(
+                "vision image_size {image} must hold at least one patch of {patch}"
+            ));
+        }
+        let default_text = if onevision { "qwen2" } else { "llama" };
+        let text = CausalLmConfig::from_value(
+            top.text_config.as_ref().unwrap_or(&serde_json::json!({})),
+            default_text,
+            top.tie_word_embeddings,
+        )?;
+        let strategy = top
+            .vision_feature_select_strategy
+            .clone()
+            .unwrap_or_else(|| if onevision { "full" } else { "default" }.into());
+        let drop_cls = match strategy.as_str() {
+            "default" => true,
+            "full" => false,
+            other => return Err(format!("vision_feature_select_strategy `{other}`")),
+        };
+        let count = vision.num_hidden_layers() as i64 + 1;
+        let layers = match top
+            .vision_feature_layer
+            .clone()
+            .unwrap_or(OneOrManyLayers::One(if onevision { -1 } else { -2 }))
+        {
+            OneOrManyLayers::One(l) => vec![l],
+            OneOrManyLayers::Many(v) => v,
+        };
+        let feature_layers = layers
+            .iter()
+            .map(|&l| {
+                let i = if l < 0 { l + count } else { l };
+                if (0..count).contains(&i) {
+                    Ok(i as usize)
+                } else {
+                    Err(format!(
+                        "vision_feature_layer {l} is outside the tower's {count} hidden states"
+                    ))
+                }
+            })
+            .collect::<Result<Vec<_>, _>>()?;
+        if feature_layers.is_empty() {
+            return Err("vision_feature_layer is an empty list".into());
+        }
+        // The tiles' features are laid out on the patch grid, which needs
+        // exactly one feature per patch.
+        let per_tile = vision.tokens() - usize::from(drop_cls);
+        let g = vision.grid();
+        if per_tile != g * g {
+            return Err(format!(
+                "vision_feature_select_strategy `{strategy}` leaves {per_tile} features per tile for a {g}x{g} patch grid"
+            ));
+        }
+        let pinpoints: Vec<(u32, u32)> = top
+            .image_grid_pinpoints
+            .clone()
+            .map(|p| p.into_iter().map(|[h, w]| (h, w)).collect())
+            .unwrap_or_else(|| default_pinpoints(onevision));
+        let side = vision.image_size() as u32;
+        if pinpoints.is_empty()
+            || pinpoints
+                .iter()
+                .any(|&(h, w)| h == 0 || w == 0 || h % side != 0 || w % side != 0)
+        {
+            return Err(format!(
+                "image_grid_pinpoints {pinpoints:?} must be non-empty multiples of the vision image_size {side}"
+            ));
+        }
+        let max_tiles = if onevision {
+            let aspect = top
+                .vision_aspect_ratio
+                .clone()
+                .unwrap_or_else(|| "anyres_max_9".into());
+            // Python's `str.strip("anyres_max_")` strips those characters.
+            let digits = aspect.trim_matches(|c| "anyres_max_".contains(c));
+            Some(
+                digits
+                    .parse::<usize>()
+                    .ok()
+                    .filter(|&n| n > 0)
+                    .ok_or_else(|| format!("vision_aspect_ratio `{aspect}` is not anyres_max_N"))?,
+            )
+        } else {
+            None
+        };
+        Ok(Self {
+            model_type: top.model_type,
+            vision,
+            text,
+            image_token_id: top
+                .image_token_index
+                .or(top.image_token_id)
+                .unwrap_or(if onevision { 151646 } else { 32000 }),
+            projector_act: top.projector_hidden_act.unwrap_or(Activation::Gelu),
+            projector_bias: top.multimodal_projector_bias.unwrap_or(true),
+            feature_layers,
+            drop_cls,
+            pinpoints,
+            max_tiles,
+        })
+    }
+}
+
+fn default_pinpoints(onevision: bool) -> Vec<(u32, u32)> {
+    if onevision {
+        let sides = [384, 768, 1152, 1536, 1920, 2304];
+        sides
+            .iter()
+            .flat_map(|&h| sides.iter().map(move |&w| (h, w)))
+            .collect()
+    } else {
+        vec![(336, 672), (672, 336), (672, 672), (1008, 336), (336, 1008)]
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn defaults_are_transformers_and_bad_configs_say_why() {
+        let next = serde_json::json!({
+            "model_type": "llava_next",
+            "vision_config": {"model_type": "clip_vision_model", "hidden_size": 1024, "image_size": 336,
+                "patch_size": 14, "num_hidden_layers": 24, "num_attention_heads": 16, "intermediate_size": 4096},
+            "text_config": {"model_type": "mistral"}
+        });
+        let c = LlavaConfig::from_value(&next).unwrap();
+        assert_eq!(c.feature_layers, vec![23]);
+        assert!(c.drop_cls);
+        assert_eq!(c.image_token_id, 32000);
+        assert_eq!(c.pinpoints.len(), 5);
+        assert_eq!(c.max_tiles, None);
+        assert_eq!(c.vision.grid(), 24);
+        let ov = serde_json::json!({
+            "model_type": "llava_onevision",
+            "vision_config": {"model_type": "siglip_vision_model", "hidden_size": 1152, "image_size": 384,
+                "patch_size": 14, "num_hidden_layers": 26, "num_attention_heads": 16, "intermediate_size": 4304},
+            "text_config": {"model_type": "qwen2"}
+        });
+        let c = LlavaConfig::from_value(&ov).unwrap();
+        assert_eq!(c.feature_layers, vec![26]);
+        assert!(!c.drop_cls);
+        assert_eq!(c.max_tiles, Some(9));
+        assert_eq!(c.pinpoints.len(), 36);
+        assert_eq!(c.vision.grid(), 27);
+        let mut bad = ov.clone();
+        bad["vision_feature_select_strategy"] = "default".into();
+        assert!(
+            LlavaConfig::from_value(&bad)
+                .unwrap_err()
+                .contains("features per tile")
+        );
+        let mut bad = next.clone();
+        bad["image_grid_pinpoints"] = serde_json::json!([[336, 500]]);
+        assert!(
+            LlavaConfig::from_value(&bad)
+                .unwrap_err()
+                .contains("multiples")
+        );
+        let mut bad = next.clone();
+        bad["vision_feature_layer"] = serde_json::json!(-30);
+        assert!(LlavaConfig::from_value(&bad).is_err());
+    }
+}

@@ -1,0 +1,727 @@
+//! The LLaVA-NeXT family: `llava_next` (LLaVA-NeXT, UniME, E5-V) and
+//! `llava_onevision` (LLaVA-OneVision), a vision tower, a two-layer
+//! projector and a causal LM composed the LLaVA way.
+//!
+//! An item is an image and a prompt: the prompt is the checkpoint's chat
+//! template around one user turn (image, then text); the image is tiled
+//! "anyres" ([`processor`]): the whole image resized to one tile, then the
+//! tiles of its best grid resolution. The tower's `vision_feature_layer`
+//! features (class token dropped under the `default` strategy) are
+//! projected, the tiles' features laid back on the grid, the padding cut
+//! off to the image's aspect ("unpad"), OneVision's `anyres_max_N` scaling
+//! applied (bilinear, when the grid holds more than about `N` tiles), and an
+//! `image_newline` vector appended to every row; the whole image's features
+//! come first. They replace the `<image>` tokens, expanded to that count,
+//! and the decoder (Llama, Mistral or Qwen2: the shared
+//! [`crate::models::decoder`]) runs with 1-D rotary positions. The
+//! `hidden_states` are the decoder's, as transformers returns them.
+//!
+//! Not candle-transformers' `llava`: it implements LLaVA-1.5/NeXT over its
+//! own `llama` only, without the unpad of the tiles or OneVision's scaling,
+//! and returns only the logits, never a per-layer state.
+//!
+//! Weights load lazily in any of the namings checkpoints carry: the hub's
+//! (`vision_tower.vision_model.*`, `multi_modal_projector.*`,
+//! `language_model.model.*`, `language_model.lm_head.*`, `image_newline`),
+//! transformers 5's module paths (`model.vision_tower.*`,
+//! `model.language_model.*`, `lm_head.*`, ...) and what transformers 5.23
+//! writes (`vision_tower.*` without `vision_model.`).
+
+mod config;
+mod processor;
+
+use std::path::Path;
+
+use candle_core::{D, DType, Device, IndexOp, Module, Tensor};
+use candle_nn::{Linear, VarBuilder};
+use image::DynamicImage;
+
+pub use config::{LlavaConfig, VisionConfig};
+pub use processor::{AnyresProcessor, Tiles, select_best_resolution};
+
+use super::causal_lm::generation_eos;
+use super::chat::ImagePrompter;
+use super::decoder::{Decoder, KvCache, RopeAngles, SeqIndex};
+use super::greedy::{self, GreedyDecoder};
+use super::towers::VisionTower;
+use super::weights::LazySafetensors;
+use super::{
+    Activation, Answer, BatchHiddenStates, EmbedModel, ImageSize, ModelError, ModelInfo, Prepared,
+    Result, Taps, Tower, clip, read_json, siglip,
+};
+
+/// One item, processed.
+#[derive(Debug, Clone)]
+pub struct LlavaInput {
+    /// The prompt's ids with the image token expanded.
+    pub input_ids: Vec<u32>,
+    pub tiles: Tiles,
+}
+
+impl LlavaInput {
+    pub fn seq_len(&self) -> usize {
+        self.input_ids.len()
+    }
+}
+
+enum VisionEncoder {
+    Clip(clip::Tower),
+    Siglip(siglip::Tower),
+}
+
+impl VisionEncoder {
+    fn forward(&self, pixels: &Tensor, taps: &Taps) -> candle_core::Result<Vec<Tensor>> {
+        match self {
+            Self::Clip(t) => t.forward(pixels, taps),
+            Self::Siglip(t) => t.forward(pixels, taps),
+        }
+    }
+}
+
+struct Projector {
+    linear_1: Linear,
+    act: Activation,
+    linear_2: Linear,
+}
+
+impl Projector {
+    fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        self.linear_2
+            .forward(&self.act.forward(&self.linear_1.forward(x)?)?)
+    }
+}
+
+/// Where an image's tile features go: the grid of tiles, the part of the
+/// feature map that is image (not padding), and its size after scaling.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FeatureLayout {
+    /// Tiles `(rows, cols)`.
+    pub tiles: (usize, usize),
+    /// First row and first column kept by the unpad, and how many.
+    pub top: usize,
+    pub left: usize,
+    pub kept: (usize, usize),
+    /// `(rows, cols)` of the feature map that gets the newlines.
+    pub out: (usize, usize),
+}
+
+impl FeatureLayout {
+    /// Features of the tiles, newlines included.
+    pub fn tile_tokens(&self) -> usize {
+        self.out.0 * (self.out.1 + 1)
+    }
+}
+
+/// Python's `int(round(x, 7))`.
+fn round7_int(x: f64) -> i64 {
+    ((x * 1e7).round() / 1e7).trunc() as i64
+}
+
+/// The weight names a checkpoint uses for each part, probed from its files.
+struct Naming {
+    /// (module path of transformers 5, the file's prefix)
+    prefixes: Vec<(&'static str, String)>,
+}
+
+impl Naming {
+    fn probe(lazy: &LazySafetensors) -> Self {
+        let names: std::collections::HashSet<&str> = lazy.names().collect();
+        let pick = |candidates: &[&str], probe: &str| {
+            candidates
+                .iter()
+                .find(|c| names.contains(format!("{c}{probe}").as_str()))
+                .or(candidates.first())
+                .map(|c| c.to_string())
+                .unwrap_or_default()
+        };
+        let prefixes = vec![
+            (
+                "model.vision_tower.",
+                pick(
+                    &[
+                        "model.vision_tower.",
+                        "model.vision_tower.vision_model.",
+                        "vision_tower.vision_model.",
+                        "vision_tower.",
+                    ],
+                    "embeddings.patch_embedding.weight",
+                ),
+            ),
+            (
+                "model.multi_modal_projector.",
+                pick(
+                    &["model.multi_modal_projector.", "multi_modal_projector."],
+                    "linear_1.weight",
+                ),
+            ),
+            (
+                "model.image_newline",
+                pick(&["model.image_newline", "image_newline"], ""),
+            ),
+            (
+                "model.language_model.",
+                pick(
+                    &["model.language_model.", "language_model.model."],
+                    "embed_tokens.weight",
+                ),
+            ),
+            (
+                "lm_head.",
+                pick(&["lm_head.", "language_model.lm_head."], "weight"),
+            ),
+        ];
+        Self { prefixes }
+    }
+
+    fn file_name(&self, module: &str) -> String {
+        for (path, file) in &self.prefixes {
+            if let Some(rest) = module.strip_prefix(path) {
+                return format!("{file}{rest}");
+            }
+        }
+        module.to_string()
+    }
+}
+
+pub struct Llava {
+    config: LlavaConfig,
+    images: AnyresProcessor,
+    prompter: ImagePrompter,
+    vision: VisionEncoder,
+    projector: Projector,
+    /// `[D]`, appended to every row of the tile features.
+    newline: Tensor,
+    decoder: Decoder,
+    inv_freq: Vec<f32>,
+    eos: Vec<u32>,
+    info: ModelInfo,
+    device: Device,
+    dtype: DType,
+}
+
+impl Llava {
+    pub fn load(dir: &Path, device: &Device, dtype: DType) -> Result<Self> {
+        let config_path = dir.join("config.json");
+        let config = LlavaConfig::from_value(&read_json(&config_path)?).map_err(|message| {
+            ModelError::Config {
+                path: config_path.clone(),
+                message,
+            }
+        })?;
+        let onevision = config.max_tiles.is_some();
+        let images = AnyresProcessor::load(dir, onevision)?;
+        let side = config.vision.image_size();
+        if images.tile as usize != side || images.tile_output() != Some((side as u32, side as u32))
+        {
+            return Err(ModelError::Config {
+                path: dir.to_path_buf(),
+                message: format!(
+                    "the processor makes {}-px tiles ({:?} after its steps); the vision tower takes {side}",
+                    images.tile,
+                    images.tile_output()
+                ),
+            });
+        }
+        let mut images = images;
+        // The model's pinpoints place the features; the processor's must
+        // tile the same way.
+        if images.pinpoints.is_empty() {
+            images.pinpoints = config.pinpoints.clone();
+        } else if images.pinpoints != config.pinpoints {
+            return Err(ModelError::Config {
+                path: dir.to_path_buf(),
+                message: "the processor's image_grid_pinpoints differ from the model's".into(),
+            });
+        }
+        let prompter = ImagePrompter::load(dir, config.image_token_id)?;
+        let lazy = LazySafetensors::open(dir)?;
+        let naming = Naming::probe(&lazy);
+        let vb = VarBuilder::from_backend(Box::new(lazy), dtype, device.clone())
+            .rename_f(move |name| naming.file_name(name));
+        let tower_vb = vb.pp("model.vision_tower");
+        let vision = match &config.vision {
+            VisionConfig::Clip(c) => VisionEncoder::Clip(clip::Tower::load(tower_vb, c)?),
+            VisionConfig::Siglip(c) => VisionEncoder::Siglip(siglip::Tower::load(tower_vb, c)?),
+        };
+        let d = config.text.decoder.hidden_size;
+        let dv = config.vision.hidden_size() * config.feature_layers.len();
+        let proj = vb.pp("model.multi_modal_projector");
+        let linear = |i, o, vb| {
+            if config.projector_bias {
+                candle_nn::linear(i, o, vb)
+            } else {
+                candle_nn::linear_no_bias(i, o, vb)
+            }
+        };
+        let projector = Projector {
+            linear_1: linear(dv, d, proj.pp("linear_1"))?,
+            act: config.projector_act,
+            linear_2: linear(d, d, proj.pp("linear_2"))?,
+        };
+        let newline = vb.get(d, "model.image_newline")?;
+        let decoder = Decoder::load(
+            &config.text.decoder,
+            vb.pp("model.language_model"),
+            vb.clone(),
+        )?;
+        let eos = generation_eos(dir)?.unwrap_or_else(|| config.text.eos_token_ids.clone());
+        let g = config.vision.grid();
+        let info = ModelInfo {
+            model_type: config.model_type.clone(),
+            hidden_size: d,
+            num_hidden_states: decoder.num_layers() + 1,
+            image_size: ImageSize {
+                height: side,
+                width: side,
+            },
+            num_image_tokens: g * g,
+            promptable: true,
+            has_text_tower: false,
+            text: None,
+            can_generate: true,
+            lora: None,
+        };
+        Ok(Self {
+            inv_freq: config.text.inverse_frequencies(),
+            config,
+            images,
+            prompter,
+            vision,
+            projector,
+            newline,
+            decoder,
+            eos,
+            info,
+            device: device.clone(),
+            dtype,
+        })
+    }
+
+    pub fn config(&self) -> &LlavaConfig {
+        &self.config
+    }
+
+    pub fn num_hidden_states(&self) -> usize {
+        self.decoder.num_layers() + 1
+    }
+
+    /// Where the tile features of an image of `(height, width)` go, as
+    /// `pack_image_features` (and the processor's token count) lays them.
+    pub fn feature_layout(&self, (h, w): (usize, usize)) -> Result<FeatureLayout> {
+        let side = self.config.vision.image_size();
+        let g = self.config.vision.grid();
+        let (bh, bw) = select_best_resolution((h as u32, w as u32), &self.config.pinpoints)
+            .ok_or_else(|| ModelError::InvalidInput("no image_grid_pinpoints".into()))?;
+        let tiles = (bh as usize / side, bw as usize / side);
+        let (ch, cw) = (tiles.0 * g, tiles.1 * g);
+        let (hf, wf) = (h as f64, w as f64);
+        let (mut top, mut left, mut kept) = (0, 0, (ch, cw));
+        if wf / hf > cw as f64 / ch as f64 {
+            let new_h = round7_int(hf * (cw as f64 / wf));
+            let pad = (ch as i64 - new_h).div_euclid(2).max(0) as usize;
+            top = pad;
+            kept.0 = ch.saturating_sub(2 * pad);
+        } else {
+            let new_w = round7_int(wf * (ch as f64 / hf));
+            let pad = (cw as i64 - new_w).div_euclid(2).max(0) as usize;
+            left = pad;
+            kept.1 = cw.saturating_sub(2 * pad);
+        }
+        let mut out = kept;
+        if let Some(max) = self.config.max_tiles {
+            let ratio = ((kept.0 * kept.1) as f64 / (max * g * g) as f64).sqrt();
+            if ratio > 1.1 {
+                out = (
+                    (kept.0 as f64 / ratio).floor() as usize,
+                    (kept.1 as f64 / ratio).floor() as usize,
+                );
+            }
+        }
+        if kept.0 == 0 || kept.1 == 0 || out.0 == 0 || out.1 == 0 {
+            return Err(ModelError::UnservableImage(format!(
+                "a {w}x{h} image is too thin for this model's tiles"
+            )));
+        }
+        Ok(FeatureLayout {
+            tiles,
+            top,
+            left,
+            kept,
+            out,
+        })
+    }
+
+    /// Tokens an image of `(height, width)` gives the decoder.
+    pub fn image_tokens(&self, size: (usize, usize)) -> Result<usize> {
+        let g = self.config.vision.grid();
+        Ok(g * g + self.feature_layout(size)?.tile_tokens())
+    }
+
+    /// The processor's outputs for one image and prompt (CPU only).
+    pub fn process(&self, image: &DynamicImage, prompt: &str) -> Result<LlavaInput> {
+        let tiles = self.images.process(image)?;
+        let tokens = self.image_tokens(tiles.image_size)?;
+        let input_ids = self.prompter.ids(prompt, tokens)?;
+        Ok(LlavaInput { input_ids, tiles })
+    }
+
+    fn check(&self, item: &LlavaInput) -> Result<FeatureLayout> {
+        let vocab = self.decoder.vocab_size();
+        if let Some(id) = item.input_ids.iter().find(|&&i| i as usize >= vocab) {
+            return Err(ModelError::InvalidInput(format!(
+                "token id {id} outside the vocabulary of {vocab}"
+            )));
+        }
+        let layout = self.feature_layout(item.tiles.image_size)?;
+        let side = self.config.vision.image_size();
+        let n = 1 + layout.tiles.0 * layout.tiles.1;
+        if item.tiles.pixel_values.dims() != [n, 3, side, side] {
+            return Err(ModelError::InvalidInput(format!(
+                "pixel values {:?} for {n} tiles of {side} px",
+                item.tiles.pixel_values.dims()
+            )));
+        }
+        Ok(layout)
+    }
+
+    /// The image features of each item (`[tokens, D]`), the vision tower
+    /// run once over every tile of the batch.
+    fn image_features(&self, batch: &[&LlavaInput]) -> Result<Vec<Tensor>> {
+        let layouts = batch
+            .iter()
+            .map(|i| self.check(i))
+            .collect::<Result<Vec<_>>>()?;
+        let pixels: Vec<&Tensor> = batch.iter().map(|i| &i.tiles.pixel_values).collect();
+        let pixels = Tensor::cat(&pixels, 0)?
+            .to_device(&self.device)?
+            .to_dtype(self.dtype)?;
+        let taps = Taps::new(self.config.feature_layers.iter().copied());
+        let states = self.vision.forward(&pixels, &taps)?;
+        let picked = self
+            .config
+            .feature_layers
+            .iter()
+            .map(|l| {
+                let at = taps.indices().binary_search(l).map_err(|_| {
+                    ModelError::InvalidInput(format!("vision hidden state {l} was not computed"))
+                })?;
+                Ok(states[at].clone())
+            })
+            .collect::<Result<Vec<_>>>()?;
+        let mut selected = Tensor::cat(&picked, D::Minus1)?;
+        if self.config.drop_cls {
+            let t = selected.dim(1)?;
+            selected = selected.narrow(1, 1, t - 1)?;
+        }
+        let features = self.projector.forward(&selected)?;
+        let mut out = Vec::with_capacity(batch.len());
+        let mut at = 0;
+        for layout in &layouts {
+            let n = 1 + layout.tiles.0 * layout.tiles.1;
+            out.push(self.pack(&features.narrow(0, at, n)?, layout)?);
+            at += n;
+        }
+        Ok(out)
+    }
+
+    /// `pack_image_features` for one image: `features` `[1 + tiles, g*g, D]`.
+    fn pack(&self, features: &Tensor, layout: &FeatureLayout) -> Result<Tensor> {
+        let g = self.config.vision.grid();
+        let (th, tw) = layout.tiles;
+        let d = features.dim(2)?;
+        let base = features.i(0)?;
+        let map = features
+            .narrow(0, 1, th * tw)?
+            .reshape((th, tw, g, g, d))?
+            .permute((4, 0, 2, 1, 3))?
+            .reshape((d, th * g, tw * g))?
+            .narrow(1, layout.top, layout.kept.0)?
+            .narrow(2, layout.left, layout.kept.1)?;
+        let map = if layout.out != layout.kept {
+            bilinear(&map, layout.out)?
+        } else {
+            map
+        };
+        let (oh, ow) = layout.out;
+        let newline = self
+            .newline
+            .to_dtype(map.dtype())?
+            .reshape((d, 1, 1))?
+            .broadcast_as((d, oh, 1))?;
+        let rows = Tensor::cat(&[&map, &newline], 2)?
+            .reshape((d, oh * (ow + 1)))?
+            .t()?;
+        Ok(Tensor::cat(&[&base, &rows], 0)?)
+    }
+
+    /// Embeddings (hidden state 0) of a right-padded batch, the image
+    /// features in place of the image tokens, and its rotary angles.
+    fn embed_batch(&self, batch: &[&LlavaInput]) -> Result<(Tensor, RopeAngles, Vec<usize>)> {
+        if batch.is_empty() {
+            return Err(ModelError::InvalidInput("empty batch".into()));
+        }
+        let features = self.image_features(batch)?;
+        let s = batch.iter().map(|i| i.seq_len()).max().unwrap_or(0);
+        let d = self.config.text.decoder.hidden_size;
+        let mut rows = Vec::with_capacity(batch.len());
+        let mut positions = Vec::with_capacity(batch.len() * s);
+        for (item, feats) in batch.iter().zip(&features) {
+            let ids = &item.input_ids;
+            let n = ids.len();
+            let image = self.config.image_token_id;
+            let count = ids.iter().filter(|&&i| i == image).count();
+            if count != feats.dim(0)? {
+                return Err(ModelError::InvalidInput(format!(
+                    "{count} image tokens for {} image features",
+                    feats.dim(0)?
+                )));
+            }
+            // Text embeddings, then the features: each position picks its row.
+            let mut next = n as u32;
+            let index: Vec<u32> = ids
+                .iter()
+                .enumerate()
+                .map(|(i, &id)| {
+                    if id == image {
+                        next += 1;
+                        next - 1
+                    } else {
+                        i as u32
+                    }
+                })
+                .collect();
+            let text = self.decoder.embed(ids)?.to_dtype(self.dtype)?;
+            let all = Tensor::cat(&[&text, &feats.to_dtype(self.dtype)?], 0)?;
+            let index = Tensor::from_vec(index, n, &self.device)?;
+            let mut row = all.index_select(&index, 0)?;
+            if n < s {
+                row = Tensor::cat(
+                    &[&row, &Tensor::zeros((s - n, d), self.dtype, &self.device)?],
+                    0,
+                )?;
+            }
+            rows.push(row);
+            positions.extend(0..s as u32);
+        }
+        let x = Tensor::stack(&rows, 0)?;
+        let rope =
+            RopeAngles::from_positions(&self.inv_freq, &positions, batch.len(), s, &self.device)?;
+        let lengths = batch.iter().map(|i| i.seq_len()).collect();
+        Ok((x, rope, lengths))
+    }
+
+    /// The tapped decoder hidden states of a batch of any image sizes and
+    /// lengths, right-padded; row `b` equals the item run alone on its real
+    /// positions (`mask`).
+    pub fn tapped_hidden_states(
+        &self,
+        batch: &[&LlavaInput],
+        taps: &Taps,
+    ) -> Result<BatchHiddenStates> {
+        taps.check(self.num_hidden_states())?;
+        let (x, rope, lengths) = self.embed_batch(batch)?;
+        let index = SeqIndex::prompt(&lengths, x.dim(1)?);
+        let (layers, _) = self.decoder.forward(x, &rope, &index, None, taps)?;
+        BatchHiddenStates::right_padded(taps.clone(), layers, &lengths)
+    }
+
+    /// Greedy answers with every tapped state (see [`greedy::generate`]).
+    pub fn generate_batch(
+        &self,
+        batch: &[Answer<'_, LlavaInput>],
+        taps: &Taps,
+    ) -> Result<Vec<Result<greedy::Generated>>> {
+        greedy::generate(self, batch, taps)
+    }
+}
+
+/// `F.interpolate(x[None], size, mode="bilinear", align_corners=False)[0]`
+/// of `x` `[C, H, W]`, as two matmuls with the interpolation weights.
+fn bilinear(x: &Tensor, (oh, ow): (usize, usize)) -> candle_core::Result<Tensor> {
+    let (c, h, w) = x.dims3()?;
+    // `[out, in]`: the weights of each output index on the input indices.
+    let weights = |input: usize, output: usize| {
+        let scale = input as f32 / output as f32;
+        let mut m = vec![0f32; output * input];
+        for o in 0..output {
+            let src = (scale * (o as f32 + 0.5) - 0.5).max(0.0);
+            let i0 = (src as usize).min(input - 1);
+            let i1 = if i0 < input - 1 { i0 + 1 } else { i0 };
+            let l1 = src - i0 as f32;
+            m[o * input + i0] += 1.0 - l1;
+            m[o * input + i1] += l1;
+        }
+        Tensor::from_vec(m, (output, input), x.device())?.to_dtype(x.dtype())
+    };
+    let rx = weights(w, ow)?;
+    let ry = weights(h, oh)?;
+    // Along the width, then along the height.
+    let y = x
+        .reshape((c * h, w))?
+        .matmul(&rx.t()?)?
+        .reshape((c, h, ow))?;
+    let y = y
+        .transpose(1, 2)?
+        .contiguous()?
+        .reshape((c * ow, h))?
+        .matmul(&ry.t()?)?
+        .reshape((c, ow, oh))?;
+    y.transpose(1, 2)?.contiguous()
+}
+
+impl GreedyDecoder for Llava {
+    type Input = LlavaInput;
+    type Cache = KvCache;
+
+    fn device(&self) -> &Device {
+        &self.device
+    }
+
+    fn dtype(&self) -> DType {
+        self.dtype
+    }
+
+    fn hidden_size(&self) -> usize {
+        self.config.text.decoder.hidden_size
+    }
+
+    fn logits_size(&self) -> usize {
+        self.decoder.logits_size()
+    }
+
+    fn num_hidden_states(&self) -> usize {
+        Llava::num_hidden_states(self)
+    }
+
+    fn max_positions(&self) -> usize {
+        self.config.text.max_position_embeddings
+    }
+
+    fn prompt_len(&self, input: &LlavaInput) -> usize {
+        input.seq_len()
+    }
+
+    fn is_eos(&self, token: u32) -> bool {
+        self.eos.contains(&token)
+    }
+
+    fn prefill(&self, batch: &[&LlavaInput], cache: &mut KvCache) -> Result<Tensor> {
+        let (x, rope, lengths) = self.embed_batch(batch)?;
+        let index = SeqIndex::prompt(&lengths, x.dim(1)?);
+        let (_, last) = self
+            .decoder
+            .forward(x, &rope, &index, Some(cache), &Taps::default())?;
+        last.ok_or_else(|| ModelError::InvalidInput("no final state".into()))
+    }
+
+    fn step(
+        &self,
+        rows: &[&LlavaInput],
+        tokens: &[u32],
+        step: usize,
+        padded: usize,
+        cache: &mut KvCache,
+        taps: &Taps,
+    ) -> Result<(Vec<Tensor>, Tensor)> {
+        let b = rows.len();
+        let x = self
+            .decoder
+            .embed(tokens)?
+            .to_dtype(self.dtype)?
+            .reshape((b, 1, ()))?;
+        let lengths: Vec<usize> = rows.iter().map(|r| r.seq_len()).collect();
+        let positions: Vec<u32> = lengths.iter().map(|&l| (l + step) as u32).collect();
+        let rope = RopeAngles::from_positions(&self.inv_freq, &positions, b, 1, &self.device)?;
+        let index = SeqIndex::step(&lengths, padded, step);
+        let (tapped, last) = self.decoder.forward(x, &rope, &index, Some(cache), taps)?;
+        let last = last.ok_or_else(|| ModelError::InvalidInput("no final state".into()))?;
+        Ok((tapped, last))
+    }
+
+    fn logits(&self, h: &Tensor) -> Result<Tensor> {
+        Ok(self.decoder.logits(h)?)
+    }
+}
+
+/// LLaVA as a served model: every item is an image and a prompt through
+/// the decoder (`Tower::Language`).
+impl EmbedModel for Llava {
+    type Input = LlavaInput;
+
+    fn info(&self) -> &ModelInfo {
+        &self.info
+    }
+
+    fn prepare(
+        &self,
+        image: Option<&DynamicImage>,
+        prompt: Option<&str>,
+    ) -> Result<Prepared<LlavaInput>> {
+        let (Some(image), Some(prompt)) = (image, prompt) else {
+            return Err(ModelError::NeedsImageAndPrompt {
+                model_type: self.info.model_type.clone(),
+            });
+        };
+        let input = self.process(image, prompt)?;
+        let max_tokens = self.config.text.max_position_embeddings;
+        if input.seq_len() > max_tokens {
+            return Err(ModelError::PromptTooLong { max_tokens });
+        }
+        Ok(Prepared {
+            tokens: input.seq_len(),
+            input,
+            tower: Tower::Language,
+        })
+    }
+
+    fn forward(
+        &self,
+        tower: Tower,
+        batch: &[&LlavaInput],
+        taps: &Taps,
+    ) -> Result<BatchHiddenStates> {
+        if tower != Tower::Language {
+            return Err(ModelError::NeedsImageAndPrompt {
+                model_type: self.info.model_type.clone(),
+            });
+        }
+        self.tapped_hidden_states(batch, taps)
+    }
+
+    fn generate(
+        &self,
+        batch: &[Answer<'_, LlavaInput>],
+        taps: &Taps,
+    ) -> Result<Vec<Result<BatchHiddenStates>>> {
+        Ok(greedy::as_hidden_states(
+            self.generate_batch(batch, taps)?,
+            taps,
+        ))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn bilinear_matches_torch() {
+        // torch: F.interpolate(arange(12.).view(1, 1, 3, 4), [2, 3],
+        // mode="bilinear", align_corners=False)
+        let x = Tensor::arange(0f32, 12.0, &Device::Cpu)
+            .unwrap()
+            .reshape((1, 3, 4))
+            .unwrap();
+        let y = bilinear(&x, (2, 3)).unwrap().flatten_all().unwrap();
+        let want = [1.1666666f32, 2.5, 3.8333333, 7.1666665, 8.5, 9.833333];
+        for (g, w) in y.to_vec1::<f32>().unwrap().iter().zip(want) {
+            assert!((g - w).abs() < 1e-5, "{g} vs {w}");
+        }
+    }
+
+    #[test]
+    fn python_round_to_seven_places_then_int() {
+        assert_eq!(round7_int(23.999_999_99), 24);
+        assert_eq!(round7_int(23.7), 23);
+    }
+}

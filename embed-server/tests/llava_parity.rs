@@ -1,0 +1,271 @@
+//! Parity with transformers for the LLaVA-NeXT family: tiny random-weight
+//! `llava_next` checkpoints (CLIP + Mistral with an explicit head_dim and a
+//! sliding window; CLIP + Llama with llama3 rope scaling, attention and MLP
+//! biases, tied embeddings and a Llama-3 template) and a `llava_onevision`
+//! one (SigLIP whose image size is no multiple of its patch + Qwen2, with
+//! `anyres_max_2` scaling), made by `tests/parity/make_llava.py` with the
+//! .venv transformers (PIL image processors, eager attention). Images take
+//! both unpad branches, one tile and several.
+//!
+//! Checked at float32: pixel values (every tile) exactly, image sizes and
+//! ids identical, every decoder hidden state within 1e-4 + 1e-4 relative,
+//! the greedy ids identical and the hidden states at the generated positions
+//! within the same tolerance; every weight layout gives the same; a batch of
+//! mixed image sizes equals one by one within 1e-5.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::sync::OnceLock;
+
+use candle_core::{DType, Device, IndexOp, Tensor};
+use embed_server::models::llava::{Llava, LlavaInput};
+use embed_server::models::{Answer, Taps};
+use serde::Deserialize;
+
+const TOL: f32 = 1e-4;
+const BATCH_TOL: f32 = 1e-5;
+
+#[derive(Deserialize)]
+struct Case {
+    model: String,
+    image: String,
+    prompt: String,
+    case: String,
+    generated: bool,
+}
+
+#[derive(Deserialize)]
+struct Cases {
+    max_new_tokens: usize,
+    cases: Vec<Case>,
+}
+
+struct Fixture {
+    dir: PathBuf,
+    cases: Cases,
+}
+
+fn root() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
+}
+
+fn fixture() -> &'static Fixture {
+    static FIXTURE: OnceLock<Fixture> = OnceLock::new();
+    FIXTURE.get_or_init(|| {
+        let dir = Path::new(env!("CARGO_TARGET_TMPDIR")).join("llava_parity");
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).unwrap();
+        let python = root().join(".venv/bin/python");
+        let out = Command::new(&python)
+            .arg(root().join("tests/parity/make_llava.py"))
+            .arg(&dir)
+            .output()
+            .unwrap_or_else(|e| panic!("running {}: {e} (run scripts/setup.sh)", python.display()));
+        assert!(
+            out.status.success(),
+            "make_llava.py failed:\n{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let cases =
+            serde_json::from_str(&std::fs::read_to_string(dir.join("refs/cases.json")).unwrap())
+                .unwrap();
+        Fixture { dir, cases }
+    })
+}
+
+fn load(name: &str) -> Llava {
+    Llava::load(&fixture().dir.join(name), &Device::Cpu, DType::F32)
+        .unwrap_or_else(|e| panic!("loading {name}: {e}"))
+}
+
+fn refs(case: &str) -> HashMap<String, Tensor> {
+    let path = fixture()
+        .dir
+        .join("refs")
+        .join(format!("{case}.safetensors"));
+    candle_core::safetensors::load(&path, &Device::Cpu).unwrap()
+}
+
+fn image(name: &str) -> image::DynamicImage {
+    image::open(fixture().dir.join(format!("{name}.png"))).unwrap()
+}
+
+/// `max (|a - b| - rel * |b|)`, which must stay below the absolute tolerance.
+fn excess(a: &Tensor, b: &Tensor, rel: f32) -> f32 {
+    assert_eq!(a.dims(), b.dims());
+    let flat = |t: &Tensor| {
+        t.to_dtype(DType::F32)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap()
+    };
+    let (a, b) = (flat(a), flat(b));
+    a.iter()
+        .zip(&b)
+        .map(|(x, y)| (x - y).abs() - rel * y.abs())
+        .fold(0f32, f32::max)
+}
+
+fn ids(t: &Tensor) -> Vec<u32> {
+    t.to_dtype(DType::I64)
+        .unwrap()
+        .to_vec1::<i64>()
+        .unwrap()
+        .into_iter()
+        .map(|i| i as u32)
+        .collect()
+}
+
+/// The largest hidden-state difference seen.
+fn check_case(model: &Llava, case: &Case, max_new_tokens: usize) -> f32 {
+    let r = refs(&case.case);
+    let input = model.process(&image(&case.image), &case.prompt).unwrap();
+    let name = &case.case;
+    assert_eq!(
+        input.tiles.pixel_values.dims(),
+        r["pixel_values"].dims(),
+        "{name}: pixel_values shape"
+    );
+    let d = excess(&input.tiles.pixel_values, &r["pixel_values"], 0.0);
+    assert!(d <= 0.0, "{name}: pixel values differ by {d}");
+    let size = r["image_sizes"].to_vec1::<i64>().unwrap();
+    let (h, w) = input.tiles.image_size;
+    assert_eq!(size, vec![h as i64, w as i64], "{name}: image_sizes");
+    assert_eq!(input.input_ids, ids(&r["input_ids"]), "{name}: input_ids");
+    let n = model.num_hidden_states();
+    let states = model
+        .tapped_hidden_states(&[&input], &Taps::all(n))
+        .unwrap();
+    let mut worst = 0f32;
+    for i in 0..n {
+        let ours = states.layer(i).unwrap().i(0).unwrap();
+        let d = excess(&ours, &r[&format!("hidden_states.{i}")], TOL);
+        assert!(d <= TOL, "{name}: hidden_states[{i}] off by {d}");
+        worst = worst.max(excess(&ours, &r[&format!("hidden_states.{i}")], 0.0));
+    }
+    if case.generated {
+        let keep_going = || true;
+        let answer = Answer {
+            input: &input,
+            max_new_tokens,
+            keep_going: &keep_going,
+        };
+        let g = model
+            .generate_batch(&[answer], &Taps::all(n))
+            .unwrap()
+            .pop()
+            .unwrap()
+            .unwrap();
+        assert_eq!(g.token_ids, ids(&r["generated_ids"]), "{name}: greedy ids");
+        for i in 0..n {
+            let d = excess(&g.hidden_states[i], &r[&format!("generated.{i}")], TOL);
+            assert!(d <= TOL, "{name}: generated hidden_states[{i}] off by {d}");
+        }
+    }
+    worst
+}
+
+const MODELS: [&str; 3] = ["llava_next-mistral", "llava_next-llama", "llava_onevision"];
+
+#[test]
+fn every_case_matches_transformers_in_every_layout() {
+    let f = fixture();
+    for kind in MODELS {
+        let mut layouts = vec!["", "-hub"];
+        if kind == "llava_onevision" {
+            layouts.push("-saved");
+        }
+        for layout in layouts {
+            let model = load(&format!("{kind}{layout}"));
+            let mut worst = 0f32;
+            for case in f.cases.cases.iter().filter(|c| c.model == kind) {
+                worst = worst.max(check_case(&model, case, f.cases.max_new_tokens));
+            }
+            eprintln!("{kind}{layout}: largest hidden-state difference {worst:e}");
+        }
+    }
+}
+
+#[test]
+fn the_images_cover_both_unpad_branches_several_tiles_and_the_scaling() {
+    for kind in MODELS {
+        let model = load(kind);
+        let mut rows_cut = false;
+        let mut cols_cut = false;
+        let mut multi = false;
+        let mut scaled = false;
+        for name in ["frame", "small", "wide", "tall", "big"] {
+            let im = image(name);
+            let l = model
+                .feature_layout((im.height() as usize, im.width() as usize))
+                .unwrap();
+            rows_cut |= l.top > 0;
+            cols_cut |= l.left > 0;
+            multi |= l.tiles.0 * l.tiles.1 > 1;
+            scaled |= l.out != l.kept;
+        }
+        assert!(rows_cut && cols_cut && multi, "{kind}");
+        // OneVision's anyres_max scaling runs on some images, not on others.
+        assert_eq!(scaled, kind == "llava_onevision", "{kind}");
+    }
+}
+
+#[test]
+fn mixed_image_sizes_in_a_batch_equal_one_by_one() {
+    for kind in MODELS {
+        let model = load(kind);
+        let n = model.num_hidden_states();
+        let items: Vec<LlavaInput> = [
+            ("big", "What is the robot doing?"),
+            ("small", "Hi"),
+            ("wide", "Focus on the robot arm."),
+        ]
+        .iter()
+        .map(|(img, p)| model.process(&image(img), p).unwrap())
+        .collect();
+        let batch_refs: Vec<&LlavaInput> = items.iter().collect();
+        let taps = Taps::all(n);
+        let batch = model.tapped_hidden_states(&batch_refs, &taps).unwrap();
+        let lengths = batch.lengths().unwrap();
+        for (b, item) in items.iter().enumerate() {
+            assert_eq!(lengths[b], item.seq_len());
+            let single = model.tapped_hidden_states(&[item], &taps).unwrap();
+            for i in 0..n {
+                let ours = batch.layer(i).unwrap().i((b, ..item.seq_len())).unwrap();
+                let d = excess(&ours, &single.layer(i).unwrap().i(0).unwrap(), 0.0);
+                assert!(d <= BATCH_TOL, "{kind}: row {b} layer {i} off by {d}");
+            }
+        }
+        let keep_going = || true;
+        let answers: Vec<Answer<'_, LlavaInput>> = items
+            .iter()
+            .zip([3, 5, 4])
+            .map(|(input, max_new_tokens)| Answer {
+                input,
+                max_new_tokens,
+                keep_going: &keep_going,
+            })
+            .collect();
+        let together = model.generate_batch(&answers, &taps).unwrap();
+        for (answer, got) in answers.iter().zip(together) {
+            let got = got.unwrap();
+            let alone = model
+                .generate_batch(std::slice::from_ref(answer), &taps)
+                .unwrap()
+                .pop()
+                .unwrap()
+                .unwrap();
+            assert_eq!(got.token_ids, alone.token_ids, "{kind}: batched greedy ids");
+            for (x, y) in got.hidden_states.iter().zip(&alone.hidden_states) {
+                let d = excess(x, y, 0.0);
+                assert!(
+                    d <= BATCH_TOL,
+                    "{kind}: batched generated states off by {d}"
+                );
+            }
+        }
+    }
+}

@@ -1,0 +1,134 @@
+//! The real embed-server serving the tiny LLaVA-family checkpoints of
+//! `tests/parity/make_llava.py` (`llava_next` with CLIP + Mistral, and
+//! `llava_onevision` with SigLIP + Qwen2): `/v1/embed` with an image and a
+//! prompt gives the mean of transformers' hidden states at layer -2 over the
+//! prompt positions and over a greedy answer's positions, and a batch of two
+//! image sizes equals the items one by one.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use base64::Engine;
+use promptlam_tests::json_vector as vector;
+use promptlam_tests::{Server, safetensors_f32, workspace_root};
+use serde_json::{Value, json};
+
+const ATOL: f64 = 1e-4;
+const RTOL: f64 = 1e-4;
+
+fn fixtures() -> PathBuf {
+    let dir = Path::new(env!("CARGO_TARGET_TMPDIR")).join("llava_api");
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let python = workspace_root().join(".venv/bin/python");
+    let out = Command::new(&python)
+        .arg(workspace_root().join("tests/parity/make_llava.py"))
+        .arg(&dir)
+        .output()
+        .unwrap_or_else(|e| panic!("running {}: {e}", python.display()));
+    assert!(
+        out.status.success(),
+        "make_llava.py failed:\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    dir
+}
+
+/// Mean over the rows of `[T, width]` `name` in a reference file.
+fn mean_rows(path: &Path, name: &str, width: usize) -> Vec<f64> {
+    let v = safetensors_f32(path, name);
+    let rows = v.len() / width;
+    (0..width)
+        .map(|d| (0..rows).map(|r| v[r * width + d] as f64).sum::<f64>() / rows as f64)
+        .collect()
+}
+
+fn assert_close(got: &[f64], want: &[f64], what: &str) -> f64 {
+    assert_eq!(got.len(), want.len(), "{what}: width");
+    let mut worst = 0f64;
+    for (i, (a, b)) in got.iter().zip(want).enumerate() {
+        let d = (a - b).abs();
+        assert!(d <= ATOL + RTOL * b.abs(), "{what}[{i}]: {a} vs {b}");
+        worst = worst.max(d);
+    }
+    worst
+}
+
+fn png_b64(path: &Path) -> String {
+    base64::engine::general_purpose::STANDARD.encode(std::fs::read(path).unwrap())
+}
+
+#[test]
+fn llava_models_serve_transformers_hidden_states() {
+    let dir = fixtures();
+    let cases: Value =
+        serde_json::from_slice(&std::fs::read(dir.join("refs/cases.json")).unwrap()).unwrap();
+    let max_new_tokens = cases["max_new_tokens"].as_u64().unwrap();
+    let client = reqwest::blocking::Client::new();
+    for model in ["llava_next-mistral", "llava_onevision"] {
+        let server = Server::start(&["--model", dir.join(model).to_str().unwrap()]);
+        let info = server.get_json("/info");
+        let width = info["model"]["hidden_size"].as_u64().unwrap() as usize;
+        let layers = info["model"]["num_hidden_states"].as_u64().unwrap() as usize;
+        let url = server.url("/v1/embed");
+        let mut singles = Vec::new();
+        let mut worst = 0f64;
+        for case in cases["cases"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .filter(|c| c["model"] == model && (c["image"] == "wide" || c["image"] == "tall"))
+        {
+            let refs = dir.join(format!(
+                "refs/{}.safetensors",
+                case["case"].as_str().unwrap()
+            ));
+            let item = json!({
+                "image": png_b64(&dir.join(format!("{}.png", case["image"].as_str().unwrap()))),
+                "prompt": case["prompt"],
+            });
+            let body = json!({"items": [item.clone()], "layer": -2});
+            let r: Value = client
+                .post(&url)
+                .json(&body)
+                .send()
+                .unwrap()
+                .json()
+                .unwrap();
+            let got = vector(&r["data"][0]["embedding"]);
+            let want = mean_rows(&refs, &format!("hidden_states.{}", layers - 2), width);
+            worst = worst.max(assert_close(&got, &want, &format!("{model} prompt")));
+            singles.push((item, got));
+            if case["generated"] == true {
+                let body = json!({"items": [singles.last().unwrap().0], "layer": -2,
+                    "source": "generated", "max_new_tokens": max_new_tokens});
+                let r: Value = client
+                    .post(&url)
+                    .json(&body)
+                    .send()
+                    .unwrap()
+                    .json()
+                    .unwrap();
+                let got = vector(&r["data"][0]["embedding"]);
+                let want = mean_rows(&refs, &format!("generated.{}", layers - 2), width);
+                worst = worst.max(assert_close(&got, &want, &format!("{model} generated")));
+            }
+        }
+        assert_eq!(singles.len(), 4, "{model}");
+        println!("{model}: max |diff| {worst:e}");
+        // Two image sizes (several tiles each) in one batch.
+        let items: Vec<&Value> = singles.iter().map(|(item, _)| item).collect();
+        let r: Value = client
+            .post(&url)
+            .json(&json!({"items": items, "layer": -2}))
+            .send()
+            .unwrap()
+            .json()
+            .unwrap();
+        for (i, (_, single)) in singles.iter().enumerate() {
+            for (a, b) in vector(&r["data"][i]["embedding"]).iter().zip(single) {
+                assert!((a - b).abs() < 1e-5, "{model} item {i}: {a} vs {b}");
+            }
+        }
+    }
+}
