@@ -1,6 +1,7 @@
 """embed-server against transformers on the same weights, same machine, same run.
 
 Usage: embed_server_bench.py SERVER_BIN OUT_DIR [--requests N] [--threads T]
+                              [--baseline OTHER_SERVER_BIN]
 
 Builds ViT-B/16-sized random-weight models with transformers (a CLIP vision
 tower: 768 wide, 12 layers, 224 px, patch 16; a DINOv2: 768 wide, 12 layers,
@@ -17,6 +18,8 @@ for batch sizes 1 and 32 measures images/s of
 Both sides see the same 320x240 PNG frames. Rounds alternate (server,
 transformers, server, ...) so a busy machine slows both alike; the median
 round is reported. Prints a table and writes OUT_DIR/embed_server_bench.json.
+With --baseline, a second server binary (say, a build of main) joins every
+round, so a change is measured against its baseline on the same load.
 """
 
 import argparse
@@ -139,6 +142,7 @@ def main() -> None:
     parser.add_argument("--requests", type=int, default=8, help="requests per round at batch 1")
     parser.add_argument("--rounds", type=int, default=3)
     parser.add_argument("--threads", type=int, default=torch.get_num_threads())
+    parser.add_argument("--baseline", help="a second server binary measured in the same rounds")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     args.out_dir.mkdir(parents=True, exist_ok=True)
@@ -147,6 +151,7 @@ def main() -> None:
     results = []
     for name, model_dir in dirs.items():
         server = Server(args.server_bin, model_dir, args.threads)
+        baseline = Server(args.baseline, model_dir, args.threads) if args.baseline else None
         if name.startswith("clip"):
             model, processor = CLIPVisionModel.from_pretrained(model_dir), CLIPImageProcessorPil.from_pretrained(model_dir)
         else:
@@ -154,9 +159,11 @@ def main() -> None:
         model.eval()
         try:
             for batch, requests in [(1, args.requests), (32, max(1, args.requests // 8))]:
-                rust, torch_side = [], []
+                rust, base, torch_side = [], [], []
                 for _ in range(args.rounds):
                     rust.append(images_per_s(server.embed, pngs, batch, requests))
+                    if baseline:
+                        base.append(images_per_s(baseline.embed, pngs, batch, requests))
                     torch_side.append(
                         images_per_s(lambda p: transformers_embed(model, processor, p), pngs, batch, requests)
                     )
@@ -167,14 +174,20 @@ def main() -> None:
                     "transformers_images_per_s": statistics.median(torch_side),
                 }
                 row["ratio"] = row["server_images_per_s"] / row["transformers_images_per_s"]
-                results.append(row)
-                print(
+                line = (
                     f"{name:16s} batch {batch:2d}: server {row['server_images_per_s']:7.2f} img/s, "
-                    f"transformers {row['transformers_images_per_s']:7.2f} img/s, ratio {row['ratio']:.2f}x",
-                    flush=True,
+                    f"transformers {row['transformers_images_per_s']:7.2f} img/s, ratio {row['ratio']:.2f}x"
                 )
+                if baseline:
+                    row["baseline_images_per_s"] = statistics.median(base)
+                    row["baseline_ratio"] = row["baseline_images_per_s"] / row["transformers_images_per_s"]
+                    line += f"; baseline {row['baseline_images_per_s']:7.2f} img/s, ratio {row['baseline_ratio']:.2f}x"
+                results.append(row)
+                print(line, flush=True)
         finally:
             server.close()
+            if baseline:
+                baseline.close()
     report = {"threads": args.threads, "device": "cpu", "results": results}
     tmp = args.out_dir / "embed_server_bench.json.tmp"
     tmp.write_text(json.dumps(report, indent=2))
