@@ -125,8 +125,30 @@ fn start_service(
     Ok(Some(Arc::new(service)))
 }
 
+/// Keeps freed memory in the heap for the next forward pass. glibc serves
+/// every block over 32 MiB (a ViT-B batch's activations are 60-80 MB) with a
+/// fresh `mmap` and unmaps it on free, so each op of each layer page-faults
+/// and zeroes its output anew: a fifth of a batch-32 forward's time. Without
+/// `mmap` and trimming, freed blocks are reused; the heap stays at its peak
+/// (one batch's activations), as a long-running server's would anyway. One
+/// arena: a thread's own arena unmaps its sub-heaps once they are free.
+#[cfg(all(target_os = "linux", target_env = "gnu"))]
+fn keep_freed_memory() {
+    // SAFETY: mallopt only sets allocator parameters; a rejected value
+    // (return 0) leaves glibc's defaults, which are correct, only slower.
+    unsafe {
+        libc::mallopt(libc::M_MMAP_MAX, 0);
+        libc::mallopt(libc::M_TRIM_THRESHOLD, libc::c_int::MAX);
+        libc::mallopt(libc::M_ARENA_MAX, 1);
+    }
+}
+
+#[cfg(not(all(target_os = "linux", target_env = "gnu")))]
+fn keep_freed_memory() {}
+
 #[tokio::main]
 async fn main() -> anyhow::Result<()> {
+    keep_freed_memory();
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
