@@ -208,15 +208,25 @@ impl Stages {
         Ok(results)
     }
 
-    /// Every stage in order (each resumes or skips what is done), then the
-    /// run's report in `RUN_DIR/report`; `emit` gets each stage's summary.
-    pub fn all(&self, emit: &mut dyn FnMut(serde_json::Value)) -> Result<PathBuf, PipelineError> {
+    /// Every stage in order (each resumes or skips what is done); `emit`
+    /// gets each stage's summary. Returns the success rates.
+    pub fn train_and_eval(
+        &self,
+        emit: &mut dyn FnMut(serde_json::Value),
+    ) -> Result<Vec<eval::EvalResult>, PipelineError> {
         emit(to_json(&self.lam()?));
         emit(to_json(&self.bc()?));
         for summary in self.decoders()? {
             emit(to_json(&summary));
         }
-        emit(to_json(&self.eval()?));
+        let results = self.eval()?;
+        emit(to_json(&results));
+        Ok(results)
+    }
+
+    /// [`Stages::train_and_eval`], then the run's report in `RUN_DIR/report`.
+    pub fn all(&self, emit: &mut dyn FnMut(serde_json::Value)) -> Result<PathBuf, PipelineError> {
+        self.train_and_eval(emit)?;
         let results = crate::report::collect_runs(std::slice::from_ref(&self.options.run_dir))?;
         let out = self.options.run_dir.join("report");
         crate::report::write_report(&results, &out)?;

@@ -220,6 +220,13 @@ enum Command {
     /// over every index, and `sweep collect`; those spread a sweep over
     /// processes or a cluster (deploy/).
     Sweep(Box<SweepCommand>),
+    /// The paper's latent action dimension experiment (Fig. 12): LAPO,
+    /// LAPO without distractors (--clean-dataset) and LAPO+VLM
+    /// (--vlm-target) at each lam.latent_action_dim, through the whole
+    /// pipeline per task and seed; writes latent_size.csv, latent_size.md
+    /// and success_rate_by_latent_dim.png (IQM with 95% CIs). Finished runs
+    /// are skipped on restart, partial ones resumed.
+    LatentSize(Box<LatentSizeArgs>),
     /// IQM and 95% stratified-bootstrap CIs over tasks x seeds, as tables
     /// (report.md, report.json) and PNG plots.
     Report {
@@ -362,6 +369,64 @@ struct SweepArgs {
     /// says its numbers mean nothing.
     #[arg(long)]
     random_weights: bool,
+}
+
+/// `trainer latent-size`'s options.
+#[derive(clap::Args)]
+struct LatentSizeArgs {
+    /// A task's dataset with distractors (repeat, one per task).
+    #[arg(long = "dataset", required = true)]
+    datasets: Vec<PathBuf>,
+    /// The same task collected without distractors, for LAPO without
+    /// distractors (repeat; matched by task).
+    #[arg(long = "clean-dataset")]
+    clean_datasets: Vec<PathBuf>,
+    /// Folder for runs/<method>/<task>/dim<D>/seed<S>/, the table and plot.
+    #[arg(long)]
+    out: PathBuf,
+    /// The lam.latent_action_dim values (the paper's by default).
+    #[arg(long, value_delimiter = ',', default_values_t = sweep::latent_size::PAPER_LATENT_ACTION_DIMS)]
+    latent_action_dim: Vec<i64>,
+    /// general.seed of the runs (the paper uses three).
+    #[arg(long, value_delimiter = ',', default_values_t = [0, 1, 2])]
+    seeds: Vec<u64>,
+    /// LAPO+VLM's lam.target: embedding:KEY (stored by `trainer encode`)
+    /// or embedding:auto (the encode options' key; needs --server); without
+    /// it LAPO+VLM is left out.
+    #[arg(long)]
+    vlm_target: Option<FdmTarget>,
+    #[command(flatten)]
+    encode: EncodeArgs,
+    /// Override one key in every run, e.g. --set lam.num_epochs=10 (repeatable).
+    #[arg(long = "set", value_name = "SECTION.KEY=VALUE")]
+    overrides: Vec<String>,
+    /// cpu, cuda, cuda:N or auto.
+    #[arg(long, default_value = "auto")]
+    device: DeviceChoice,
+    #[arg(long, default_value_t = 500)]
+    checkpoint_every: usize,
+    /// Use only the first N trajectories of each unlabelled split.
+    #[arg(long)]
+    limit_trajectories: Option<usize>,
+}
+
+impl LatentSizeArgs {
+    fn options(&self) -> anyhow::Result<sweep::latent_size::LatentSizeOptions> {
+        Ok(sweep::latent_size::LatentSizeOptions {
+            datasets: self.datasets.clone(),
+            clean_datasets: self.clean_datasets.clone(),
+            out: self.out.clone(),
+            latent_action_dims: self.latent_action_dim.clone(),
+            seeds: self.seeds.clone(),
+            vlm_target: self.vlm_target.clone(),
+            encode: self.encode.setup(),
+            overrides: self.overrides.clone(),
+            device: self.device.resolve()?,
+            checkpoint_every: self.checkpoint_every,
+            limit_trajectories: self.limit_trajectories,
+            progress: bar,
+        })
+    }
 }
 
 impl SweepArgs {
@@ -520,6 +585,20 @@ fn main() -> anyhow::Result<()> {
             tracing::info!(out = %out.display(), "report written");
         }
         Command::Sweep(command) => run_sweep(&command)?,
+        Command::LatentSize(args) => {
+            let options = args.options()?;
+            let tally = sweep::latent_size::latent_size(&options)?;
+            println!(
+                "{} runs: {} trained, {} skipped (finished before); table in {}",
+                tally.runs,
+                tally.trained,
+                tally.skipped,
+                options
+                    .out
+                    .join(sweep::latent_size::MARKDOWN_FILE)
+                    .display()
+            );
+        }
         Command::Report { runs, out } => {
             let results = promptlam_trainer::report::collect_runs(&runs)?;
             let summary = promptlam_trainer::report::write_report(&results, &out)?;

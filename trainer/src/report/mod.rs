@@ -262,7 +262,7 @@ pub fn write_report_with(
             &out_dir.join(name),
             text,
             "Success rate: IQM with 95% CI",
-            "success rate",
+            ("labelled trajectories", "success rate"),
             &series,
         )?;
         plot_files.push(name.to_string());

@@ -336,12 +336,13 @@ pub fn estimates(
     })
 }
 
-/// Estimates in [0, 1] per labelled-trajectory count, one series per method.
+/// Estimates in [0, 1] per count on the x axis (`x_desc`: labelled
+/// trajectories, latent action dimensions), one series per method.
 pub fn by_count(
     path: &Path,
     text: Text,
     title: &str,
-    y_desc: &str,
+    (x_desc, y_desc): (&str, &str),
     series: &[Series],
 ) -> Result<(), ReportError> {
     render(path, |root| {
@@ -357,12 +358,7 @@ pub fn by_count(
         let count_labels: Vec<String> = counts.iter().map(usize::to_string).collect();
         let labels: Vec<&str> = count_labels.iter().map(String::as_str).collect();
         let name = category(&labels);
-        mesh(
-            &mut chart,
-            text,
-            ("labelled trajectories", y_desc),
-            Some((&name, n)),
-        )?;
+        mesh(&mut chart, text, (x_desc, y_desc), Some((&name, n)))?;
         let spread = 0.6 / series.len().max(1) as f64;
         for (j, s) in series.iter().enumerate() {
             let c = colour(s.colour);
@@ -628,7 +624,7 @@ mod tests {
             &paths[2],
             text,
             "success",
-            "success rate",
+            ("labelled trajectories", "success rate"),
             &[
                 Series {
                     label: "LAPO".into(),

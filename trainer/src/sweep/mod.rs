@@ -13,6 +13,7 @@
 //! `trainer sweep` is the three in a row.
 
 pub mod collect;
+pub mod latent_size;
 pub mod plan;
 pub mod run;
 
@@ -313,7 +314,7 @@ fn columns(row: &Row) -> [String; 6] {
 }
 
 /// A CSV field, quoted when it has to be.
-fn csv_field(text: &str) -> String {
+pub(crate) fn csv_field(text: &str) -> String {
     if text.contains([',', '"', '\n']) {
         format!("\"{}\"", text.replace('"', "\"\""))
     } else {

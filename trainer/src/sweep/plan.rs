@@ -108,7 +108,7 @@ pub struct SweepPlan {
     pub runs: Vec<PlannedRun>,
 }
 
-fn preset_with(preset: Preset, overrides: &[String]) -> Result<Config, SweepError> {
+pub(crate) fn preset_with(preset: Preset, overrides: &[String]) -> Result<Config, SweepError> {
     let mut config = Config::preset(preset);
     for assignment in overrides {
         config.set(assignment)?;
@@ -117,11 +117,15 @@ fn preset_with(preset: Preset, overrides: &[String]) -> Result<Config, SweepErro
 }
 
 /// (task, dataset, clean dataset) from the datasets' attributes.
-type TaskData = (String, PathBuf, Option<PathBuf>);
+pub(crate) type TaskData = (String, PathBuf, Option<PathBuf>);
 
-fn match_tasks(options: &PlanOptions) -> Result<Vec<TaskData>, SweepError> {
+/// Pairs each `--clean-dataset` with the `--dataset` of its task.
+pub(crate) fn match_tasks(
+    datasets: &[PathBuf],
+    clean_datasets: &[PathBuf],
+) -> Result<Vec<TaskData>, SweepError> {
     let mut tasks: Vec<TaskData> = Vec::new();
-    for path in &options.datasets {
+    for path in datasets {
         let task = encode::dataset_task(path)?.to_string();
         if tasks.iter().any(|t| t.0 == task) {
             return Err(SweepError::Options(format!(
@@ -130,7 +134,7 @@ fn match_tasks(options: &PlanOptions) -> Result<Vec<TaskData>, SweepError> {
         }
         tasks.push((task, path.clone(), None));
     }
-    for path in &options.clean_datasets {
+    for path in clean_datasets {
         let task = encode::dataset_task(path)?.to_string();
         let Some(entry) = tasks.iter_mut().find(|t| t.0 == task) else {
             return Err(SweepError::Options(format!(
@@ -173,7 +177,7 @@ pub fn plan(options: &PlanOptions) -> Result<SweepPlan, SweepError> {
     }
     let grid = expand(&options.grid, model.promptable, model.can_generate);
     notes.extend(grid.notes.iter().cloned());
-    let tasks = match_tasks(options)?;
+    let tasks = match_tasks(&options.datasets, &options.clean_datasets)?;
     if options.clean_datasets.is_empty() {
         notes.push(
             "No --clean-dataset given: the LAPO reference without distractors is left out.".into(),
