@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 import torch
 from PIL import Image
-from transformers import AutoModelForImageTextToText, AutoProcessor
+from transformers import AutoImageProcessor, AutoModelForImageTextToText, AutoProcessor
 
 PROMPT = "Do not describe background features. Focus on the robot arm and the drawer handle."
 
@@ -89,7 +89,9 @@ def main() -> None:
                 break
             except Exception:
                 time.sleep(0.5)
-        processor = AutoProcessor.from_pretrained(args.model, backend="pil")
+        # The PIL image processor, as the server's; the video one is unused.
+        images_pil = AutoImageProcessor.from_pretrained(args.model, backend="pil")
+        processor = AutoProcessor.from_pretrained(args.model, image_processor=images_pil)
         model = AutoModelForImageTextToText.from_pretrained(args.model, attn_implementation="eager").eval()
         messages = [{"role": "user", "content": [{"type": "image"}, {"type": "text", "text": PROMPT}]}]
         text = processor.apply_chat_template(messages, add_generation_prompt=True, tokenize=False)
