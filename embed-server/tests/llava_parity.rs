@@ -13,65 +13,19 @@
 //! within the same tolerance; every weight layout gives the same; a batch of
 //! mixed image sizes equals one by one within 1e-5.
 
-use std::collections::HashMap;
-use std::path::{Path, PathBuf};
-use std::process::Command;
 use std::sync::OnceLock;
 
-use candle_core::{DType, Device, IndexOp, Tensor};
+use candle_core::{DType, Device, IndexOp};
 use embed_server::models::llava::{Llava, LlavaInput};
 use embed_server::models::{Answer, Taps};
-use serde::Deserialize;
 
-const TOL: f32 = 1e-4;
-const BATCH_TOL: f32 = 1e-5;
+mod common;
 
-#[derive(Deserialize)]
-struct Case {
-    model: String,
-    image: String,
-    prompt: String,
-    case: String,
-    generated: bool,
-}
-
-#[derive(Deserialize)]
-struct Cases {
-    max_new_tokens: usize,
-    cases: Vec<Case>,
-}
-
-struct Fixture {
-    dir: PathBuf,
-    cases: Cases,
-}
-
-fn root() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
-}
+use common::{BATCH_TOL, Case, Fixture, TOL, excess, ids};
 
 fn fixture() -> &'static Fixture {
     static FIXTURE: OnceLock<Fixture> = OnceLock::new();
-    FIXTURE.get_or_init(|| {
-        let dir = Path::new(env!("CARGO_TARGET_TMPDIR")).join("llava_parity");
-        let _ = std::fs::remove_dir_all(&dir);
-        std::fs::create_dir_all(&dir).unwrap();
-        let python = root().join(".venv/bin/python");
-        let out = Command::new(&python)
-            .arg(root().join("tests/parity/make_llava.py"))
-            .arg(&dir)
-            .output()
-            .unwrap_or_else(|e| panic!("running {}: {e} (run scripts/setup.sh)", python.display()));
-        assert!(
-            out.status.success(),
-            "make_llava.py failed:\n{}",
-            String::from_utf8_lossy(&out.stderr)
-        );
-        let cases =
-            serde_json::from_str(&std::fs::read_to_string(dir.join("refs/cases.json")).unwrap())
-                .unwrap();
-        Fixture { dir, cases }
-    })
+    FIXTURE.get_or_init(|| Fixture::make("make_llava.py", "llava_parity"))
 }
 
 fn load(name: &str) -> Llava {
@@ -79,50 +33,12 @@ fn load(name: &str) -> Llava {
         .unwrap_or_else(|e| panic!("loading {name}: {e}"))
 }
 
-fn refs(case: &str) -> HashMap<String, Tensor> {
-    let path = fixture()
-        .dir
-        .join("refs")
-        .join(format!("{case}.safetensors"));
-    candle_core::safetensors::load(&path, &Device::Cpu).unwrap()
-}
-
-fn image(name: &str) -> image::DynamicImage {
-    image::open(fixture().dir.join(format!("{name}.png"))).unwrap()
-}
-
-/// `max (|a - b| - rel * |b|)`, which must stay below the absolute tolerance.
-fn excess(a: &Tensor, b: &Tensor, rel: f32) -> f32 {
-    assert_eq!(a.dims(), b.dims());
-    let flat = |t: &Tensor| {
-        t.to_dtype(DType::F32)
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .to_vec1::<f32>()
-            .unwrap()
-    };
-    let (a, b) = (flat(a), flat(b));
-    a.iter()
-        .zip(&b)
-        .map(|(x, y)| (x - y).abs() - rel * y.abs())
-        .fold(0f32, f32::max)
-}
-
-fn ids(t: &Tensor) -> Vec<u32> {
-    t.to_dtype(DType::I64)
-        .unwrap()
-        .to_vec1::<i64>()
-        .unwrap()
-        .into_iter()
-        .map(|i| i as u32)
-        .collect()
-}
-
 /// The largest hidden-state difference seen.
 fn check_case(model: &Llava, case: &Case, max_new_tokens: usize) -> f32 {
-    let r = refs(&case.case);
-    let input = model.process(&image(&case.image), &case.prompt).unwrap();
+    let r = fixture().refs(&case.case);
+    let input = model
+        .process(&fixture().image(&case.image), &case.prompt)
+        .unwrap();
     let name = &case.case;
     assert_eq!(
         input.tiles.pixel_values.dims(),
@@ -198,7 +114,7 @@ fn the_images_cover_both_unpad_branches_several_tiles_and_the_scaling() {
         let mut multi = false;
         let mut scaled = false;
         for name in ["frame", "small", "wide", "tall", "big"] {
-            let im = image(name);
+            let im = fixture().image(name);
             let l = model
                 .feature_layout((im.height() as usize, im.width() as usize))
                 .unwrap();
@@ -224,7 +140,7 @@ fn mixed_image_sizes_in_a_batch_equal_one_by_one() {
             ("wide", "Focus on the robot arm."),
         ]
         .iter()
-        .map(|(img, p)| model.process(&image(img), p).unwrap())
+        .map(|(img, p)| model.process(&fixture().image(img), p).unwrap())
         .collect();
         let batch_refs: Vec<&LlavaInput> = items.iter().collect();
         let taps = Taps::all(n);

@@ -12,66 +12,21 @@
 //! mixed image sizes equals one by one within 1e-5; the adapter merged at
 //! load equals transformers with PEFT applying it.
 
-use std::collections::HashMap;
-use std::path::{Path, PathBuf};
-use std::process::Command;
 use std::sync::OnceLock;
 
-use candle_core::{DType, Device, IndexOp, Tensor};
+use candle_core::{DType, Device, IndexOp};
 use embed_server::models::lora::Adapter;
 use embed_server::models::qwen2_vl::{QwenVl, QwenVlInput};
 use embed_server::models::{Answer, Taps};
 use serde::Deserialize;
 
-const TOL: f32 = 1e-4;
-const BATCH_TOL: f32 = 1e-5;
+mod common;
 
-#[derive(Deserialize)]
-struct Case {
-    model: String,
-    image: String,
-    prompt: String,
-    case: String,
-    generated: bool,
-}
-
-#[derive(Deserialize)]
-struct Cases {
-    max_new_tokens: usize,
-    cases: Vec<Case>,
-}
-
-struct Fixture {
-    dir: PathBuf,
-    cases: Cases,
-}
-
-fn root() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
-}
+use common::{BATCH_TOL, Case, Fixture, TOL, excess, ids};
 
 fn fixture() -> &'static Fixture {
     static FIXTURE: OnceLock<Fixture> = OnceLock::new();
-    FIXTURE.get_or_init(|| {
-        let dir = Path::new(env!("CARGO_TARGET_TMPDIR")).join("qwen_vl_parity");
-        let _ = std::fs::remove_dir_all(&dir);
-        std::fs::create_dir_all(&dir).unwrap();
-        let python = root().join(".venv/bin/python");
-        let out = Command::new(&python)
-            .arg(root().join("tests/parity/make_qwen_vl.py"))
-            .arg(&dir)
-            .output()
-            .unwrap_or_else(|e| panic!("running {}: {e} (run scripts/setup.sh)", python.display()));
-        assert!(
-            out.status.success(),
-            "make_qwen_vl.py failed:\n{}",
-            String::from_utf8_lossy(&out.stderr)
-        );
-        let cases =
-            serde_json::from_str(&std::fs::read_to_string(dir.join("refs/cases.json")).unwrap())
-                .unwrap();
-        Fixture { dir, cases }
-    })
+    FIXTURE.get_or_init(|| Fixture::make("make_qwen_vl.py", "qwen_vl_parity"))
 }
 
 fn load(name: &str) -> QwenVl {
@@ -87,54 +42,11 @@ fn load(name: &str) -> QwenVl {
         .unwrap_or_else(|e| panic!("loading {name}: {e}"))
 }
 
-fn refs(case: &str) -> HashMap<String, Tensor> {
-    let path = fixture()
-        .dir
-        .join("refs")
-        .join(format!("{case}.safetensors"));
-    candle_core::safetensors::load(&path, &Device::Cpu).unwrap()
-}
-
-fn image(name: &str) -> image::DynamicImage {
-    image::open(fixture().dir.join(format!("{name}.png"))).unwrap()
-}
-
-/// `max |a - b| - TOL * |b|`, which must stay below the absolute tolerance.
-fn excess(a: &Tensor, b: &Tensor, rel: f32) -> f32 {
-    assert_eq!(a.dims(), b.dims());
-    let a = a
-        .to_dtype(DType::F32)
-        .unwrap()
-        .flatten_all()
-        .unwrap()
-        .to_vec1::<f32>()
-        .unwrap();
-    let b = b
-        .to_dtype(DType::F32)
-        .unwrap()
-        .flatten_all()
-        .unwrap()
-        .to_vec1::<f32>()
-        .unwrap();
-    a.iter()
-        .zip(&b)
-        .map(|(x, y)| (x - y).abs() - rel * y.abs())
-        .fold(0f32, f32::max)
-}
-
-fn ids(t: &Tensor) -> Vec<u32> {
-    t.to_dtype(DType::I64)
-        .unwrap()
-        .to_vec1::<i64>()
-        .unwrap()
-        .into_iter()
-        .map(|i| i as u32)
-        .collect()
-}
-
 fn check_case(model: &QwenVl, case: &Case, max_new_tokens: usize) {
-    let r = refs(&case.case);
-    let input = model.process(&image(&case.image), &case.prompt).unwrap();
+    let r = fixture().refs(&case.case);
+    let input = model
+        .process(&fixture().image(&case.image), &case.prompt)
+        .unwrap();
     let name = &case.case;
     // Processor outputs, exactly.
     assert_eq!(
@@ -213,7 +125,7 @@ fn a_lora_adapter_merged_at_load_equals_peft() {
     // The adapter changes the outputs (the merge is not a no-op).
     let base = load("qwen2_vl");
     let input = base
-        .process(&image("frame"), &f.cases.cases[0].prompt)
+        .process(&fixture().image("frame"), &f.cases.cases[0].prompt)
         .unwrap();
     let taps = Taps::new([2]);
     let a = base.tapped_hidden_states(&[&input], &taps).unwrap();
@@ -232,7 +144,7 @@ fn mixed_image_sizes_in_a_batch_equal_one_by_one() {
             ("wide", "Focus on the robot arm."),
         ]
         .iter()
-        .map(|(img, p)| model.process(&image(img), p).unwrap())
+        .map(|(img, p)| model.process(&fixture().image(img), p).unwrap())
         .collect();
         let refs: Vec<&QwenVlInput> = items.iter().collect();
         let taps = Taps::all(n);
@@ -327,7 +239,9 @@ fn real_vocabulary_ids_equal_the_processors() {
     let model = QwenVl::load(&dir, None, &Device::Cpu, DType::F32).unwrap();
     assert!(!real.cases.is_empty());
     for case in &real.cases {
-        let input = model.process(&image(&real.image), &case.prompt).unwrap();
+        let input = model
+            .process(&fixture().image(&real.image), &case.prompt)
+            .unwrap();
         assert_eq!(input.input_ids, case.ids, "{}", case.prompt);
     }
 }
