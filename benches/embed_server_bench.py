@@ -17,7 +17,12 @@ for batch sizes 1 and 32 measures images/s of
 
 Both sides see the same 320x240 PNG frames. Rounds alternate (server,
 transformers, server, ...) so a busy machine slows both alike; the median
-round is reported. Prints a table and writes OUT_DIR/embed_server_bench.json.
+round is reported. Besides images/s, each side's CPU time per image is
+reported (the server process's user+system time from /proc; the
+transformers side's process time): a second engineer's build on the same
+cores slows wall-clock time far more than it changes CPU time, so the CPU
+ratio is the steadier one on a shared machine. Prints a table and writes
+OUT_DIR/embed_server_bench.json.
 With --baseline, a second server binary (say, a build of main) joins every
 round, so a change is measured against its baseline on the same load.
 """
@@ -26,6 +31,7 @@ import argparse
 import base64
 import io
 import json
+import os
 import statistics
 import subprocess
 import sys
@@ -114,6 +120,11 @@ class Server:
             data = json.load(r)["data"]
         assert len(data) == len(pngs)
 
+    def cpu_seconds(self) -> float:
+        """User + system CPU time of the server process so far."""
+        fields = Path(f"/proc/{self.proc.pid}/stat").read_text().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
     def close(self) -> None:
         self.proc.terminate()
         self.proc.wait(timeout=30)
@@ -127,12 +138,14 @@ def transformers_embed(model, processor, pngs: list) -> None:
     hidden.mean(dim=1).tolist()
 
 
-def images_per_s(fn, pngs: list, batch: int, requests: int) -> float:
+def measure(fn, cpu_seconds, pngs: list, batch: int, requests: int) -> tuple:
+    """(images/s, CPU seconds per image) over `requests` calls of `batch` images."""
     fn(pngs[:batch])  # warm-up
-    start = time.perf_counter()
+    start, cpu_start = time.perf_counter(), cpu_seconds()
     for r in range(requests):
         fn([pngs[(r * batch + i) % len(pngs)] for i in range(batch)])
-    return requests * batch / (time.perf_counter() - start)
+    images = requests * batch
+    return images / (time.perf_counter() - start), (cpu_seconds() - cpu_start) / images
 
 
 def main() -> None:
@@ -159,29 +172,45 @@ def main() -> None:
         model.eval()
         try:
             for batch, requests in [(1, args.requests), (32, max(1, args.requests // 8))]:
-                rust, base, torch_side = [], [], []
+                sides = {"server": [], "baseline": [], "transformers": []}
                 for _ in range(args.rounds):
-                    rust.append(images_per_s(server.embed, pngs, batch, requests))
+                    sides["server"].append(measure(server.embed, server.cpu_seconds, pngs, batch, requests))
                     if baseline:
-                        base.append(images_per_s(baseline.embed, pngs, batch, requests))
-                    torch_side.append(
-                        images_per_s(lambda p: transformers_embed(model, processor, p), pngs, batch, requests)
+                        sides["baseline"].append(
+                            measure(baseline.embed, baseline.cpu_seconds, pngs, batch, requests)
+                        )
+                    sides["transformers"].append(
+                        measure(
+                            lambda p: transformers_embed(model, processor, p),
+                            time.process_time,
+                            pngs,
+                            batch,
+                            requests,
+                        )
                     )
-                row = {
-                    "model": name,
-                    "batch": batch,
-                    "server_images_per_s": statistics.median(rust),
-                    "transformers_images_per_s": statistics.median(torch_side),
-                }
-                row["ratio"] = row["server_images_per_s"] / row["transformers_images_per_s"]
-                line = (
-                    f"{name:16s} batch {batch:2d}: server {row['server_images_per_s']:7.2f} img/s, "
-                    f"transformers {row['transformers_images_per_s']:7.2f} img/s, ratio {row['ratio']:.2f}x"
+                row = {"model": name, "batch": batch}
+                for side, runs in sides.items():
+                    if runs:
+                        row[f"{side}_images_per_s"] = statistics.median(r[0] for r in runs)
+                        row[f"{side}_cpu_ms_per_image"] = 1e3 * statistics.median(r[1] for r in runs)
+                line = f"{name:16s} batch {batch:2d}:"
+                for side in ("server", "baseline"):
+                    if f"{side}_images_per_s" not in row:
+                        continue
+                    prefix = "" if side == "server" else "baseline_"
+                    row[f"{prefix}ratio"] = row[f"{side}_images_per_s"] / row["transformers_images_per_s"]
+                    row[f"{prefix}cpu_ratio"] = (
+                        row["transformers_cpu_ms_per_image"] / row[f"{side}_cpu_ms_per_image"]
+                    )
+                    line += (
+                        f" {side} {row[f'{side}_images_per_s']:7.2f} img/s"
+                        f" ({row[f'{side}_cpu_ms_per_image']:6.1f} CPU ms/img),"
+                        f" ratio {row[f'{prefix}ratio']:.2f}x wall, {row[f'{prefix}cpu_ratio']:.2f}x CPU;"
+                    )
+                line += (
+                    f" transformers {row['transformers_images_per_s']:7.2f} img/s"
+                    f" ({row['transformers_cpu_ms_per_image']:6.1f} CPU ms/img)"
                 )
-                if baseline:
-                    row["baseline_images_per_s"] = statistics.median(base)
-                    row["baseline_ratio"] = row["baseline_images_per_s"] / row["transformers_images_per_s"]
-                    line += f"; baseline {row['baseline_images_per_s']:7.2f} img/s, ratio {row['baseline_ratio']:.2f}x"
                 results.append(row)
                 print(line, flush=True)
         finally:

@@ -395,7 +395,10 @@ mod tests {
             (10, 64, 1)
         );
         assert_eq!(c.bc.warmup_epochs, 0);
+        assert_eq!((c.bc.encoder_scale, c.bc.encoder_num_res_blocks), (5, 1));
+        assert_eq!(c.bc.encoder_channels, vec![16, 16, 32, 32, 128, 128, 256]);
         assert_eq!(c.decoder.total_updates, 100_000);
+        assert_eq!(c.decoder.hidden_dim, 128);
         assert_eq!(c.decoder.num_labeled_trajectories, vec![16, 8, 2, 4]);
         let vlm = Config::preset(Preset::LapoVlm);
         assert_eq!((vlm.lam.fdm_hidden_dim, vlm.lam.num_epochs), (1024, 200));

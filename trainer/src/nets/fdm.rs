@@ -18,49 +18,19 @@
 //! `z` concatenated again before every block so that the action cannot be
 //! washed out by depth.
 
-use serde::{Deserialize, Serialize};
 use tch::Tensor;
 use tch::nn::{self, Module};
 
 use super::encoder::{ResNetSpec, ResNetTrunk, ResidualBlock, apply_all, residual_blocks};
 use super::{FrameSize, ImageShape, NetError, RGB, check_input, check_min, init};
-use crate::config::{Config, Preset};
+use crate::config::Config;
 
-/// The pixel FDM's keys from the paper's LAPO-ResNet table.
-#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(default)]
-pub struct PixelFdmConfig {
-    pub latent_action_dim: i64,
-    pub fdm_encoder_scale: i64,
-    pub fdm_encoder_num_res_blocks: i64,
-    pub fdm_encoder_channels: Vec<i64>,
-}
-
-impl From<&Config> for PixelFdmConfig {
-    fn from(c: &Config) -> Self {
-        PixelFdmConfig {
-            latent_action_dim: c.lam.latent_action_dim,
-            fdm_encoder_scale: c.lam.fdm_encoder_scale,
-            fdm_encoder_num_res_blocks: c.lam.fdm_encoder_num_res_blocks,
-            fdm_encoder_channels: c.lam.fdm_encoder_channels.clone(),
-        }
-    }
-}
-
-/// The paper's LAPO-ResNet values, as `config.rs` defines them.
-impl Default for PixelFdmConfig {
-    fn default() -> Self {
-        Self::from(&Config::preset(Preset::LapoResnet))
-    }
-}
-
-impl PixelFdmConfig {
-    fn spec(&self) -> ResNetSpec {
-        ResNetSpec {
-            scale: self.fdm_encoder_scale,
-            channels: self.fdm_encoder_channels.clone(),
-            num_res_blocks: self.fdm_encoder_num_res_blocks,
-        }
+/// The pixel FDM's trunk from the paper's `fdm_encoder_*` keys.
+fn spec(c: &Config) -> ResNetSpec {
+    ResNetSpec {
+        scale: c.lam.fdm_encoder_scale,
+        channels: c.lam.fdm_encoder_channels.clone(),
+        num_res_blocks: c.lam.fdm_encoder_num_res_blocks,
     }
 }
 
@@ -145,24 +115,26 @@ pub struct PixelFdm {
 impl PixelFdm {
     /// `input_frames` is how many stacked frames the observation holds: 1
     /// in the paper ("FDM uses only the current frame"), `frame_stack` to
-    /// give it the IDM's stack.
+    /// give it the IDM's stack. Reads `lam.latent_action_dim` and the
+    /// `lam.fdm_encoder_*` keys.
     pub fn new(
         p: &nn::Path,
-        cfg: &PixelFdmConfig,
+        c: &Config,
         frame: FrameSize,
         input_frames: i64,
     ) -> Result<Self, NetError> {
         const NET: &str = "pixel FDM";
-        check_min(NET, "latent_action_dim", cfg.latent_action_dim, 1)?;
+        let latent_action_dim = c.lam.latent_action_dim;
+        check_min(NET, "latent_action_dim", latent_action_dim, 1)?;
         check_min(NET, "input_frames", input_frames, 1)?;
         frame.check(NET)?;
-        let spec = cfg.spec();
+        let spec = spec(c);
         spec.check(NET, "fdm_encoder_")?;
 
         let input = frame.stacked(input_frames);
         let encoder = ResNetTrunk::new(&(p / "encoder"), input, &spec);
         let bottleneck = encoder.output_shape();
-        let act_proj = init::linear(p / "act_proj", cfg.latent_action_dim, bottleneck.numel());
+        let act_proj = init::linear(p / "act_proj", latent_action_dim, bottleneck.numel());
 
         // Decoder stage i undoes encoder stage n-1-i: from that stage's
         // output size to its input size, to that stage's width.
@@ -194,7 +166,7 @@ impl PixelFdm {
             out,
             input,
             bottleneck,
-            latent_action_dim: cfg.latent_action_dim,
+            latent_action_dim,
         })
     }
 
@@ -218,34 +190,6 @@ impl PixelFdm {
             x = apply_all(x.apply(&stage.up), &stage.blocks);
         }
         Ok(x.relu6().apply(&self.out).tanh())
-    }
-}
-
-/// The latent FDM's keys from the paper's LAPO+VLM table.
-#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(default)]
-pub struct LatentFdmConfig {
-    pub latent_action_dim: i64,
-    pub fdm_hidden_dim: i64,
-    pub fdm_num_layers: i64,
-    pub fdm_expand: i64,
-}
-
-impl From<&Config> for LatentFdmConfig {
-    fn from(c: &Config) -> Self {
-        LatentFdmConfig {
-            latent_action_dim: c.lam.latent_action_dim,
-            fdm_hidden_dim: c.lam.fdm_hidden_dim,
-            fdm_num_layers: c.lam.fdm_num_layers,
-            fdm_expand: c.lam.fdm_expand,
-        }
-    }
-}
-
-/// The paper's LAPO+VLM values, as `config.rs` defines them.
-impl Default for LatentFdmConfig {
-    fn default() -> Self {
-        Self::from(&Config::preset(Preset::LapoVlm))
     }
 }
 
@@ -290,14 +234,16 @@ pub struct LatentFdm {
 impl LatentFdm {
     /// `input_dim`: size of the o_t representation fed in (the VLM
     /// embedding of o_t, or an encoder's output); `target_dim`: size of the
-    /// embedding to predict.
+    /// embedding to predict. Reads `lam.latent_action_dim`,
+    /// `lam.fdm_hidden_dim`, `lam.fdm_num_layers` and `lam.fdm_expand`.
     pub fn new(
         p: &nn::Path,
-        cfg: &LatentFdmConfig,
+        c: &Config,
         input_dim: i64,
         target_dim: i64,
     ) -> Result<Self, NetError> {
         const NET: &str = "latent FDM";
+        let cfg = &c.lam;
         check_min(NET, "latent_action_dim", cfg.latent_action_dim, 1)?;
         check_min(NET, "fdm_hidden_dim", cfg.fdm_hidden_dim, 1)?;
         check_min(NET, "fdm_num_layers", cfg.fdm_num_layers, 1)?;
@@ -348,6 +294,7 @@ impl LatentFdm {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::config::Preset;
     use crate::nets::num_parameters;
     use crate::nets::test_util::{assert_all_grads_nonzero, frames, randn};
     use tch::{Device, Kind};
@@ -362,31 +309,30 @@ mod tests {
         )
     }
 
-    fn tiny() -> PixelFdmConfig {
-        PixelFdmConfig {
-            latent_action_dim: 6,
-            fdm_encoder_channels: vec![2, 2, 4, 4, 4, 4, 8],
-            ..Default::default()
-        }
+    fn tiny() -> Config {
+        let mut c = Config::preset(Preset::LapoResnet);
+        c.lam.latent_action_dim = 6;
+        c.lam.fdm_encoder_channels = vec![2, 2, 4, 4, 4, 4, 8];
+        c
     }
 
-    fn tiny_latent() -> LatentFdmConfig {
-        LatentFdmConfig {
-            latent_action_dim: 6,
-            fdm_hidden_dim: 16,
-            fdm_num_layers: 3,
-            fdm_expand: 2,
-        }
+    fn tiny_latent() -> Config {
+        let mut c = Config::preset(Preset::LapoVlm);
+        c.lam.latent_action_dim = 6;
+        c.lam.fdm_hidden_dim = 16;
+        c.lam.fdm_num_layers = 3;
+        c.lam.fdm_expand = 2;
+        c
     }
 
     #[test]
-    fn defaults_are_the_papers() {
-        let pixel: PixelFdmConfig = serde_json::from_str("{}").unwrap();
+    fn the_presets_hold_the_papers_fdm_keys() {
+        let pixel = Config::preset(Preset::LapoResnet).lam;
         assert_eq!(pixel.latent_action_dim, 128);
         assert_eq!(pixel.fdm_encoder_scale, 1);
         assert_eq!(pixel.fdm_encoder_num_res_blocks, 1);
         assert_eq!(pixel.fdm_encoder_channels, [16, 16, 32, 32, 128, 128, 256]);
-        let latent: LatentFdmConfig = serde_json::from_str("{}").unwrap();
+        let latent = Config::preset(Preset::LapoVlm).lam;
         assert_eq!(
             (
                 latent.fdm_hidden_dim,
@@ -443,7 +389,7 @@ mod tests {
         let widths = [16, 16, 32, 32, 128, 128, 256];
         // The paper's FDM sees one frame.
         let vs = nn::VarStore::new(Device::Cpu);
-        let cfg = PixelFdmConfig::default();
+        let cfg = Config::preset(Preset::LapoResnet);
         PixelFdm::new(&vs.root(), &cfg, FrameSize::square(128), 1).unwrap();
         let mut expected = 0;
         let mut prev = 3;
@@ -544,10 +490,8 @@ mod tests {
     #[test]
     fn latent_fdm_rejects_bad_configs_and_inputs() {
         let vs = nn::VarStore::new(Device::Cpu);
-        let zero_layers = LatentFdmConfig {
-            fdm_num_layers: 0,
-            ..tiny_latent()
-        };
+        let mut zero_layers = tiny_latent();
+        zero_layers.lam.fdm_num_layers = 0;
         let err = LatentFdm::new(&vs.root(), &zero_layers, 12, 10).unwrap_err();
         assert!(err.to_string().contains("fdm_num_layers"), "{err}");
         let fdm = LatentFdm::new(&vs.root(), &tiny_latent(), 12, 10).unwrap();

@@ -10,42 +10,11 @@
 //!   `z.detach()` during stage 1; its MSE is the latent-quality metric, and
 //!   being linear it measures how plainly `z` encodes the true action.
 
-use serde::{Deserialize, Serialize};
 use tch::{Tensor, nn};
 
 use super::encoder::{ResNetEncoder, ResNetSpec};
 use super::{FrameSize, NetError, check_input, check_min, init};
 use crate::config::Config;
-
-/// The actor's keys from the paper's "Latent behavior cloning" rows.
-#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(default)]
-pub struct ActorConfig {
-    pub frame_stack: i64,
-    pub latent_action_dim: i64,
-    pub encoder_scale: i64,
-    pub encoder_num_res_blocks: i64,
-    pub encoder_channels: Vec<i64>,
-}
-
-impl From<&Config> for ActorConfig {
-    fn from(c: &Config) -> Self {
-        ActorConfig {
-            frame_stack: c.general.frame_stack as i64,
-            latent_action_dim: c.lam.latent_action_dim,
-            encoder_scale: c.bc.encoder_scale,
-            encoder_num_res_blocks: c.bc.encoder_num_res_blocks,
-            encoder_channels: c.bc.encoder_channels.clone(),
-        }
-    }
-}
-
-/// The paper's values, as `config.rs` defines them.
-impl Default for ActorConfig {
-    fn default() -> Self {
-        Self::from(&Config::default())
-    }
-}
 
 /// `frame stack → z`.
 #[derive(Debug)]
@@ -54,20 +23,23 @@ pub struct LatentActor {
 }
 
 impl LatentActor {
-    pub fn new(p: &nn::Path, cfg: &ActorConfig, frame: FrameSize) -> Result<Self, NetError> {
+    /// Reads `general.frame_stack`, `lam.latent_action_dim` and the paper's
+    /// "Latent behavior cloning" keys `bc.encoder_*`.
+    pub fn new(p: &nn::Path, c: &Config, frame: FrameSize) -> Result<Self, NetError> {
         const NET: &str = "latent actor";
-        check_min(NET, "frame_stack", cfg.frame_stack, 1)?;
-        check_min(NET, "latent_action_dim", cfg.latent_action_dim, 1)?;
+        let frame_stack = c.general.frame_stack as i64;
+        check_min(NET, "frame_stack", frame_stack, 1)?;
+        check_min(NET, "latent_action_dim", c.lam.latent_action_dim, 1)?;
         frame.check(NET)?;
         let spec = ResNetSpec {
-            scale: cfg.encoder_scale,
-            channels: cfg.encoder_channels.clone(),
-            num_res_blocks: cfg.encoder_num_res_blocks,
+            scale: c.bc.encoder_scale,
+            channels: c.bc.encoder_channels.clone(),
+            num_res_blocks: c.bc.encoder_num_res_blocks,
         };
         spec.check(NET, "encoder_")?;
-        let input = frame.stacked(cfg.frame_stack);
+        let input = frame.stacked(frame_stack);
         Ok(LatentActor {
-            encoder: ResNetEncoder::new(p, input, &spec, cfg.latent_action_dim)?,
+            encoder: ResNetEncoder::new(p, input, &spec, c.lam.latent_action_dim)?,
         })
     }
 
@@ -86,30 +58,6 @@ impl LatentActor {
     }
 }
 
-/// The decoder's keys from the paper's "Latent actions decoding" rows.
-#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(default)]
-pub struct ActionDecoderConfig {
-    pub latent_action_dim: i64,
-    pub hidden_dim: i64,
-}
-
-impl From<&Config> for ActionDecoderConfig {
-    fn from(c: &Config) -> Self {
-        ActionDecoderConfig {
-            latent_action_dim: c.lam.latent_action_dim,
-            hidden_dim: c.decoder.hidden_dim,
-        }
-    }
-}
-
-/// The paper's values, as `config.rs` defines them.
-impl Default for ActionDecoderConfig {
-    fn default() -> Self {
-        Self::from(&Config::default())
-    }
-}
-
 /// `z → a`: Linear → ReLU6 → Linear → ReLU6 → Linear.
 #[derive(Debug)]
 pub struct ActionDecoder {
@@ -120,18 +68,21 @@ pub struct ActionDecoder {
 }
 
 impl ActionDecoder {
-    /// `action_dim`: the environment's (4 for MetaWorld).
-    pub fn new(p: &nn::Path, cfg: &ActionDecoderConfig, action_dim: i64) -> Result<Self, NetError> {
+    /// `action_dim`: the environment's (4 for MetaWorld). Reads
+    /// `lam.latent_action_dim` and the paper's "Latent actions decoding" key
+    /// `decoder.hidden_dim`.
+    pub fn new(p: &nn::Path, c: &Config, action_dim: i64) -> Result<Self, NetError> {
         const NET: &str = "action decoder";
-        check_min(NET, "latent_action_dim", cfg.latent_action_dim, 1)?;
-        check_min(NET, "hidden_dim", cfg.hidden_dim, 1)?;
+        let latent_action_dim = c.lam.latent_action_dim;
+        check_min(NET, "latent_action_dim", latent_action_dim, 1)?;
+        check_min(NET, "hidden_dim", c.decoder.hidden_dim, 1)?;
         check_min(NET, "action_dim", action_dim, 1)?;
-        let h = cfg.hidden_dim;
+        let h = c.decoder.hidden_dim;
         Ok(ActionDecoder {
-            fc1: init::linear(p / "fc1", cfg.latent_action_dim, h),
+            fc1: init::linear(p / "fc1", latent_action_dim, h),
             fc2: init::linear(p / "fc2", h, h),
             fc3: init::linear(p / "fc3", h, action_dim),
-            latent_action_dim: cfg.latent_action_dim,
+            latent_action_dim,
         })
     }
 
@@ -183,23 +134,19 @@ mod tests {
     use crate::nets::test_util::{assert_all_grads_nonzero, frames, randn};
     use tch::Device;
 
-    fn tiny_actor() -> ActorConfig {
-        ActorConfig {
-            latent_action_dim: 6,
-            encoder_scale: 1,
-            encoder_channels: vec![2, 2, 4, 4, 4, 4, 8],
-            ..Default::default()
-        }
+    fn tiny_actor() -> Config {
+        let mut c = Config::default();
+        c.lam.latent_action_dim = 6;
+        c.bc.encoder_scale = 1;
+        c.bc.encoder_channels = vec![2, 2, 4, 4, 4, 4, 8];
+        c
     }
 
-    #[test]
-    fn defaults_are_the_papers() {
-        let actor: ActorConfig = serde_json::from_str("{}").unwrap();
-        assert_eq!(actor, ActorConfig::default());
-        assert_eq!((actor.encoder_scale, actor.encoder_num_res_blocks), (5, 1));
-        assert_eq!(actor.encoder_channels, [16, 16, 32, 32, 128, 128, 256]);
-        let decoder: ActionDecoderConfig = serde_json::from_str("{}").unwrap();
-        assert_eq!((decoder.latent_action_dim, decoder.hidden_dim), (128, 128));
+    fn tiny_decoder() -> Config {
+        let mut c = Config::default();
+        c.lam.latent_action_dim = 6;
+        c.decoder.hidden_dim = 16;
+        c
     }
 
     #[test]
@@ -217,8 +164,7 @@ mod tests {
     #[test]
     fn decoder_and_probe_shapes_and_sizes() {
         let vs = nn::VarStore::new(Device::Cpu);
-        let cfg = ActionDecoderConfig::default();
-        let decoder = ActionDecoder::new(&(vs.root() / "decoder"), &cfg, 4).unwrap();
+        let decoder = ActionDecoder::new(&(vs.root() / "decoder"), &Config::default(), 4).unwrap();
         assert_eq!(decoder.forward(&randn(&[5, 128])).unwrap().size(), [5, 4]);
         // Three layers: 128·128+128, 128·128+128, 128·4+4.
         assert_eq!(num_parameters(&vs), 2 * (128 * 128 + 128) + 128 * 4 + 4);
@@ -250,11 +196,7 @@ mod tests {
         assert_all_grads_nonzero(&vs, &actor.forward(&frames(4, 12, 64)).unwrap());
 
         let vs = nn::VarStore::new(Device::Cpu);
-        let cfg = ActionDecoderConfig {
-            latent_action_dim: 6,
-            hidden_dim: 16,
-        };
-        let decoder = ActionDecoder::new(&vs.root(), &cfg, 4).unwrap();
+        let decoder = ActionDecoder::new(&vs.root(), &tiny_decoder(), 4).unwrap();
         assert_all_grads_nonzero(&vs, &decoder.forward(&randn(&[8, 6])).unwrap());
 
         let vs = nn::VarStore::new(Device::Cpu);
@@ -265,16 +207,12 @@ mod tests {
     #[test]
     fn bad_configs_are_errors() {
         let vs = nn::VarStore::new(Device::Cpu);
-        let bad = ActorConfig {
-            encoder_num_res_blocks: -1,
-            ..tiny_actor()
-        };
+        let mut bad = tiny_actor();
+        bad.bc.encoder_num_res_blocks = -1;
         let err = LatentActor::new(&vs.root(), &bad, FrameSize::square(64)).unwrap_err();
         assert!(err.to_string().contains("encoder_num_res_blocks"), "{err}");
-        let bad = ActionDecoderConfig {
-            hidden_dim: 0,
-            ..Default::default()
-        };
+        let mut bad = tiny_decoder();
+        bad.decoder.hidden_dim = 0;
         assert!(ActionDecoder::new(&vs.root(), &bad, 4).is_err());
         assert!(ActionProbe::new(&vs.root(), 128, 0).is_err());
     }

@@ -8,7 +8,6 @@
 //! (and LAOM) the latent action is continuous: LAPO's vector quantiser is
 //! left out.
 
-use serde::{Deserialize, Serialize};
 use tch::{Tensor, nn};
 
 use super::encoder::{ResNetEncoder, ResNetSpec};
@@ -17,43 +16,12 @@ use crate::config::Config;
 
 const NET: &str = "IDM";
 
-/// The IDM's keys from the paper's LAPO-ResNet / LAPO+VLM tables.
-#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(default)]
-pub struct IdmConfig {
-    pub frame_stack: i64,
-    pub latent_action_dim: i64,
-    pub idm_encoder_scale: i64,
-    pub idm_encoder_num_res_blocks: i64,
-    pub idm_encoder_channels: Vec<i64>,
-}
-
-impl From<&Config> for IdmConfig {
-    fn from(c: &Config) -> Self {
-        IdmConfig {
-            frame_stack: c.general.frame_stack as i64,
-            latent_action_dim: c.lam.latent_action_dim,
-            idm_encoder_scale: c.lam.idm_encoder_scale,
-            idm_encoder_num_res_blocks: c.lam.idm_encoder_num_res_blocks,
-            idm_encoder_channels: c.lam.idm_encoder_channels.clone(),
-        }
-    }
-}
-
-/// The paper's values, as `config.rs` defines them.
-impl Default for IdmConfig {
-    fn default() -> Self {
-        Self::from(&Config::default())
-    }
-}
-
-impl IdmConfig {
-    fn spec(&self) -> ResNetSpec {
-        ResNetSpec {
-            scale: self.idm_encoder_scale,
-            channels: self.idm_encoder_channels.clone(),
-            num_res_blocks: self.idm_encoder_num_res_blocks,
-        }
+/// The IDM's trunk from the paper's `idm_encoder_*` keys.
+fn spec(c: &Config) -> ResNetSpec {
+    ResNetSpec {
+        scale: c.lam.idm_encoder_scale,
+        channels: c.lam.idm_encoder_channels.clone(),
+        num_res_blocks: c.lam.idm_encoder_num_res_blocks,
     }
 }
 
@@ -66,17 +34,20 @@ pub struct Idm {
 }
 
 impl Idm {
-    pub fn new(p: &nn::Path, cfg: &IdmConfig, frame: FrameSize) -> Result<Self, NetError> {
-        check_min(NET, "frame_stack", cfg.frame_stack, 1)?;
-        check_min(NET, "latent_action_dim", cfg.latent_action_dim, 1)?;
+    /// Reads `general.frame_stack`, `lam.latent_action_dim` and the
+    /// `lam.idm_encoder_*` keys.
+    pub fn new(p: &nn::Path, c: &Config, frame: FrameSize) -> Result<Self, NetError> {
+        let frame_stack = c.general.frame_stack as i64;
+        check_min(NET, "frame_stack", frame_stack, 1)?;
+        check_min(NET, "latent_action_dim", c.lam.latent_action_dim, 1)?;
         frame.check(NET)?;
-        let spec = cfg.spec();
+        let spec = spec(c);
         spec.check(NET, "idm_encoder_")?;
-        let input = frame.stacked(cfg.frame_stack + 1);
-        let encoder = ResNetEncoder::new(p, input, &spec, cfg.latent_action_dim)?;
+        let input = frame.stacked(frame_stack + 1);
+        let encoder = ResNetEncoder::new(p, input, &spec, c.lam.latent_action_dim)?;
         Ok(Idm {
             encoder,
-            frame_stack: cfg.frame_stack,
+            frame_stack,
             frame,
         })
     }
@@ -102,26 +73,12 @@ mod tests {
     use crate::nets::test_util::{assert_all_grads_nonzero, frames};
     use tch::Device;
 
-    fn tiny() -> IdmConfig {
-        IdmConfig {
-            latent_action_dim: 6,
-            idm_encoder_scale: 1,
-            idm_encoder_channels: vec![2, 2, 4, 4, 4, 4, 8],
-            ..Default::default()
-        }
-    }
-
-    #[test]
-    fn defaults_are_the_papers() {
-        let cfg: IdmConfig = serde_json::from_str("{}").unwrap();
-        assert_eq!(cfg, IdmConfig::default());
-        assert_eq!(cfg.frame_stack, 4);
-        assert_eq!(cfg.latent_action_dim, 128);
-        assert_eq!(cfg.idm_encoder_scale, 5);
-        assert_eq!(cfg.idm_encoder_num_res_blocks, 1);
-        assert_eq!(cfg.idm_encoder_channels, [16, 16, 32, 32, 128, 128, 256]);
-        let json = serde_json::to_value(&cfg).unwrap();
-        assert!(json.get("idm_encoder_channels").is_some(), "{json}");
+    fn tiny() -> Config {
+        let mut c = Config::default();
+        c.lam.latent_action_dim = 6;
+        c.lam.idm_encoder_scale = 1;
+        c.lam.idm_encoder_channels = vec![2, 2, 4, 4, 4, 4, 8];
+        c
     }
 
     #[test]
@@ -140,7 +97,7 @@ mod tests {
     fn paper_default_idm_at_128_px() {
         tch::manual_seed(0);
         let vs = nn::VarStore::new(Device::Cpu);
-        let idm = Idm::new(&vs.root(), &IdmConfig::default(), FrameSize::square(128)).unwrap();
+        let idm = Idm::new(&vs.root(), &Config::default(), FrameSize::square(128)).unwrap();
         let z = tch::no_grad(|| {
             idm.forward(&frames(2, 12, 128), &frames(2, 3, 128))
                 .unwrap()
@@ -195,16 +152,12 @@ mod tests {
             idm.forward(&frames(2, 12, 128), &frames(2, 3, 128))
                 .is_err()
         );
-        let bad = IdmConfig {
-            idm_encoder_channels: vec![4, 0],
-            ..tiny()
-        };
+        let mut bad = tiny();
+        bad.lam.idm_encoder_channels = vec![4, 0];
         let err = Idm::new(&vs.root(), &bad, FrameSize::square(64)).unwrap_err();
         assert!(err.to_string().contains("idm_encoder_channels"), "{err}");
-        let bad = IdmConfig {
-            frame_stack: 0,
-            ..tiny()
-        };
+        let mut bad = tiny();
+        bad.general.frame_stack = 0;
         assert!(Idm::new(&vs.root(), &bad, FrameSize::square(64)).is_err());
     }
 }

@@ -89,9 +89,9 @@ pub fn orthogonal_var(p: &nn::Path, name: &str, dims: &[i64]) -> Tensor {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::config::Config;
     use crate::nets::{
-        ActionDecoder, ActionDecoderConfig, ActionProbe, ActorConfig, FrameSize, Idm, IdmConfig,
-        LatentActor, LatentFdm, LatentFdmConfig, PixelFdm, PixelFdmConfig, TransConfig, VitFdm,
+        ActionDecoder, ActionProbe, FrameSize, Idm, LatentActor, LatentFdm, PixelFdm, VitFdm,
         VitIdm,
     };
     use tch::{Device, Kind};
@@ -166,70 +166,48 @@ mod tests {
     fn every_net_starts_orthogonal_with_zero_biases() {
         tch::manual_seed(0);
         let frame = FrameSize::square(64);
+        // One tiny config holds every net's keys.
+        let mut c = Config::default();
         let tiny = vec![2, 2, 4, 4, 4, 4, 4];
+        let lam = &mut c.lam;
+        lam.latent_action_dim = 8;
+        (lam.idm_encoder_scale, lam.idm_encoder_channels) = (1, tiny.clone());
+        lam.fdm_encoder_channels = tiny.clone();
+        (lam.fdm_hidden_dim, lam.fdm_num_layers, lam.fdm_expand) = (16, 2, 2);
+        (lam.patch_size, lam.normalize_qk, lam.fdm_use_cross_attn) = (16, true, true);
+        (lam.idm_hidden_dim, lam.idm_num_layers, lam.idm_num_heads) = (16, 1, 2);
+        lam.fdm_num_heads = 2;
+        (c.bc.encoder_scale, c.bc.encoder_channels) = (1, tiny);
+        c.decoder.hidden_dim = 16;
+
+        type Build<'a> = &'a dyn Fn(&nn::Path);
+        let nets: [(&str, Build); 5] = [
+            ("IDM", &|p| {
+                Idm::new(p, &c, frame).unwrap();
+            }),
+            ("pixel FDM", &|p| {
+                PixelFdm::new(p, &c, frame, 1).unwrap();
+            }),
+            ("latent FDM", &|p| {
+                LatentFdm::new(p, &c, 12, 10).unwrap();
+            }),
+            ("ViT IDM", &|p| {
+                VitIdm::new(p, &c, frame).unwrap();
+            }),
+            ("ViT FDM", &|p| {
+                VitFdm::new(p, &c, frame, 1).unwrap();
+            }),
+        ];
+        for (name, build) in nets {
+            let vs = nn::VarStore::new(Device::Cpu);
+            build(&vs.root());
+            eprintln!("checking {name}");
+            assert_initialised(&vs);
+        }
 
         let vs = nn::VarStore::new(Device::Cpu);
-        let cfg = IdmConfig {
-            idm_encoder_scale: 1,
-            idm_encoder_channels: tiny.clone(),
-            latent_action_dim: 8,
-            ..Default::default()
-        };
-        Idm::new(&vs.root(), &cfg, frame).unwrap();
-        assert_initialised(&vs);
-
-        let vs = nn::VarStore::new(Device::Cpu);
-        let cfg = PixelFdmConfig {
-            fdm_encoder_channels: tiny.clone(),
-            latent_action_dim: 8,
-            ..Default::default()
-        };
-        PixelFdm::new(&vs.root(), &cfg, frame, 1).unwrap();
-        assert_initialised(&vs);
-
-        let vs = nn::VarStore::new(Device::Cpu);
-        let cfg = LatentFdmConfig {
-            latent_action_dim: 8,
-            fdm_hidden_dim: 16,
-            fdm_num_layers: 2,
-            fdm_expand: 2,
-        };
-        LatentFdm::new(&vs.root(), &cfg, 12, 10).unwrap();
-        assert_initialised(&vs);
-
-        let cfg = TransConfig {
-            latent_action_dim: 8,
-            patch_size: 16,
-            idm_hidden_dim: 16,
-            idm_num_layers: 1,
-            idm_num_heads: 2,
-            fdm_hidden_dim: 16,
-            fdm_num_layers: 1,
-            fdm_num_heads: 2,
-            normalize_qk: true,
-            fdm_use_cross_attn: true,
-            ..Default::default()
-        };
-        let vs = nn::VarStore::new(Device::Cpu);
-        VitIdm::new(&vs.root(), &cfg, frame).unwrap();
-        assert_initialised(&vs);
-        let vs = nn::VarStore::new(Device::Cpu);
-        VitFdm::new(&vs.root(), &cfg, frame, 1).unwrap();
-        assert_initialised(&vs);
-
-        let vs = nn::VarStore::new(Device::Cpu);
-        let cfg = ActorConfig {
-            encoder_scale: 1,
-            encoder_channels: tiny,
-            latent_action_dim: 8,
-            ..Default::default()
-        };
-        LatentActor::new(&vs.root(), &cfg, frame).unwrap();
-        let decoder = ActionDecoderConfig {
-            latent_action_dim: 8,
-            hidden_dim: 16,
-        };
-        ActionDecoder::new(&(vs.root() / "decoder"), &decoder, 4).unwrap();
+        LatentActor::new(&vs.root(), &c, frame).unwrap();
+        ActionDecoder::new(&(vs.root() / "decoder"), &c, 4).unwrap();
         ActionProbe::new(&(vs.root() / "probe"), 8, 4).unwrap();
         assert_initialised(&vs);
 

@@ -9,9 +9,10 @@
 //! frame stack. Stage 3: [`heads::ActionDecoder`] maps `z` to true actions;
 //! [`heads::ActionProbe`] is the linear probe whose MSE is the quality metric.
 //!
-//! Every net is built in one call from a `nn::Path` and a config whose field
-//! names are the paper's keys (its appendix tables), with the paper's values
-//! as `Default`. Construction validates the config and the frame size and
+//! Every net is built in one call from a `nn::Path` and the run's
+//! [`Config`](crate::config::Config), reading the paper's keys (its appendix
+//! tables) where `config.rs` defines them, once, with the paper's values: a
+//! net keeps no copy of its keys. Construction validates the config and the frame size and
 //! returns a [`NetError`] instead of panicking inside libtorch; `forward`
 //! checks the inputs' shapes, kind and device for the same reason. All
 //! convolution and linear weights start orthogonal with zero biases
@@ -31,10 +32,10 @@ pub mod trans;
 use tch::{Tensor, nn};
 
 pub use encoder::{ResNetEncoder, ResNetSpec};
-pub use fdm::{LatentFdm, LatentFdmConfig, PixelFdm, PixelFdmConfig};
-pub use heads::{ActionDecoder, ActionDecoderConfig, ActionProbe, ActorConfig, LatentActor};
-pub use idm::{Idm, IdmConfig};
-pub use trans::{TransConfig, VitFdm, VitIdm};
+pub use fdm::{LatentFdm, PixelFdm};
+pub use heads::{ActionDecoder, ActionProbe, LatentActor};
+pub use idm::Idm;
+pub use trans::{VitFdm, VitIdm};
 
 /// Colour channels of one frame.
 pub const RGB: i64 = 3;

@@ -22,12 +22,11 @@
 //! Keys carry no bias and the QK norms no shift: either would add a
 //! constant to all logits of a query, which softmax removes.
 
-use serde::{Deserialize, Serialize};
 use tch::Tensor;
 use tch::nn::{self, Module};
 
 use super::{FrameSize, ImageShape, NetError, RGB, check_input, check_min, config_error, init};
-use crate::config::{Config, Preset};
+use crate::config::{Config, Lam};
 
 /// Hidden width of each block's MLP, as a multiple of the model width (ViT's).
 const MLP_RATIO: i64 = 4;
@@ -42,51 +41,6 @@ const EMBED_INIT: nn::Init = nn::Init::Randn {
 };
 
 const LN_EPS: f64 = 1e-5;
-
-/// The keys of the paper's LAPO-Trans table.
-#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(default)]
-pub struct TransConfig {
-    pub frame_stack: i64,
-    pub latent_action_dim: i64,
-    pub patch_size: i64,
-    pub fdm_use_cross_attn: bool,
-    pub idm_hidden_dim: i64,
-    pub idm_num_layers: i64,
-    pub idm_num_heads: i64,
-    pub fdm_hidden_dim: i64,
-    pub fdm_num_layers: i64,
-    pub fdm_num_heads: i64,
-    pub normalize_qk: bool,
-    pub pre_norm: bool,
-}
-
-impl From<&Config> for TransConfig {
-    fn from(c: &Config) -> Self {
-        let lam = &c.lam;
-        TransConfig {
-            frame_stack: c.general.frame_stack as i64,
-            latent_action_dim: lam.latent_action_dim,
-            patch_size: lam.patch_size,
-            fdm_use_cross_attn: lam.fdm_use_cross_attn,
-            idm_hidden_dim: lam.idm_hidden_dim,
-            idm_num_layers: lam.idm_num_layers,
-            idm_num_heads: lam.idm_num_heads,
-            fdm_hidden_dim: lam.fdm_hidden_dim,
-            fdm_num_layers: lam.fdm_num_layers,
-            fdm_num_heads: lam.fdm_num_heads,
-            normalize_qk: lam.normalize_qk,
-            pre_norm: lam.pre_norm,
-        }
-    }
-}
-
-/// The paper's LAPO-Trans values, as `config.rs` defines them.
-impl Default for TransConfig {
-    fn default() -> Self {
-        Self::from(&Config::preset(Preset::LapoTrans))
-    }
-}
 
 /// Width, depth and heads of one transformer, with the keys they came from.
 struct BodySpec {
@@ -117,11 +71,7 @@ impl BodySpec {
 }
 
 /// Checks the keys both nets share and returns the patch grid.
-fn check_common(
-    net: &'static str,
-    cfg: &TransConfig,
-    frame: FrameSize,
-) -> Result<(i64, i64), NetError> {
+fn check_common(net: &'static str, cfg: &Lam, frame: FrameSize) -> Result<(i64, i64), NetError> {
     check_min(net, "latent_action_dim", cfg.latent_action_dim, 1)?;
     check_min(net, "patch_size", cfg.patch_size, 1)?;
     frame.check(net)?;
@@ -350,10 +300,12 @@ pub struct VitIdm {
 }
 
 impl VitIdm {
-    pub fn new(p: &nn::Path, cfg: &TransConfig, frame: FrameSize) -> Result<Self, NetError> {
+    /// Reads `general.frame_stack` and the paper's LAPO-Trans keys in `lam`.
+    pub fn new(p: &nn::Path, c: &Config, frame: FrameSize) -> Result<Self, NetError> {
         const NET: &str = "ViT IDM";
+        let (cfg, frame_stack) = (&c.lam, c.general.frame_stack as i64);
         let (gh, gw) = check_common(NET, cfg, frame)?;
-        check_min(NET, "frame_stack", cfg.frame_stack, 1)?;
+        check_min(NET, "frame_stack", frame_stack, 1)?;
         let spec = BodySpec {
             dim: cfg.idm_hidden_dim,
             layers: cfg.idm_num_layers,
@@ -364,14 +316,14 @@ impl VitIdm {
         };
         spec.check(NET, "idm")?;
         let d = spec.dim;
-        let channels = RGB * (cfg.frame_stack + 1);
+        let channels = RGB * (frame_stack + 1);
         Ok(VitIdm {
             embed: PatchEmbed::new(&(p / "embed"), channels, cfg.patch_size, gh * gw, d),
             cls_token: p.var("cls_token", &[1, 1, d], EMBED_INIT),
             body: Body::new(&(p / "body"), &spec),
             head: init::linear(p / "head", d, cfg.latent_action_dim),
             frame,
-            frame_stack: cfg.frame_stack,
+            frame_stack,
         })
     }
 
@@ -415,13 +367,15 @@ pub struct VitFdm {
 
 impl VitFdm {
     /// `input_frames`: stacked frames in the observation (1 in the paper).
+    /// Reads the paper's LAPO-Trans keys in `lam`.
     pub fn new(
         p: &nn::Path,
-        cfg: &TransConfig,
+        c: &Config,
         frame: FrameSize,
         input_frames: i64,
     ) -> Result<Self, NetError> {
         const NET: &str = "ViT FDM";
+        let cfg = &c.lam;
         let grid = check_common(NET, cfg, frame)?;
         check_min(NET, "input_frames", input_frames, 1)?;
         let spec = BodySpec {
@@ -487,36 +441,36 @@ impl VitFdm {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::config::Preset;
     use crate::nets::num_parameters;
     use crate::nets::test_util::{assert_all_grads_nonzero, frames, randn};
     use tch::{Device, Kind};
 
-    fn tiny() -> TransConfig {
-        TransConfig {
-            latent_action_dim: 6,
-            patch_size: 16,
-            idm_hidden_dim: 16,
-            idm_num_layers: 2,
-            idm_num_heads: 2,
-            fdm_hidden_dim: 8,
-            fdm_num_layers: 2,
-            fdm_num_heads: 2,
-            ..Default::default()
-        }
+    /// A tiny LAPO-Trans config with `edit` applied to its `lam` keys.
+    fn tiny_with(edit: impl FnOnce(&mut Lam)) -> Config {
+        let mut c = Config::preset(Preset::LapoTrans);
+        let lam = &mut c.lam;
+        (lam.latent_action_dim, lam.patch_size) = (6, 16);
+        (lam.idm_hidden_dim, lam.idm_num_layers, lam.idm_num_heads) = (16, 2, 2);
+        (lam.fdm_hidden_dim, lam.fdm_num_layers, lam.fdm_num_heads) = (8, 2, 2);
+        edit(lam);
+        c
+    }
+
+    fn tiny() -> Config {
+        tiny_with(|_| ())
     }
 
     /// Every combination of the three switches.
-    fn variants() -> Vec<TransConfig> {
+    fn variants() -> Vec<Config> {
         let mut out = Vec::new();
         for cross in [false, true] {
             for pre_norm in [false, true] {
                 for normalize_qk in [false, true] {
-                    out.push(TransConfig {
-                        fdm_use_cross_attn: cross,
-                        pre_norm,
-                        normalize_qk,
-                        ..tiny()
-                    });
+                    out.push(tiny_with(|l| {
+                        (l.fdm_use_cross_attn, l.pre_norm, l.normalize_qk) =
+                            (cross, pre_norm, normalize_qk)
+                    }));
                 }
             }
         }
@@ -524,9 +478,8 @@ mod tests {
     }
 
     #[test]
-    fn defaults_are_the_papers() {
-        let cfg: TransConfig = serde_json::from_str("{}").unwrap();
-        assert_eq!(cfg, TransConfig::default());
+    fn the_preset_holds_the_papers_lapo_trans_keys() {
+        let cfg = Config::preset(Preset::LapoTrans).lam;
         assert_eq!((cfg.patch_size, cfg.latent_action_dim), (32, 128));
         assert!(!cfg.fdm_use_cross_attn && !cfg.normalize_qk && cfg.pre_norm);
         assert_eq!(
@@ -586,10 +539,7 @@ mod tests {
     fn fdm_prediction_depends_on_z_in_both_modes() {
         tch::manual_seed(0);
         for cross in [false, true] {
-            let cfg = TransConfig {
-                fdm_use_cross_attn: cross,
-                ..tiny()
-            };
+            let cfg = tiny_with(|l| l.fdm_use_cross_attn = cross);
             let vs = nn::VarStore::new(Device::Cpu);
             let fdm = VitFdm::new(&vs.root(), &cfg, FrameSize::square(64), 1).unwrap();
             let obs = frames(2, 3, 64);
@@ -648,10 +598,7 @@ mod tests {
         let block = 12 * d * d + 12 * d;
         let tokens = (64 / p) * (64 / p);
         for normalize_qk in [false, true] {
-            let cfg = TransConfig {
-                normalize_qk,
-                ..tiny()
-            };
+            let cfg = tiny_with(|l| l.normalize_qk = normalize_qk);
             let vs = nn::VarStore::new(Device::Cpu);
             VitIdm::new(&vs.root(), &cfg, FrameSize::square(64)).unwrap();
             let qk = if normalize_qk { 2 * d / heads } else { 0 };
@@ -667,16 +614,10 @@ mod tests {
     fn bad_configs_and_inputs_are_errors() {
         let vs = nn::VarStore::new(Device::Cpu);
         let frame = FrameSize::square(64);
-        let bad_patch = TransConfig {
-            patch_size: 24,
-            ..tiny()
-        };
+        let bad_patch = tiny_with(|l| l.patch_size = 24);
         let err = VitIdm::new(&vs.root(), &bad_patch, frame).unwrap_err();
         assert!(err.to_string().contains("patch_size"), "{err}");
-        let bad_heads = TransConfig {
-            fdm_num_heads: 3,
-            ..tiny()
-        };
+        let bad_heads = tiny_with(|l| l.fdm_num_heads = 3);
         let err = VitFdm::new(&vs.root(), &bad_heads, frame, 1).unwrap_err();
         assert!(err.to_string().contains("fdm_num_heads"), "{err}");
         let idm = VitIdm::new(&vs.root(), &tiny(), frame).unwrap();

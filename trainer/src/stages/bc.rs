@@ -12,7 +12,7 @@ use super::{RunDir, StageProgress};
 use crate::TrainerError;
 use crate::config::Config;
 use crate::data::Trajectories;
-use crate::nets::{ActorConfig, FrameSize, LatentActor};
+use crate::nets::{FrameSize, LatentActor};
 use crate::optim::AdamW;
 
 pub const CHECKPOINT: &str = "bc";
@@ -21,7 +21,7 @@ pub const CHECKPOINT: &str = "bc";
 pub fn actor(p: &nn::Path, config: &Config, img_size: usize) -> Result<LatentActor, TrainerError> {
     Ok(LatentActor::new(
         &(p / "actor"),
-        &ActorConfig::from(config),
+        config,
         FrameSize::square(img_size as i64),
     )?)
 }

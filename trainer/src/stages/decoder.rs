@@ -15,7 +15,7 @@ use super::{RunDir, StageProgress};
 use crate::TrainerError;
 use crate::config::Config;
 use crate::data::Trajectories;
-use crate::nets::{ActionDecoder, ActionDecoderConfig};
+use crate::nets::ActionDecoder;
 use crate::optim::AdamW;
 
 /// Checkpoint name of the decoder trained on `n` labelled trajectories.
@@ -30,7 +30,7 @@ pub fn decoder(
 ) -> Result<ActionDecoder, TrainerError> {
     Ok(ActionDecoder::new(
         &(p / "decoder"),
-        &ActionDecoderConfig::from(config),
+        config,
         action_dim as i64,
     )?)
 }

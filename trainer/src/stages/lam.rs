@@ -17,10 +17,7 @@ use super::{RunDir, StageProgress};
 use crate::TrainerError;
 use crate::config::{Config, FdmTarget, LamArchitecture};
 use crate::data::{Batch, Trajectories, frames_to_tensor};
-use crate::nets::{
-    ActionProbe, FrameSize, Idm, IdmConfig, LatentFdm, LatentFdmConfig, PixelFdm, PixelFdmConfig,
-    TransConfig, VitFdm, VitIdm,
-};
+use crate::nets::{ActionProbe, FrameSize, Idm, LatentFdm, PixelFdm, VitFdm, VitIdm};
 use crate::optim::AdamW;
 
 /// The IDM and FDM of one architecture and target.
@@ -46,16 +43,12 @@ impl InverseModel {
         let lam = &config.lam;
         let frame = FrameSize::square(img_size as i64);
         Ok(Self(match lam.architecture {
-            LamArchitecture::Resnet => Inverse::Resnet(Box::new(Idm::new(
-                &(p / "idm"),
-                &IdmConfig::from(config),
-                frame,
-            )?)),
-            LamArchitecture::Trans => Inverse::Vit(Box::new(VitIdm::new(
-                &(p / "idm"),
-                &TransConfig::from(config),
-                frame,
-            )?)),
+            LamArchitecture::Resnet => {
+                Inverse::Resnet(Box::new(Idm::new(&(p / "idm"), config, frame)?))
+            }
+            LamArchitecture::Trans => {
+                Inverse::Vit(Box::new(VitIdm::new(&(p / "idm"), config, frame)?))
+            }
         }))
     }
 
@@ -93,16 +86,13 @@ impl LatentActionModel {
                         "lam.target embedding:{key} needs embeddings in the dataset"
                     ))
                 })? as i64;
-                let cfg = LatentFdmConfig::from(config);
-                Forward::Latent(Box::new(LatentFdm::new(&(p / "fdm"), &cfg, dim, dim)?))
+                Forward::Latent(Box::new(LatentFdm::new(&(p / "fdm"), config, dim, dim)?))
             }
             (_, LamArchitecture::Resnet) => {
-                let cfg = PixelFdmConfig::from(config);
-                Forward::Pixel(Box::new(PixelFdm::new(&(p / "fdm"), &cfg, frame, 1)?))
+                Forward::Pixel(Box::new(PixelFdm::new(&(p / "fdm"), config, frame, 1)?))
             }
             (_, LamArchitecture::Trans) => {
-                let cfg = TransConfig::from(config);
-                Forward::Vit(Box::new(VitFdm::new(&(p / "fdm"), &cfg, frame, 1)?))
+                Forward::Vit(Box::new(VitFdm::new(&(p / "fdm"), config, frame, 1)?))
             }
         };
         Ok(Self {

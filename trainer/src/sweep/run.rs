@@ -218,6 +218,44 @@ pub fn parse_indices(text: &str) -> Result<Vec<usize>, SweepError> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use std::sync::atomic::{AtomicBool, Ordering};
+    use std::time::Duration;
+
+    /// Whether a second taker of `second` (exclusive or shared) gets the lock
+    /// while `first` is held: it must wait exactly when one of them is
+    /// exclusive, and get it once the first is dropped.
+    fn waits(first: bool, second: bool) -> bool {
+        let dir = std::env::temp_dir().join(format!(
+            "promptlam-lock-{}-{first}-{second}",
+            std::process::id()
+        ));
+        std::fs::create_dir_all(&dir).unwrap();
+        let dataset = dir.join("data.h5");
+        let held = Lock::take(&dataset, first).unwrap();
+        let got = Arc::new(AtomicBool::new(false));
+        let taker = {
+            let (dataset, got) = (dataset.clone(), got.clone());
+            std::thread::spawn(move || {
+                let _lock = Lock::take(&dataset, second).unwrap();
+                got.store(true, Ordering::SeqCst);
+            })
+        };
+        std::thread::sleep(Duration::from_millis(300));
+        let waited = !got.load(Ordering::SeqCst);
+        drop(held);
+        taker.join().unwrap();
+        assert!(got.load(Ordering::SeqCst), "the lock was never handed over");
+        std::fs::remove_dir_all(&dir).unwrap();
+        waited
+    }
+
+    #[test]
+    fn one_writer_or_many_readers_hold_a_dataset() {
+        assert!(waits(true, true), "two writers at once");
+        assert!(waits(true, false), "a reader during a write");
+        assert!(waits(false, true), "a write during a read");
+        assert!(!waits(false, false), "readers shut each other out");
+    }
 
     #[test]
     fn indices_are_numbers_ranges_and_lists() {
