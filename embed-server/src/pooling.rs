@@ -20,14 +20,25 @@ pub enum Reduce {
 }
 
 /// Which positions are pooled: those of the `prompt` forward pass (image and
-/// prompt tokens), or those of a greedy answer (`generated`, generative
-/// models only).
+/// prompt tokens), those of a greedy answer (`generated`, generative models
+/// only), or OTTER's text-aware visual features (`otter`: CLIP checkpoints
+/// with both towers, items with an image and a prompt, the last layer; one
+/// row per text token, averaged).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize, Serialize, ToSchema)]
 #[serde(rename_all = "lowercase")]
 pub enum Source {
     #[default]
     Prompt,
     Generated,
+    Otter,
+}
+
+impl Source {
+    /// Whether the positions come from the item's forward pass (not from a
+    /// generation).
+    pub fn is_forward(self) -> bool {
+        self != Self::Generated
+    }
 }
 
 #[derive(Debug, thiserror::Error, PartialEq)]

@@ -318,9 +318,10 @@ async fn embed_inner(
         )?;
         match encoded.tower {
             crate::models::Tower::Vision => usage.image_tokens += encoded.n_tokens,
-            crate::models::Tower::Text | crate::models::Tower::Language => {
-                usage.prompt_tokens += encoded.n_tokens
-            }
+            // OTTER's rows are one per text token.
+            crate::models::Tower::Text
+            | crate::models::Tower::Language
+            | crate::models::Tower::TextAware => usage.prompt_tokens += encoded.n_tokens,
         }
         data.push(EmbedData {
             id,

@@ -19,9 +19,9 @@ use candle_core::{Module, Tensor};
 use candle_nn::{LayerNorm, VarBuilder};
 
 use super::Activation;
-use super::layers::{EncoderLayer, PatchEmbed, load_encoder, run_encoder};
+use super::TextPadding;
+use super::layers::{EncoderLayer, PatchEmbed, load_encoder};
 use super::towers::{DualTower, Family, Model, TextConfig, VisionConfig, VisionTower};
-use super::{Taps, TextPadding};
 use crate::preprocess::ProcessorKind;
 
 /// The CLIP family's marker for [`DualTower`].
@@ -76,6 +76,7 @@ impl Family for ClipFamily {
     const PADDING: TextPadding = TextPadding::Longest;
     const CAUSAL: bool = true;
     const EXTRA_IMAGE_TOKENS: usize = 1;
+    const TEXT_AWARE: bool = true;
     type Vision = Tower;
 
     /// `config[key]`, unless `config[key + "_dict"]` is present: then
@@ -111,7 +112,7 @@ impl VisionTower<ClipFamily> for Tower {
         })
     }
 
-    fn forward(&self, pixels: &Tensor, taps: &Taps) -> candle_core::Result<Vec<Tensor>> {
+    fn embed(&self, pixels: &Tensor) -> candle_core::Result<Tensor> {
         let patches = self.patch_embedding.forward(pixels)?;
         let (b, _, d) = patches.dims3()?;
         let cls = self
@@ -119,8 +120,11 @@ impl VisionTower<ClipFamily> for Tower {
             .reshape((1, 1, d))?
             .broadcast_as((b, 1, d))?;
         let x = Tensor::cat(&[&cls, &patches], 1)?.broadcast_add(&self.position_embedding)?;
-        let x = self.pre_layrnorm.forward(&x)?;
-        run_encoder(&self.layers, x, None, taps)
+        self.pre_layrnorm.forward(&x)
+    }
+
+    fn layers(&self) -> &[EncoderLayer] {
+        &self.layers
     }
 }
 

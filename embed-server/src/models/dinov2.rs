@@ -322,7 +322,9 @@ impl Dinov2 {
             has_text_tower: false,
             text: None,
             promptable: false,
+            text_only: false,
             can_generate: false,
+            otter: None,
             lora: None,
         };
         let towers = Backbone {

@@ -89,12 +89,14 @@ impl candle_core::CustomOp1 for QuickGeluCpu {
 /// Multi-head self-attention as transformers' eager implementation computes
 /// it: `softmax(q kᵀ · scale + mask) v`, the softmax in `f32`. The three
 /// projections run as one matmul (their weights stacked at load), and the
-/// scale is applied to `q`, which is smaller than the scores.
+/// scale (`head_dim^-0.5` unless [`Attention::unscaled`]) is applied to `q`,
+/// which is smaller than the scores.
 pub(crate) struct Attention {
     qkv: Linear,
     out: Linear,
     num_heads: usize,
     head_dim: usize,
+    scale: Option<f64>,
 }
 
 impl Attention {
@@ -128,7 +130,16 @@ impl Attention {
             out,
             num_heads,
             head_dim,
+            scale: Some((head_dim as f64).powf(-0.5)),
         })
+    }
+
+    /// Without the scale: T5 folds it into its weights.
+    pub fn unscaled(self) -> Self {
+        Self {
+            scale: None,
+            ..self
+        }
     }
 
     /// `x` `[B, T, D]`; `mask` additive, broadcastable to `[B, heads, T, T]`.
@@ -142,8 +153,10 @@ impl Attention {
             .reshape((b, t, 3, h, hd))?
             .permute((2, 0, 3, 1, 4))?
             .contiguous()?;
-        let scale = (hd as f64).powf(-0.5);
-        let q = qkv.get(0)?.affine(scale, 0.0)?;
+        let q = match self.scale {
+            Some(scale) => qkv.get(0)?.affine(scale, 0.0)?,
+            None => qkv.get(0)?,
+        };
         let (k, v) = (qkv.get(1)?, qkv.get(2)?);
         let scores = q.matmul(&k.t()?)?;
         let dtype = scores.dtype();
@@ -170,7 +183,7 @@ pub(crate) struct EncoderDims {
 /// CLIP's / SigLIP's encoder layer: pre-norm attention and MLP, each with a
 /// residual. Tensor names: `layer_norm1`, `self_attn.{q,k,v,out}_proj`,
 /// `layer_norm2`, `mlp.fc1`, `mlp.fc2`.
-pub(crate) struct EncoderLayer {
+pub struct EncoderLayer {
     layer_norm1: LayerNorm,
     self_attn: Attention,
     layer_norm2: LayerNorm,
@@ -180,7 +193,7 @@ pub(crate) struct EncoderLayer {
 }
 
 impl EncoderLayer {
-    pub fn load(vb: VarBuilder, dims: EncoderDims) -> candle_core::Result<Self> {
+    pub(crate) fn load(vb: VarBuilder, dims: EncoderDims) -> candle_core::Result<Self> {
         let d = dims.hidden_size;
         if dims.num_attention_heads == 0 || !d.is_multiple_of(dims.num_attention_heads) {
             candle_core::bail!(
@@ -207,11 +220,14 @@ impl EncoderLayer {
         })
     }
 
+    /// The attention branch alone, `self_attn(layer_norm1(x))`, before the
+    /// residual: what OTTER takes from CLIP's last layer.
+    pub fn attention(&self, x: &Tensor, mask: Option<&Tensor>) -> candle_core::Result<Tensor> {
+        self.self_attn.forward(&self.layer_norm1.forward(x)?, mask)
+    }
+
     pub fn forward(&self, x: &Tensor, mask: Option<&Tensor>) -> candle_core::Result<Tensor> {
-        let h = self
-            .self_attn
-            .forward(&self.layer_norm1.forward(x)?, mask)?;
-        let x = (x + h)?;
+        let x = (x + self.attention(x, mask)?)?;
         let h = self.layer_norm2.forward(&x)?;
         let h = self
             .fc2

@@ -21,8 +21,10 @@ mod layers;
 pub mod llava;
 pub mod lora;
 pub mod molmo;
+pub mod otter;
 pub mod qwen2_vl;
 pub mod siglip;
+pub mod t5;
 mod tokenizer;
 pub mod towers;
 pub(crate) mod weights;
@@ -54,6 +56,8 @@ pub const SUPPORTED_MODEL_TYPES: &[&str] = &[
     "qwen2_5_vl",
     "llava_next",
     "llava_onevision",
+    "t5",
+    "mt5",
 ];
 
 /// The families that take a LoRA adapter (merged at load).
@@ -89,8 +93,14 @@ pub enum ModelError {
         "model `{model_type}` is not promptable: an item is an image or (for models with a text tower) a prompt, not both"
     )]
     NotPromptable { model_type: String },
+    #[error("model `{model_type}` is a text-only encoder: send a prompt without an image")]
+    TextOnly { model_type: String },
     #[error("model `{model_type}` is promptable: every item needs an image and a prompt together")]
     NeedsImageAndPrompt { model_type: String },
+    #[error(
+        "model `{model_type}` has no OTTER text-aware features: source=otter needs a CLIP checkpoint with both towers"
+    )]
+    NoTextAware { model_type: String },
     #[error("model `{model_type}` is an encoder: it cannot generate (use source=prompt)")]
     NotGenerative { model_type: String },
     #[error("the prompt has more than the {max_tokens} tokens this model takes; shorten it")]
@@ -159,11 +169,19 @@ pub struct ModelInfo {
     /// Whether an item is an image and a prompt together, run through the
     /// language model (Molmo), rather than an image or a prompt alone.
     pub promptable: bool,
+    /// Whether an item is a prompt alone (T5): no image is taken, the image
+    /// fields are 0, and `hidden_size`/`num_hidden_states` are the text
+    /// tower's.
+    pub text_only: bool,
     pub has_text_tower: bool,
     /// Present exactly when `has_text_tower`.
     pub text: Option<TextTowerInfo>,
     /// Whether the model can produce a greedy answer (`source: generated`).
     pub can_generate: bool,
+    /// OTTER's text-aware features (`source: otter`), for CLIP checkpoints
+    /// with both towers.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub otter: Option<otter::OtterInfo>,
     /// The LoRA adapter merged into the weights at load, if any.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub lora: Option<lora::LoraInfo>,
@@ -185,10 +203,18 @@ pub enum Tower {
     Text,
     /// The language model of a promptable model, over image + prompt.
     Language,
+    /// Both towers of a CLIP model over an image and its prompt, to OTTER's
+    /// text-aware features (`source: otter`).
+    TextAware,
 }
 
 impl Tower {
-    pub const ALL: [Tower; 3] = [Tower::Vision, Tower::Text, Tower::Language];
+    pub const ALL: [Tower; 4] = [
+        Tower::Vision,
+        Tower::Text,
+        Tower::Language,
+        Tower::TextAware,
+    ];
 }
 
 /// Which entries of the `hidden_states` tuple a forward keeps: resolved,
@@ -456,6 +482,15 @@ pub fn load(
         "molmo" => Box::new(molmo::Molmo::load(dir, device, dtype)?),
         "qwen2_vl" | "qwen2_5_vl" => Box::new(qwen2_vl::QwenVl::load(dir, adapter, device, dtype)?),
         "llava_next" | "llava_onevision" => Box::new(llava::Llava::load(dir, device, dtype)?),
+        "t5" | "mt5" => Box::new(t5::T5::load(dir, &config, device, dtype)?),
+        "umt5" => {
+            return Err(ModelError::Config {
+                path: config_path,
+                message:
+                    "umt5 (a relative-position bias in every block) is not served; t5 and mt5 are"
+                        .into(),
+            });
+        }
         other => {
             return Err(ModelError::UnknownModelType {
                 found: other.to_string(),

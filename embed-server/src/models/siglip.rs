@@ -17,9 +17,9 @@ use candle_core::Tensor;
 use candle_nn::VarBuilder;
 
 use super::Activation;
-use super::layers::{EncoderLayer, PatchEmbed, load_encoder, run_encoder};
+use super::TextPadding;
+use super::layers::{EncoderLayer, PatchEmbed, load_encoder};
 use super::towers::{DualTower, Family, Model, TextConfig, VisionConfig, VisionTower};
-use super::{Taps, TextPadding};
 use crate::preprocess::ProcessorKind;
 
 /// The SigLIP family's marker for [`DualTower`].
@@ -74,6 +74,7 @@ impl Family for SiglipFamily {
     const PADDING: TextPadding = TextPadding::MaxLength;
     const CAUSAL: bool = false;
     const EXTRA_IMAGE_TOKENS: usize = 0;
+    const TEXT_AWARE: bool = false;
     type Vision = Tower;
 }
 
@@ -95,11 +96,13 @@ impl VisionTower<SiglipFamily> for Tower {
         })
     }
 
-    fn forward(&self, pixels: &Tensor, taps: &Taps) -> candle_core::Result<Vec<Tensor>> {
-        let x = self
-            .patch_embedding
+    fn embed(&self, pixels: &Tensor) -> candle_core::Result<Tensor> {
+        self.patch_embedding
             .forward(pixels)?
-            .broadcast_add(&self.position_embedding)?;
-        run_encoder(&self.layers, x, None, taps)
+            .broadcast_add(&self.position_embedding)
+    }
+
+    fn layers(&self) -> &[EncoderLayer] {
+        &self.layers
     }
 }

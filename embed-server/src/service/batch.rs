@@ -8,7 +8,7 @@ use candle_core::{DType, Tensor};
 use super::{Embedding, ItemPlan, ResolvedOutput, ServiceError, Ticket};
 use crate::metrics::Metrics;
 use crate::models::{Answer, BatchHiddenStates, EmbedModel, ModelError, Prepared, Taps, Tower};
-use crate::pooling::{self, Source};
+use crate::pooling;
 
 /// One queued item: the family's prepared input, what to do with it, and
 /// whether its request still wants it.
@@ -43,7 +43,7 @@ pub fn run_batch<M: EmbedModel>(
         metrics.record_passes("forward", group.len());
         let hidden = model.forward(tower, &inputs, &taps).map_err(model_err);
         for (row, &i) in group.iter().enumerate() {
-            fill(&mut slots[i], &jobs[i].plan, Source::Prompt, |out| {
+            fill(&mut slots[i], &jobs[i].plan, true, |out| {
                 let hidden = hidden.as_ref().map_err(Clone::clone)?;
                 pool_output(hidden, row, out, tower)
             });
@@ -93,7 +93,7 @@ pub fn run_batch<M: EmbedModel>(
             };
         for (&i, answer) in group.iter().zip(&answers) {
             let tower = jobs[i].prepared.tower;
-            fill(&mut slots[i], &jobs[i].plan, Source::Generated, |out| {
+            fill(&mut slots[i], &jobs[i].plan, false, |out| {
                 let hidden = answer.as_ref().map_err(Clone::clone)?;
                 pool_output(hidden, 0, out, tower)
             });
@@ -112,15 +112,16 @@ pub fn run_batch<M: EmbedModel>(
         .collect()
 }
 
-/// Fills the slots of `plan`'s outputs from `source` with `pool`.
+/// Fills the slots of `plan`'s outputs pooled from the forward pass
+/// (`forward`) or from the answer with `pool`.
 fn fill(
     slots: &mut [Option<Result<Embedding, ServiceError>>],
     plan: &ItemPlan,
-    source: Source,
+    forward: bool,
     mut pool: impl FnMut(&ResolvedOutput) -> Result<Embedding, ServiceError>,
 ) {
     for (slot, out) in slots.iter_mut().zip(&plan.outputs) {
-        if out.source == source {
+        if out.source.is_forward() == forward {
             *slot = Some(pool(out));
         }
     }

@@ -28,7 +28,8 @@ pub trait Servable: Send {
     fn info(&self) -> &ModelInfo;
 
     /// Runs `batch` copies of a synthetic item (a grey image of the model's
-    /// input size, with [`WARMUP_PROMPT`] for promptable models) through the
+    /// input size, with [`WARMUP_PROMPT`] for promptable models; that prompt
+    /// alone for text-only ones) through the
     /// same `prepare` + `forward` that requests take, so the first request
     /// does not pay for allocator and kernel set-up, and fails when the
     /// output is not finite (f16 overflow).
@@ -84,8 +85,9 @@ impl<M: EmbedModel> Servable for M {
             info.image_size.height as u32,
             image::Rgb([128, 128, 128]),
         ));
-        let prompt = info.promptable.then_some(WARMUP_PROMPT);
-        let item = self.prepare(Some(&image), prompt)?;
+        let prompt = (info.promptable || info.text_only).then_some(WARMUP_PROMPT);
+        let image = (!info.text_only).then_some(&image);
+        let item = self.prepare(image, prompt)?;
         let last = Taps::new([info.num_hidden_states.saturating_sub(1)]);
         let hidden = self.forward(item.tower, &vec![&item.input; batch.max(1)], &last)?;
         let finite = match hidden.layers.last() {

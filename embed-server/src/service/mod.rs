@@ -97,7 +97,8 @@ pub struct ResolvedOutput {
 #[derive(Debug, Clone, PartialEq)]
 pub struct ItemPlan {
     pub outputs: Vec<ResolvedOutput>,
-    /// Hidden states the prompt forward keeps (empty: no prompt output).
+    /// Hidden states the forward pass keeps (empty: no prompt or OTTER
+    /// output).
     pub prompt_taps: Taps,
     /// Hidden states kept at the answer's positions (empty: no generation).
     pub answer_taps: Taps,
@@ -106,17 +107,17 @@ pub struct ItemPlan {
 
 impl ItemPlan {
     fn new(outputs: Vec<ResolvedOutput>, max_new_tokens: usize) -> Self {
-        let taps = |source| {
+        let taps = |forward| {
             Taps::new(
                 outputs
                     .iter()
-                    .filter(|o| o.source == source)
+                    .filter(|o| o.source.is_forward() == forward)
                     .map(|o| o.layer),
             )
         };
         Self {
-            prompt_taps: taps(Source::Prompt),
-            answer_taps: taps(Source::Generated),
+            prompt_taps: taps(true),
+            answer_taps: taps(false),
             outputs,
             max_new_tokens,
         }
@@ -204,6 +205,8 @@ impl ServiceError {
             | ModelError::NoTextTower { .. }
             | ModelError::NeedsImageAndPrompt { .. }
             | ModelError::NotGenerative { .. }
+            | ModelError::NoTextAware { .. }
+            | ModelError::TextOnly { .. }
             | ModelError::PromptTooLong { .. }
             | ModelError::TooManyNewTokens { .. } => Self::Unprocessable { param, message },
             ModelError::Cancelled => Self::Timeout,
@@ -337,6 +340,43 @@ impl EmbeddingService {
                 ),
             ));
         }
+        let otter = options
+            .outputs
+            .iter()
+            .position(|o| o.source == Source::Otter);
+        let mut otter_width = None;
+        if let Some(j) = otter {
+            let Some(features) = &info.otter else {
+                return Err(ServiceError::unprocessable(
+                    options.param(j, "source"),
+                    format!(
+                        "source=otter (OTTER's text-aware features) needs a CLIP checkpoint with both towers; `{}` has none",
+                        info.model_type
+                    ),
+                ));
+            };
+            otter_width = Some(features.projection_dim);
+            if let Some(k) = options
+                .outputs
+                .iter()
+                .position(|o| o.source != Source::Otter)
+            {
+                return Err(ServiceError::unprocessable(
+                    options.param(k, "source"),
+                    "source=otter takes an image with its prompt, every other source one or the other: ask for them in separate requests",
+                ));
+            }
+            if let Some(k) = options
+                .outputs
+                .iter()
+                .position(|o| o.reduce != Reduce::Mean)
+            {
+                return Err(ServiceError::unprocessable(
+                    options.param(k, "reduce"),
+                    "source=otter averages its text-token rows: use reduce=mean",
+                ));
+            }
+        }
         let max_new_tokens = match (generates, options.max_new_tokens) {
             (Some(_), Some(0)) => {
                 return Err(ServiceError::unprocessable(
@@ -365,22 +405,7 @@ impl EmbeddingService {
         let mut plans = Vec::with_capacity(items.len());
         let mut width = None;
         for (i, item) in items.iter().enumerate() {
-            // An item without an image goes to the text tower; one with an
-            // image to the vision tower, or for promptable models (whose
-            // info describes the language model) to the language model.
-            let (count, hidden_size) = match (&item.image, &info.text) {
-                (Some(_), _) => (info.num_hidden_states, info.hidden_size),
-                (None, Some(text)) => (text.num_hidden_states, text.hidden_size),
-                (None, None) => {
-                    return Err(ServiceError::unprocessable(
-                        format!("items[{i}].image"),
-                        format!(
-                            "items[{i}] has no image and `{}` has no text tower: every item needs an image",
-                            info.model_type
-                        ),
-                    ));
-                }
-            };
+            let (count, hidden_size) = self.item_widths(i, item, otter_width)?;
             let outputs = options
                 .outputs
                 .iter()
@@ -392,6 +417,16 @@ impl EmbeddingService {
                             format!("items[{i}]: {e}"),
                         )
                     })?;
+                    if o.source == Source::Otter && layer + 1 != count {
+                        return Err(ServiceError::unprocessable(
+                            options.param(j, "layer"),
+                            format!(
+                                "source=otter reads the last layer, as OTTER does: use layer -1 (or {}), not {}",
+                                count - 1,
+                                o.layer
+                            ),
+                        ));
+                    }
                     Ok(ResolvedOutput {
                         layer,
                         source: o.source,
@@ -409,6 +444,61 @@ impl EmbeddingService {
             plans.push(ItemPlan::new(outputs, max_new_tokens));
         }
         Ok((plans, width.unwrap_or(info.hidden_size)))
+    }
+
+    /// The hidden-state count and vector width of item `i`: an item without
+    /// an image goes to the text tower; one with an image to the vision
+    /// tower, or for promptable models (whose info describes the language
+    /// model) to the language model; for OTTER features (`otter_width`, the
+    /// request's only source) an image and its prompt go to both towers.
+    fn item_widths(
+        &self,
+        i: usize,
+        item: &ItemInput,
+        otter_width: Option<usize>,
+    ) -> Result<(usize, usize), ServiceError> {
+        let info = &self.info;
+        let refuse = |field: &str, message: String| {
+            Err(ServiceError::unprocessable(
+                format!("items[{i}].{field}"),
+                format!("items[{i}] {message}"),
+            ))
+        };
+        match (otter_width, &item.image, &item.prompt, &info.text) {
+            (Some(width), Some(_), Some(_), _) => Ok((info.num_hidden_states, width)),
+            (Some(_), image, _, _) => {
+                let missing = if image.is_some() { "prompt" } else { "image" };
+                refuse(
+                    missing,
+                    format!(
+                        "has no {missing}: source=otter needs an image and a prompt (the task instruction)"
+                    ),
+                )
+            }
+            (None, Some(_), _, _) if info.text_only => refuse(
+                "image",
+                format!(
+                    "has an image and `{}` is a text-only encoder: send a prompt without an image",
+                    info.model_type
+                ),
+            ),
+            (None, Some(_), Some(_), _) if info.otter.is_some() => refuse(
+                "prompt",
+                format!(
+                    "has an image and a prompt: `{}` embeds them together only as OTTER's text-aware features (source=otter); send one or the other for source=prompt",
+                    info.model_type
+                ),
+            ),
+            (None, Some(_), _, _) => Ok((info.num_hidden_states, info.hidden_size)),
+            (None, None, _, Some(text)) => Ok((text.num_hidden_states, text.hidden_size)),
+            (None, None, _, None) => refuse(
+                "image",
+                format!(
+                    "has no image and `{}` has no text tower: every item needs an image",
+                    info.model_type
+                ),
+            ),
+        }
     }
 
     /// Validates, plans, decodes, preprocesses, queues and awaits `items`.

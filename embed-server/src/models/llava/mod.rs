@@ -276,9 +276,11 @@ impl Llava {
             },
             num_image_tokens: g * g,
             promptable: true,
+            text_only: false,
             has_text_tower: false,
             text: None,
             can_generate: true,
+            otter: None,
             lora: None,
         };
         Ok(Self {

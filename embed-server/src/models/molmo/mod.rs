@@ -332,9 +332,11 @@ impl Molmo {
             image_size: ImageSize { height, width },
             num_image_tokens: processor.config().tokens_per_crop(),
             promptable: true,
+            text_only: false,
             has_text_tower: false,
             text: None,
             can_generate: true,
+            otter: None,
             lora: None,
         };
         Ok(Self {

@@ -172,9 +172,11 @@ impl QwenVl {
             },
             num_image_tokens: (h as usize / unit) * (w as usize / unit),
             promptable: true,
+            text_only: false,
             has_text_tower: false,
             text: None,
             can_generate: true,
+            otter: None,
             lora,
         };
         Ok(Self {
