@@ -48,6 +48,18 @@ pub fn qwen_vl_models() -> PathBuf {
     made_by_script("make_qwen_vl.py", "refs/cases.json")
 }
 
+/// The tiny CLIP and its reference OTTER features made by
+/// `tests/parity/make_otter.py` (clip/, <image>.png, refs/<image>__<prompt>).
+pub fn otter_models() -> PathBuf {
+    made_by_script("make_otter.py", "refs/cases.json")
+}
+
+/// The tiny T5 encoders and their reference hidden states made by
+/// `tests/parity/make_t5.py` (t5/, t5_gated/, mt5/, refs/<model>__<k>).
+pub fn t5_models() -> PathBuf {
+    made_by_script("make_t5.py", "refs/cases.json")
+}
+
 /// The output folder of `tests/parity/SCRIPT`, built once per version of the
 /// script and shared by the test binaries: made in a temporary folder, then
 /// renamed into place once `marker` exists in it.

@@ -354,3 +354,44 @@ fn several_representations_come_from_one_pass_with_one_key_each() {
     assert_eq!(passes(&server), before);
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+#[test]
+fn otter_features_are_encoded_with_the_task_instruction() {
+    let dir = std::env::temp_dir().join(format!("encode-otter-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let clip = tiny_models().join("clip");
+    let server = Server::start(&["--model", clip.to_str().unwrap()]);
+    let data = dir.join("reach.h5");
+    collect(&data, 1, 1, 6, "procedural", 5);
+    let otter = ["--layer", "-1", "--source", "otter", "--reduce", "mean"];
+    let mut cmd = encode_with(&data, &server.base_url, 4, 2, &otter);
+    // The task's object, short enough for the tiny CLIP's 16 text positions.
+    let summary = json(&run(cmd.args(["--prompt", "[task-obj]"])));
+    assert_eq!(summary["hidden_size"], 16, "{summary}");
+    assert_eq!(summary["prompt"], "goal position", "{summary}");
+    let key = summary["key"].as_str().unwrap();
+    for (at, shape, values) in embeddings(&data, key) {
+        assert_eq!(shape, [7, 16], "{at}");
+        assert!(values.iter().all(|v| v.is_finite()), "{at}");
+    }
+    // The same frames as CLIP's image embeddings: another key, another width.
+    let image = ["--layer", "-1", "--source", "prompt", "--reduce", "mean"];
+    let plain = json(&run(&mut encode_with(
+        &data,
+        &server.base_url,
+        4,
+        2,
+        &image,
+    )));
+    assert_ne!(plain["key"], key);
+    assert_eq!(plain["hidden_size"], 32);
+    // Without the instruction there is nothing to weight the patches by.
+    let out = encode_with(&data, &server.base_url, 4, 2, &otter)
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(stderr.contains("give --prompt"), "{stderr}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}

@@ -28,8 +28,8 @@ pub trait Servable: Send {
     fn info(&self) -> &ModelInfo;
 
     /// Runs `batch` copies of a synthetic item (a grey image of the model's
-    /// input size, with [`WARMUP_PROMPT`] for promptable models; that prompt
-    /// alone for text-only ones) through the
+    /// input size, with [`WARMUP_PROMPT`] for promptable models;
+    /// [`TEXT_WARMUP_PROMPT`] alone for text-only ones) through the
     /// same `prepare` + `forward` that requests take, so the first request
     /// does not pay for allocator and kernel set-up, and fails when the
     /// output is not finite (f16 overflow).
@@ -47,6 +47,10 @@ pub trait Servable: Send {
 /// with a MetaWorld object.
 pub const WARMUP_PROMPT: &str =
     "Do not describe background features. Focus on the robot arm and the drawer.";
+
+/// The prompt the warm-up gives text-only models: a task instruction, short
+/// enough for any tokenizer's limit.
+pub const TEXT_WARMUP_PROMPT: &str = "open the drawer";
 
 /// A boxed future, for the object-safe [`Engine`].
 pub type BoxFuture<'a, T> = Pin<Box<dyn Future<Output = T> + Send + 'a>>;
@@ -85,9 +89,11 @@ impl<M: EmbedModel> Servable for M {
             info.image_size.height as u32,
             image::Rgb([128, 128, 128]),
         ));
-        let prompt = (info.promptable || info.text_only).then_some(WARMUP_PROMPT);
-        let image = (!info.text_only).then_some(&image);
-        let item = self.prepare(image, prompt)?;
+        let item = if info.text_only {
+            self.prepare(None, Some(TEXT_WARMUP_PROMPT))?
+        } else {
+            self.prepare(Some(&image), info.promptable.then_some(WARMUP_PROMPT))?
+        };
         let last = Taps::new([info.num_hidden_states.saturating_sub(1)]);
         let hidden = self.forward(item.tower, &vec![&item.input; batch.max(1)], &last)?;
         let finite = match hidden.layers.last() {
