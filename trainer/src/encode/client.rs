@@ -122,6 +122,16 @@ pub struct ServedModel {
     pub promptable: bool,
     /// Can pool a greedy answer (`source: generated`).
     pub can_generate: bool,
+    /// OTTER's text-aware features (`source: otter`), when served.
+    #[serde(default)]
+    pub otter: Option<OtterFeatures>,
+}
+
+/// What `source: otter` gives, from `GET /info`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+pub struct OtterFeatures {
+    /// Width of the features (CLIP's joint space).
+    pub projection_dim: usize,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]

@@ -49,11 +49,13 @@ fn data_err(path: &Path) -> impl Fn(String) -> EncodeError + '_ {
     }
 }
 
-/// Which positions are pooled: the prompt's forward pass, or a greedy answer.
+/// Which positions are pooled: the prompt's forward pass, a greedy answer,
+/// or OTTER's text-aware features (a CLIP server, frame + prompt).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Source {
     Prompt,
     Generated,
+    Otter,
 }
 
 /// How positions become one vector.
@@ -94,7 +96,7 @@ macro_rules! wire_enum {
         }
     };
 }
-wire_enum!(Source, "--source", Prompt => "prompt", Generated => "generated");
+wire_enum!(Source, "--source", Prompt => "prompt", Generated => "generated", Otter => "otter");
 wire_enum!(Reduce, "--reduce", Mean => "mean", Last => "last");
 
 /// One representation of a frame: which hidden state, positions, pooling.
@@ -157,6 +159,9 @@ pub struct PlannedKey {
 pub struct Plan {
     pub keys: Vec<PlannedKey>,
     pub model: ServedModel,
+    /// Width of every vector: the model's `hidden_size`, or for OTTER
+    /// features its joint space.
+    pub width: usize,
     /// The filled prompt sent with every frame, if any.
     pub prompt: Option<String>,
     pub representations: Vec<Representation>,
@@ -192,6 +197,7 @@ pub fn plan(client: &Client, options: &EncodeOptions, task: Task) -> Result<Plan
         ));
     }
     let model = client.model()?;
+    let width = vector_width(&model, options)?;
     let prompt = options.prompt.as_ref().map(|p| p.fill(task));
     let keys = options
         .representations
@@ -216,9 +222,43 @@ pub fn plan(client: &Client, options: &EncodeOptions, task: Task) -> Result<Plan
     Ok(Plan {
         keys,
         model,
+        width,
         prompt,
         representations: options.representations.clone(),
     })
+}
+
+/// The width of the vectors `options` ask `model` for. OTTER features
+/// (`--source otter`) take each frame with the prompt, from a server that has
+/// them, and come alone, since one request gives vectors of one width.
+fn vector_width(model: &ServedModel, options: &EncodeOptions) -> Result<usize, EncodeError> {
+    let otter = options
+        .representations
+        .iter()
+        .filter(|r| r.source == Source::Otter)
+        .count();
+    if otter == 0 {
+        return Ok(model.hidden_size);
+    }
+    let Some(features) = &model.otter else {
+        return Err(EncodeError::Options(format!(
+            "--source otter needs a server with OTTER features (a CLIP checkpoint with both towers); it serves `{}`",
+            model.model_type
+        )));
+    };
+    if otter != options.representations.len() {
+        return Err(EncodeError::Options(
+            "--source otter cannot be mixed with other sources in one encode: run them separately"
+                .into(),
+        ));
+    }
+    if options.prompt.is_none() {
+        return Err(EncodeError::Options(
+            "--source otter weights the patches by the prompt: give --prompt (the task instruction)"
+                .into(),
+        ));
+    }
+    Ok(features.projection_dim)
 }
 
 /// Trajectories (split, name) of the dataset that have no `key` embeddings.
@@ -430,7 +470,7 @@ fn worker(
         }
         let vectors = request_body(&job, plan).and_then(|body| {
             client
-                .embed(&body, job.count, plan.keys.len(), plan.model.hidden_size)
+                .embed(&body, job.count, plan.keys.len(), plan.width)
                 .map_err(|e| e.to_string())
         });
         if vectors.is_err() {
@@ -472,7 +512,7 @@ fn write_embeddings(
     }
     let ds = emb
         .new_dataset::<f32>()
-        .shape([rows, plan.model.hidden_size])
+        .shape([rows, plan.width])
         .create(tmp.as_str())?;
     ds.write_raw(values)?;
     let s = &planned.spec;
@@ -546,7 +586,7 @@ impl Assembler<'_> {
     }
 
     fn try_receive(&mut self, done: Done) -> Result<(), EncodeError> {
-        let hidden = self.plan.model.hidden_size;
+        let hidden = self.plan.width;
         let vectors = done.vectors.map_err(EncodeError::Options)?;
         let Some(p) = self.pending.get_mut(&done.traj) else {
             return Err(self.err(format!("a batch for unknown trajectory {}", done.traj)));
@@ -685,7 +725,7 @@ pub fn encode(
                     split: *split,
                     name: name.clone(),
                     rows,
-                    values: vec![vec![0.0; rows * plan.model.hidden_size]; plan.keys.len()],
+                    values: vec![vec![0.0; rows * plan.width]; plan.keys.len()],
                     received: 0,
                 },
             );
@@ -736,11 +776,71 @@ pub fn encode(
         model: plan.model.name.clone(),
         revision: plan.model.revision.clone(),
         prompt: plan.prompt.clone(),
-        hidden_size: plan.model.hidden_size,
+        hidden_size: plan.width,
         trajectories_encoded: asm.written,
         trajectories_skipped: total_trajectories - todo.len(),
         frames: total_frames,
         seconds,
         frames_per_second: total_frames as f64 / seconds.max(1e-9),
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn clip(otter: Option<usize>) -> ServedModel {
+        ServedModel {
+            name: "clip".into(),
+            revision: None,
+            model_type: "clip".into(),
+            hidden_size: 32,
+            image_size: client::ImageSize {
+                height: 32,
+                width: 32,
+            },
+            promptable: false,
+            can_generate: false,
+            otter: otter.map(|projection_dim| client::OtterFeatures { projection_dim }),
+        }
+    }
+
+    fn options(sources: &[Source], prompt: Option<&str>) -> EncodeOptions {
+        EncodeOptions {
+            prompt: prompt.map(|p| p.parse().unwrap()),
+            representations: Representation::grid(&[-1], sources, &[Reduce::Mean]),
+            batch_size: 8,
+            concurrency: 1,
+            limit_trajectories: None,
+        }
+    }
+
+    #[test]
+    fn otter_vectors_are_as_wide_as_the_joint_space_and_need_a_prompt() {
+        let with_task = options(&[Source::Otter], Some("[task]"));
+        assert_eq!(vector_width(&clip(Some(16)), &with_task).unwrap(), 16);
+        assert_eq!(
+            vector_width(&clip(Some(16)), &options(&[Source::Prompt], None)).unwrap(),
+            32
+        );
+        let refused = [
+            (clip(None), with_task.clone(), "needs a server with OTTER"),
+            (
+                clip(Some(16)),
+                options(&[Source::Otter, Source::Prompt], Some("[task]")),
+                "cannot be mixed",
+            ),
+            (
+                clip(Some(16)),
+                options(&[Source::Otter], None),
+                "give --prompt",
+            ),
+        ];
+        for (model, options, why) in refused {
+            let err = vector_width(&model, &options).unwrap_err().to_string();
+            assert!(err.contains(why), "{err}");
+        }
+        assert_eq!("otter".parse::<Source>().unwrap(), Source::Otter);
+        assert_eq!(Source::Otter.as_str(), "otter");
+    }
 }
