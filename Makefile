@@ -6,7 +6,7 @@
 
 CARGO ?= cargo
 
-.PHONY: setup build build-release test demo fmt clippy science
+.PHONY: setup build build-release test demo fmt clippy science science-success
 
 setup:
 	@bash scripts/setup.sh
@@ -32,4 +32,9 @@ demo: build-release
 
 # The paper's Fig. 4a trend at small scale (not part of CI; ~1-2 h on 2 cores).
 science: build-release
-	@bash scripts/science_check.sh
+	@bash scripts/science_check.sh probe
+
+# Success rates of LAPO with/without distractors, LAPO-Twin and the baselines
+# (tiny random models) over 3 seeds (not part of CI; ~2 h on 2 cores; resumable).
+science-success: build-release
+	@bash scripts/science_check.sh success

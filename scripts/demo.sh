@@ -16,6 +16,8 @@ BIN="$ROOT/target/release"
 OUT="$ROOT/runs/demo"
 mkdir -p "$OUT"
 log() { printf '[demo] %s\n' "$*"; }
+# shellcheck source=scripts/lib.sh
+source "$ROOT/scripts/lib.sh"
 
 log "1/5 Distracting MetaWorld: all ten tasks, clean | distracted"
 "$BIN/promptlam-env" render --task reach --img-size 128 --out "$OUT/frame.png"
@@ -36,13 +38,8 @@ mv "$OUT/doctor.json.tmp" "$OUT/doctor.json"
 model="${DEMO_MODEL:-}"
 prompt=()
 if [[ -z "$model" ]]; then
+  tiny_models "$OUT/models"
   model="$OUT/models/dinov2"
-  if [[ ! -f "$model/config.json" ]]; then
-    log "    making a tiny random-weight DINOv2 (no checkpoint given: set DEMO_MODEL)"
-    rm -rf "$OUT/models.tmp"
-    "$ROOT/.venv/bin/python" "$ROOT/tests/parity/make_tiny_models.py" "$OUT/models.tmp" >/dev/null
-    rm -rf "$OUT/models" && mv "$OUT/models.tmp" "$OUT/models"
-  fi
   random_weights=1
 else
   random_weights=0
@@ -50,19 +47,9 @@ else
 fi
 
 log "4/5 embed-server: serving $model"
-server_log="$OUT/embed-server.log"
-NO_COLOR=1 "$BIN/embed-server" --port 0 --model "$model" 2>"$server_log" &
-server_pid=$!
 trap 'kill "$server_pid" 2>/dev/null || true' EXIT
-url=""
-for _ in $(seq 1 600); do
-  url="$(grep -o 'listening on http://[0-9.:]*' "$server_log" | head -n 1 | sed 's/listening on //')" || true
-  [[ -n "$url" ]] && break
-  kill -0 "$server_pid" 2>/dev/null || { cat "$server_log"; exit 1; }
-  sleep 0.1
-done
-[[ -n "$url" ]] || { log "server did not start; see $server_log"; exit 1; }
-curl -fsS "$url/health/ready" >/dev/null
+start_server "$model" "$OUT/embed-server.log"
+url="$server_url"
 curl -fsS "$url/info" >"$OUT/server-info.json"
 
 log "5/5 LAPO+VLM pipeline on reach: encode -> LAM -> BC -> decoder -> eval -> report"
@@ -79,8 +66,7 @@ small=(
 "$BIN/trainer" pipeline --preset lapo-vlm --device auto --dataset "$OUT/reach.h5" \
   --run-dir "$run" --target embedding:auto --server "$url" "${prompt[@]}" \
   "${small[@]}" "${resume[@]}"
-kill -TERM "$server_pid"
-wait "$server_pid"
+stop_server
 trap - EXIT
 
 if [[ "$random_weights" == 1 ]]; then

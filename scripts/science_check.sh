@@ -1,60 +1,176 @@
 #!/usr/bin/env bash
-# Science check (not part of CI): the trend of the paper's Fig. 4a at small
-# scale. On one task, LAPO's action-probe MSE with distractors should be
-# clearly worse than without, and LAPO-Twin (clean next frame as the FDM
-# target) should close most of that gap.
+# Science checks at small scale (not part of CI), on the release binaries.
 #
-# Usage: scripts/science_check.sh [BIN_DIR]   (default: target/release)
-# Outputs: runs/science/ (datasets, runs), docs/science/ (report + plots).
+#   probe    (`make science`): the trend of the paper's Fig. 4a. On one task,
+#            LAPO's action-probe MSE with distractors should be clearly worse
+#            than without, and LAPO-Twin (clean next frame as the FDM target)
+#            should close most of that gap. Results in docs/science/.
+#   success  (`make science-success`): success rates. LAPO with and without
+#            distractors, LAPO-Twin, and the baselines UniVLA and LAPO+VLM
+#            (on tiny RANDOM-WEIGHT models: DINOv2 features, a CLIP text
+#            tower for the instruction; labelled as such) through the whole
+#            pipeline (LAM, latent BC, decoder, evaluation) over SEEDS; IQM
+#            success with 95% stratified-bootstrap CIs, tables and plots in
+#            docs/science/success/. Sized for about two hours on 2 cores.
+#
+# Both are resumable: datasets and finished runs are kept, a run killed
+# part-way resumes from its checkpoints; rerunning redoes only the report.
+#
+# Usage: scripts/science_check.sh [probe|success] [BIN_DIR]   (default:
+# probe, target/release). Sizes are environment variables (below); OUT
+# and DOCS move the runs and the results.
 set -euo pipefail
 
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
-BIN="${1:-$ROOT/target/release}"
-OUT="$ROOT/runs/science"
-DOCS="$ROOT/docs/science"
+MODE="${1:-probe}"
+BIN="${2:-$ROOT/target/release}"
+OUT="${OUT:-$ROOT/runs/science}"
 TASK="${TASK:-reach}"
-EPISODES="${EPISODES:-64}"
-STEPS="${STEPS:-150}"
-mkdir -p "$OUT" "$DOCS"
+mkdir -p "$OUT"
 log() { printf '[science] %s\n' "$*"; }
+# shellcheck source=scripts/lib.sh
+source "$ROOT/scripts/lib.sh"
 
-# The same seed gives the same trajectories with and without distractors:
-# the env and the background video have separate random streams.
-for d in procedural none; do
-  data="$OUT/$TASK-$d.h5"
-  [[ -f "$data" ]] || "$BIN/promptlam-env" collect --task "$TASK" --episodes "$EPISODES" --labeled 0 \
-    --img-size 64 --episode-steps "$STEPS" --distractors "$d" --seed 0 --out "$data"
-done
-
-# Reduced widths so the three runs fit in well under an hour on 2 cores.
-EPOCHS="${EPOCHS:-6}"
-IDM_SCALE="${IDM_SCALE:-1}"
-RUNS="$OUT/epochs-$EPOCHS-scale-$IDM_SCALE"
-common=(--device auto --set "lam.idm_encoder_scale=$IDM_SCALE" --set "lam.num_epochs=$EPOCHS" --checkpoint-every 100)
-train() { # NAME DATASET TARGET
-  local run="$RUNS/$1"
-  if [[ -f "$run/lam_summary.json" ]]; then log "$1 done"; return; fi
-  local resume=()
-  [[ -d "$run/checkpoints" ]] && resume=(--resume)
-  log "training $1"
-  "$BIN/trainer" train-lam --dataset "$2" --run-dir "$run" "${common[@]}" --set "lam.target=$3" "${resume[@]}"
+# collect NAME DISTRACTORS EPISODES LABELED STEPS IMG: a dataset of TASK in
+# OUT, kept when there. The same seed gives the same trajectories with and
+# without distractors: the env and the background video have separate
+# random streams.
+collect() {
+  local data="$OUT/$1.h5"
+  [[ -f "$data" ]] || "$BIN/promptlam-env" collect --task "$TASK" --episodes "$3" --labeled "$4" \
+    --img-size "$6" --episode-steps "$5" --distractors "$2" --seed 0 --out "$data"
 }
-train lapo-distracted "$OUT/$TASK-procedural.h5" next
-train lapo-clean "$OUT/$TASK-none.h5" next
-train lapo-twin-distracted "$OUT/$TASK-procedural.h5" twin
 
-"$BIN/trainer" report --runs "$RUNS/lapo-distracted" "$RUNS/lapo-clean" "$RUNS/lapo-twin-distracted" --out "$DOCS" >/dev/null
-probe() { sed -n 's/.*"final_probe_mse": \([0-9.e+-]*\).*/\1/p' "$RUNS/$1/lam_summary.json"; }
-d=$(probe lapo-distracted); c=$(probe lapo-clean); t=$(probe lapo-twin-distracted)
-{
-  echo "# Science check: $TASK, $EPISODES episodes x $STEPS steps, 64 px, $EPOCHS epochs, IDM scale $IDM_SCALE"
-  echo
-  echo "| run | final probe MSE | ratio to LAPO without distractors |"
-  echo "|---|---|---|"
-  echo "| LAPO, with distractors | $d | $(awk "BEGIN{printf \"%.2f\", $d/$c}") |"
-  echo "| LAPO, without distractors | $c | 1.00 |"
-  echo "| LAPO-Twin, with distractors | $t | $(awk "BEGIN{printf \"%.2f\", $t/$c}") |"
-  echo
-  echo "Plots: probe_mse_curve.png, final_probe_mse.png; tables: report.md."
-} > "$DOCS/README.md"
-cat "$DOCS/README.md"
+probe_check() {
+  local DOCS="${DOCS:-$ROOT/docs/science}"
+  local EPISODES="${EPISODES:-64}" STEPS="${STEPS:-150}"
+  # Reduced widths so the three runs fit in well under an hour on 2 cores.
+  local EPOCHS="${EPOCHS:-6}" IDM_SCALE="${IDM_SCALE:-1}"
+  mkdir -p "$DOCS"
+  for d in procedural none; do collect "$TASK-$d" "$d" "$EPISODES" 0 "$STEPS" 64; done
+  local RUNS="$OUT/epochs-$EPOCHS-scale-$IDM_SCALE"
+  local common=(--device auto --set "lam.idm_encoder_scale=$IDM_SCALE" --set "lam.num_epochs=$EPOCHS" --checkpoint-every 100)
+  train() { # NAME DATASET TARGET
+    local run="$RUNS/$1"
+    if [[ -f "$run/lam_summary.json" ]]; then log "$1 done"; return; fi
+    local resume=()
+    [[ -d "$run/checkpoints" ]] && resume=(--resume)
+    log "training $1"
+    "$BIN/trainer" train-lam --dataset "$2" --run-dir "$run" "${common[@]}" --set "lam.target=$3" "${resume[@]}"
+  }
+  train lapo-distracted "$OUT/$TASK-procedural.h5" next
+  train lapo-clean "$OUT/$TASK-none.h5" next
+  train lapo-twin-distracted "$OUT/$TASK-procedural.h5" twin
+
+  "$BIN/trainer" report --runs "$RUNS/lapo-distracted" "$RUNS/lapo-clean" "$RUNS/lapo-twin-distracted" --out "$DOCS" >/dev/null
+  probe() { sed -n 's/.*"final_probe_mse": \([0-9.e+-]*\).*/\1/p' "$RUNS/$1/lam_summary.json"; }
+  local d c t
+  d=$(probe lapo-distracted); c=$(probe lapo-clean); t=$(probe lapo-twin-distracted)
+  {
+    echo "# Science check: $TASK, $EPISODES episodes x $STEPS steps, 64 px, $EPOCHS epochs, IDM scale $IDM_SCALE"
+    echo
+    echo "| run | final probe MSE | ratio to LAPO without distractors |"
+    echo "|---|---|---|"
+    echo "| LAPO, with distractors | $d | $(awk "BEGIN{printf \"%.2f\", $d/$c}") |"
+    echo "| LAPO, without distractors | $c | 1.00 |"
+    echo "| LAPO-Twin, with distractors | $t | $(awk "BEGIN{printf \"%.2f\", $t/$c}") |"
+    echo
+    echo "Plots: probe_mse_curve.png, final_probe_mse.png; tables: report.md."
+  } > "$DOCS/README.md"
+  cat "$DOCS/README.md"
+}
+
+success_check() {
+  local DOCS="${DOCS:-$ROOT/docs/science/success}"
+  local EPISODES="${EPISODES:-64}" LABELED="${LABELED:-16}" STEPS="${STEPS:-100}" IMG="${IMG:-64}"
+  local EPOCHS="${EPOCHS:-6}" BC_EPOCHS="${BC_EPOCHS:-3}" DECODER_UPDATES="${DECODER_UPDATES:-1000}"
+  local EVAL_EPISODES="${EVAL_EPISODES:-20}" EVAL_STEPS="${EVAL_STEPS:-150}"
+  local SEEDS="${SEEDS:-0 1 2}" BASELINES="${BASELINES:-1}"
+  local CHANNELS="${CHANNELS:-[8, 8, 16, 16, 32, 32, 64]}"
+  mkdir -p "$DOCS"
+  local noisy="$TASK-procedural-$EPISODES-$LABELED-$STEPS-$IMG" clean="$TASK-none-$EPISODES-$LABELED-$STEPS-$IMG"
+  collect "$noisy" procedural "$EPISODES" "$LABELED" "$STEPS" "$IMG"
+  collect "$clean" none "$EPISODES" "$LABELED" "$STEPS" "$IMG"
+  noisy="$OUT/$noisy.h5"; clean="$OUT/$clean.h5"
+
+  # The baselines' inputs, from tiny random-weight models: per-frame DINOv2
+  # features (UniVLA's inputs and target; LAPO+VLM's target) and the task
+  # instruction through CLIP's text tower (standing in for T5).
+  local features="" instruction=""
+  if [[ "$BASELINES" == 1 ]]; then
+    tiny_models "$OUT/models"
+    trap 'kill "$server_pid" 2>/dev/null || true' EXIT
+    log "encoding frames with the tiny random DINOv2"
+    start_server "$OUT/models/dinov2" "$OUT/embed-server-dinov2.log"
+    features=$("$BIN/trainer" encode --dataset "$noisy" --server "$server_url" --layer -1 --reduce mean | json_field key)
+    stop_server
+    log "encoding the task instruction with the tiny random CLIP text tower"
+    start_server "$OUT/models/clip" "$OUT/embed-server-clip.log"
+    instruction=$("$BIN/trainer" encode --instruction --dataset "$noisy" --server "$server_url" --layer -1 --reduce mean | json_field key)
+    stop_server
+    trap - EXIT
+    [[ -n "$features" && -n "$instruction" ]] || { log "encoding gave no keys"; exit 1; }
+  fi
+
+  local RUNS="$OUT/success-$EPISODES-$LABELED-$STEPS-$IMG-e$EPOCHS"
+  local common=(
+    --device auto --checkpoint-every 100
+    --set "general.eval_episodes=$EVAL_EPISODES" --set "general.eval_max_steps=$EVAL_STEPS"
+    --set "lam.num_epochs=$EPOCHS" --set lam.idm_encoder_scale=1
+    --set "lam.idm_encoder_channels=$CHANNELS" --set "lam.fdm_encoder_channels=$CHANNELS"
+    --set "lam.idm_hidden_dim=128" --set "lam.fdm_hidden_dim=128"
+    --set "bc.num_epochs=$BC_EPOCHS" --set bc.encoder_scale=1 --set "bc.encoder_channels=$CHANNELS"
+    --set "decoder.num_labeled_trajectories=[$LABELED]" --set "decoder.total_updates=$DECODER_UPDATES"
+  )
+  pipeline() { # NAME SEED DATASET ARGS...
+    local run="$RUNS/$1/seed$2" data="$3"
+    shift 3
+    if [[ -f "$run/eval.json" ]]; then log "$run done"; return; fi
+    local resume=()
+    [[ -f "$run/config.toml" ]] && resume=(--resume)
+    log "pipeline $run"
+    "$BIN/trainer" pipeline --dataset "$data" --run-dir "$run" "${common[@]}" \
+      --set "general.seed=$2" "$@" "${resume[@]}" >/dev/null
+  }
+  local started=$SECONDS
+  for seed in $SEEDS; do
+    pipeline lapo "$seed" "$noisy" --set lam.target=next
+    pipeline lapo-clean "$seed" "$clean" --set lam.target=next
+    pipeline lapo-twin "$seed" "$noisy" --set lam.target=twin
+    if [[ "$BASELINES" == 1 ]]; then
+      pipeline univla-random "$seed" "$noisy" --preset univla \
+        --set "lam.target=embedding:$features" --set "lam.instruction=$instruction"
+      pipeline lapo-vlm-random "$seed" "$noisy" --preset lapo-vlm \
+        --set "lam.target=embedding:$features" --set lam.fdm_num_layers=2
+    fi
+  done
+  log "runs took $(( SECONDS - started )) s"
+
+  "$BIN/trainer" report --runs "$RUNS" --out "$DOCS" >/dev/null
+  {
+    echo "# Success rates: $TASK, $EPISODES episodes x $STEPS steps ($LABELED labelled), $IMG px"
+    echo
+    echo "Made by \`make science-success\` (\`scripts/science_check.sh success\`) with"
+    echo "EPISODES=$EPISODES LABELED=$LABELED STEPS=$STEPS IMG=$IMG EPOCHS=$EPOCHS BC_EPOCHS=$BC_EPOCHS"
+    echo "DECODER_UPDATES=$DECODER_UPDATES EVAL_EPISODES=$EVAL_EPISODES EVAL_STEPS=$EVAL_STEPS SEEDS=\"$SEEDS\""
+    echo "CHANNELS=\"$CHANNELS\" BASELINES=$BASELINES; runs in $(basename "$RUNS")/."
+    echo
+    if [[ "$BASELINES" == 1 ]]; then
+      echo "**UniVLA and LAPO+VLM ran on tiny RANDOM-WEIGHT models** (DINOv2 features"
+      echo "\`$features\`, instruction \`$instruction\` through a CLIP text tower standing in"
+      echo "for T5): their rows show that the methods run end to end, not how they perform."
+      echo
+    fi
+    echo "Success rate per method (IQM and mean over seeds with 95% stratified-bootstrap"
+    echo "CIs) is in report.md (\`success_rate\`) and success_rate.png; action probes in"
+    echo "final_probe_mse.png and probe_mse_curve.png."
+  } > "$DOCS/README.md"
+  sed -n '/## success_rate/,/^## [^s]/p' "$DOCS/report.md" | sed '$d' >> "$DOCS/README.md"
+  cat "$DOCS/README.md"
+}
+
+case "$MODE" in
+  probe) probe_check ;;
+  success) success_check ;;
+  *) echo "usage: $0 [probe|success] [BIN_DIR]" >&2; exit 2 ;;
+esac

@@ -15,7 +15,7 @@ use crate::TrainerError;
 use crate::config::{Config, FdmTarget, LamArchitecture};
 use crate::data::Batch;
 use crate::stages::StageProgress;
-use crate::stages::lam::{BatchTensors, LamLearner, ParameterCounts};
+use crate::stages::lam::{BatchTensors, InputDims, LamLearner, ParameterCounts};
 
 /// MetaWorld's action size (the probe's output).
 const ACTION_DIM: usize = 4;
@@ -106,6 +106,7 @@ fn synthetic_batch(config: &Config, img_size: usize, seed: u64) -> Batch {
         frames,
         clean_next,
         embeddings: None,
+        instruction: None,
         actions,
         action_dim: ACTION_DIM,
     }
@@ -131,7 +132,12 @@ pub fn bench_lam(
             "bench-lam needs --steps and lam.batch_size of at least 1".into(),
         ));
     }
-    let mut learner = LamLearner::new(config, options.img_size, ACTION_DIM, None, device)?;
+    let mut learner = LamLearner::new(
+        config,
+        InputDims::pixels(options.img_size),
+        ACTION_DIM,
+        device,
+    )?;
     let parameters = learner.parameter_counts();
     tracing::info!(
         idm = parameters.idm,

@@ -54,6 +54,10 @@ pub enum LamArchitecture {
     Resnet,
     /// ViT IDM and FDM (LAPO-Trans).
     Trans,
+    /// UniVLA's two-stage task-centric LAM on the LAPO-Trans blocks, over
+    /// per-frame features (`lam.target = "embedding:KEY"`, DINOv2 in the
+    /// paper) and the task instruction's embedding (`lam.instruction`).
+    Univla,
 }
 
 /// What the forward dynamics model predicts.
@@ -135,7 +139,12 @@ pub struct Lam {
     pub fdm_expand: i64,
     pub normalize_qk: bool,
     pub pre_norm: bool,
+    /// UniVLA: the key of the task instruction's embedding in the dataset
+    /// (`/instructions/KEY`, a T5 encoding in the paper).
+    pub instruction: Option<String>,
     // Optimisation.
+    /// For UniVLA, split between its two stages (the first gets half,
+    /// rounded down).
     pub num_epochs: usize,
     pub batch_size: usize,
     pub learning_rate: f64,
@@ -168,6 +177,7 @@ impl Default for Lam {
             fdm_expand: 4,
             normalize_qk: false,
             pre_norm: true,
+            instruction: None,
             num_epochs: 10,
             batch_size: 64,
             learning_rate: 1e-4,
@@ -246,6 +256,8 @@ pub enum Preset {
     LapoResnet,
     LapoTrans,
     LapoVlm,
+    /// The UniVLA baseline on the LAPO-Trans table.
+    Univla,
 }
 
 impl FromStr for Preset {
@@ -256,8 +268,9 @@ impl FromStr for Preset {
             "lapo-resnet" => Ok(Self::LapoResnet),
             "lapo-trans" => Ok(Self::LapoTrans),
             "lapo-vlm" => Ok(Self::LapoVlm),
+            "univla" => Ok(Self::Univla),
             other => Err(TrainerError::Config(format!(
-                "unknown preset `{other}`; expected lapo-resnet, lapo-trans or lapo-vlm"
+                "unknown preset `{other}`; expected lapo-resnet, lapo-trans, lapo-vlm or univla"
             ))),
         }
     }
@@ -277,6 +290,13 @@ impl Config {
                 config.lam.fdm_num_layers = 4;
                 config.lam.fdm_expand = 4;
                 config.lam.num_epochs = 200;
+            }
+            Preset::Univla => {
+                // Both keys are the user's: `--set lam.target=embedding:KEY`
+                // (per-frame DINOv2 features) and `--set lam.instruction=KEY`.
+                config.lam.architecture = LamArchitecture::Univla;
+                config.lam.target = FdmTarget::Embedding("dinov2".into());
+                config.lam.instruction = Some("t5".into());
             }
         }
         config
@@ -305,6 +325,25 @@ impl Config {
             if value == 0 {
                 return Err(TrainerError::Config(format!(
                     "{key} = 0: it must be at least 1"
+                )));
+            }
+        }
+        if self.lam.architecture == LamArchitecture::Univla {
+            if !matches!(self.lam.target, FdmTarget::Embedding(_)) {
+                return Err(TrainerError::Config(format!(
+                    "lam.architecture = \"univla\" works on per-frame features: lam.target must be embedding:KEY, not {}",
+                    self.lam.target
+                )));
+            }
+            if self.lam.instruction.as_deref().is_none_or(str::is_empty) {
+                return Err(TrainerError::Config(
+                    "lam.architecture = \"univla\" needs lam.instruction = KEY (the task instruction's embedding; `trainer encode --instruction` stores it)".into(),
+                ));
+            }
+            if self.lam.num_epochs < 2 {
+                return Err(TrainerError::Config(format!(
+                    "lam.num_epochs = {}: UniVLA's two stages need at least 2 (each gets half)",
+                    self.lam.num_epochs
                 )));
             }
         }
@@ -340,7 +379,9 @@ impl Config {
                     "no section `{section}` (sections: general, lam, bc, decoder)"
                 ))
             })?;
-        if !table.contains_key(key) && key != "grad_norm" {
+        let optional =
+            OPTIONAL_KEYS.contains(&format!("{}.{}", section.trim(), key.trim()).as_str());
+        if !table.contains_key(key) && !optional {
             let known: Vec<&str> = table.keys().map(String::as_str).collect();
             return Err(bad(format!(
                 "no key `{key}` in [{section}]; keys: {}",
@@ -364,6 +405,9 @@ impl Config {
         crate::io::write_atomic(path, self.to_toml()?.as_bytes())
     }
 }
+
+/// Keys that TOML leaves out while unset.
+const OPTIONAL_KEYS: [&str; 2] = ["lam.grad_norm", "lam.instruction"];
 
 /// A TOML literal (`3e-4`, `true`, `[1, 2]`) or else a plain string.
 fn parse_value(raw: &str) -> toml::Value {
@@ -400,6 +444,35 @@ mod tests {
         let vlm = Config::preset(Preset::LapoVlm);
         assert_eq!((vlm.lam.fdm_hidden_dim, vlm.lam.num_epochs), (1024, 200));
         assert_eq!(Config::preset(Preset::LapoTrans).lam.idm_hidden_dim, 896);
+        // UniVLA on the LAPO-Trans table, its two keys left to the user.
+        let univla = Config::preset(Preset::Univla);
+        assert_eq!(univla.lam.architecture, LamArchitecture::Univla);
+        assert_eq!(
+            (univla.lam.idm_hidden_dim, univla.lam.num_epochs),
+            (896, 10)
+        );
+        assert!(univla.validate().is_ok());
+        assert_eq!("univla".parse::<Preset>().unwrap(), Preset::Univla);
+    }
+
+    #[test]
+    fn the_instruction_key_is_set_saved_and_loaded() {
+        let mut c = Config::preset(Preset::Univla);
+        c.set("lam.instruction=clip__instruction__layer-1-prompt-mean-text__0123456789")
+            .unwrap();
+        c.set("lam.target=embedding:dinov2__noprompt__x").unwrap();
+        assert_eq!(
+            c.lam.instruction.as_deref(),
+            Some("clip__instruction__layer-1-prompt-mean-text__0123456789")
+        );
+        assert_eq!(Config::from_toml(&c.to_toml().unwrap()).unwrap(), c);
+        // Unset on other presets, and settable there too.
+        let mut lapo = Config::default();
+        assert!(!lapo.to_toml().unwrap().contains("instruction"));
+        lapo.set("lam.instruction=k").unwrap();
+        assert_eq!(lapo.lam.instruction.as_deref(), Some("k"));
+        let err = lapo.set("bc.instruction=k").unwrap_err().to_string();
+        assert!(err.contains("no key `instruction` in [bc]"), "{err}");
     }
 
     #[test]

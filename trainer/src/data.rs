@@ -20,6 +20,39 @@ use crate::TrainerError;
 /// Dataset group holding per-frame embeddings: `traj_N/embeddings/KEY`.
 pub const EMBEDDINGS_GROUP: &str = "embeddings";
 
+/// Root group holding embeddings of the dataset's task instruction:
+/// `/instructions/KEY`, one vector [D] (a dataset holds one task).
+pub const INSTRUCTIONS_GROUP: &str = "instructions";
+
+/// The task instruction's embedding stored under `key` (by `trainer encode
+/// --instruction`), checked finite.
+pub fn read_instruction(path: &Path, key: &str) -> Result<Arc<[f32]>, TrainerError> {
+    let file = hdf5::File::open(path).map_err(|e| data_err(path, e))?;
+    let ds = file
+        .dataset(&format!("{INSTRUCTIONS_GROUP}/{key}"))
+        .map_err(|_| {
+            data_err(
+                path,
+                format!(
+                    "no instruction embedding `{key}`; compute it with `trainer encode --instruction --dataset FILE --server URL`"
+                ),
+            )
+        })?;
+    let shape = ds.shape();
+    if shape.len() != 1 || shape[0] == 0 {
+        return Err(data_err(
+            path,
+            format!(
+                "{INSTRUCTIONS_GROUP}/{key}: shape {shape:?}, expected [D]; recompute it with `trainer encode --instruction`"
+            ),
+        ));
+    }
+    let values: Vec<f32> = ds.read_raw().map_err(|e| data_err(path, e))?;
+    check_finite(&format!("{INSTRUCTIONS_GROUP}/{key}"), &values, shape[0])
+        .map_err(|e| data_err(path, e))?;
+    Ok(values.into())
+}
+
 /// All trajectories of one split, concatenated.
 #[derive(Debug, Clone)]
 pub struct Trajectories {
@@ -36,6 +69,9 @@ pub struct Trajectories {
     pub actions: Vec<f32>,
     /// Optional per-frame targets [N, embedding_dim].
     pub embeddings: Option<(usize, Vec<f32>)>,
+    /// The embedding of the task instruction the dataset was collected
+    /// for (UniVLA's language input), from `/instructions/KEY`.
+    pub instruction: Option<Arc<[f32]>>,
     /// Per episode: index of its first frame in `frames`, and its number of
     /// transitions (it has one more frame than transitions).
     pub episodes: Vec<(usize, usize)>,
@@ -143,6 +179,7 @@ impl Trajectories {
             clean: Vec::new(),
             actions: Vec::new(),
             embeddings: None,
+            instruction: None,
             episodes: Vec::new(),
         };
         for name in &names {
@@ -219,8 +256,11 @@ pub struct Batch {
     pub frames: Vec<u8>,
     /// Clean twin of o_{t+1}: [B, H, W, 3].
     pub clean_next: Vec<u8>,
-    /// Embedding of o_t and o_{t+1}, if loaded: [B, 2, D].
+    /// Embeddings of the stack o_{t-k+1..t} and of o_{t+1}, if loaded:
+    /// [B, k+1, D] (clamped at the episode's start like the frames).
     pub embeddings: Option<(usize, Vec<f32>)>,
+    /// The task instruction's embedding, shared by every transition.
+    pub instruction: Option<Arc<[f32]>>,
     /// a_t: [B, action_dim].
     pub actions: Vec<f32>,
     pub action_dim: usize,
@@ -233,29 +273,32 @@ impl Trajectories {
         let mut frames = Vec::with_capacity(transitions.len() * (frame_stack + 1) * fl);
         let mut clean_next = Vec::with_capacity(transitions.len() * fl);
         let mut actions = Vec::with_capacity(transitions.len() * self.action_dim);
-        let mut embeddings = self
-            .embeddings
-            .as_ref()
-            .map(|(d, _)| (*d, Vec::with_capacity(transitions.len() * 2 * d)));
+        let mut embeddings = self.embeddings.as_ref().map(|(d, _)| {
+            (
+                *d,
+                Vec::with_capacity(transitions.len() * (frame_stack + 1) * d),
+            )
+        });
         for &(e, t) in transitions {
             let (first, _) = self.episodes[e as usize];
             let t = t as usize;
             // Stack t-k+1..t, clamped at the episode's first frame, then t+1.
-            for s in (0..frame_stack).rev() {
-                let f = first + t.saturating_sub(s);
+            let next = first + t + 1;
+            let stack = (0..frame_stack).rev().map(|s| first + t.saturating_sub(s));
+            for f in stack.clone().chain([next]) {
                 frames.extend_from_slice(&self.frames[f * fl..(f + 1) * fl]);
             }
-            let next = first + t + 1;
-            frames.extend_from_slice(&self.frames[next * fl..(next + 1) * fl]);
+            if let (Some((d, out)), Some((_, all))) = (&mut embeddings, &self.embeddings) {
+                let d = *d;
+                for f in stack.chain([next]) {
+                    out.extend_from_slice(&all[f * d..(f + 1) * d]);
+                }
+            }
             clean_next.extend_from_slice(&self.clean[next * fl..(next + 1) * fl]);
             let transition = first - e as usize + t;
             actions.extend_from_slice(
                 &self.actions[transition * self.action_dim..(transition + 1) * self.action_dim],
             );
-            if let (Some((d, out)), Some((_, all))) = (&mut embeddings, &self.embeddings) {
-                let d = *d;
-                out.extend_from_slice(&all[(next - 1) * d..(next + 1) * d]);
-            }
         }
         Batch {
             size: transitions.len(),
@@ -264,6 +307,7 @@ impl Trajectories {
             frames,
             clean_next,
             embeddings,
+            instruction: self.instruction.clone(),
             actions,
             action_dim: self.action_dim,
         }
@@ -355,6 +399,7 @@ mod tests {
             frames,
             actions: (0..6).flat_map(|i| [i as f32; 4]).collect(),
             embeddings: Some((1, (0..8).map(|i| i as f32).collect())),
+            instruction: None,
             episodes: vec![(0, 3), (4, 3)],
         }
     }
@@ -376,7 +421,11 @@ mod tests {
             b.actions.chunks(4).map(|a| a[0]).collect::<Vec<_>>(),
             vec![0.0, 5.0]
         );
-        assert_eq!(b.embeddings.unwrap().1, vec![0.0, 1.0, 6.0, 7.0]);
+        // The embeddings follow the frames: the stack, then the next one.
+        assert_eq!(
+            b.embeddings.unwrap().1,
+            vec![0.0, 0.0, 0.0, 1.0, 4.0, 5.0, 6.0, 7.0]
+        );
     }
 
     #[test]

@@ -11,7 +11,7 @@ use promptlam_env::dataset::Split;
 use promptlam_env::distractors::DistractorSpec;
 
 use crate::TrainerError;
-use crate::config::{Config, FdmTarget};
+use crate::config::{Config, FdmTarget, LamArchitecture};
 use crate::data::Trajectories;
 use crate::encode::{self, Client, ClientError, EncodeError, EncodeOptions, RetryPolicy};
 use crate::report::ReportError;
@@ -94,11 +94,7 @@ impl Stages {
     }
 
     fn load(&self, split: Split, limit: Option<usize>) -> Result<Arc<Trajectories>, PipelineError> {
-        let embedding_key = match &self.config.lam.target {
-            FdmTarget::Embedding(key) if split == Split::Unlabeled => Some(key.as_str()),
-            _ => None,
-        };
-        let data = Trajectories::load(&self.options.dataset, split, limit, embedding_key)?;
+        let data = load_for(&self.config, &self.options.dataset, split, limit)?;
         tracing::info!(
             split = split.name(),
             trajectories = data.episodes.len(),
@@ -232,6 +228,28 @@ impl Stages {
         crate::report::write_report(&results, &out)?;
         Ok(out)
     }
+}
+
+/// `split` of `dataset` with what `config`'s nets read besides frames: an
+/// embedding target's vectors (in the unlabelled split, where the FDM
+/// trains), UniVLA's features (in both, as its IDM reads them and labels
+/// the decoders' transitions too) and task instruction.
+pub fn load_for(
+    config: &Config,
+    dataset: &Path,
+    split: Split,
+    limit: Option<usize>,
+) -> Result<Trajectories, TrainerError> {
+    let univla = config.lam.architecture == LamArchitecture::Univla;
+    let embedding_key = match &config.lam.target {
+        FdmTarget::Embedding(key) if split == Split::Unlabeled || univla => Some(key.as_str()),
+        _ => None,
+    };
+    let mut data = Trajectories::load(dataset, split, limit, embedding_key)?;
+    if let (true, Some(key)) = (univla, &config.lam.instruction) {
+        data.instruction = Some(crate::data::read_instruction(dataset, key)?);
+    }
+    Ok(data)
 }
 
 /// A summary as JSON (serialising plain fields cannot fail; NaN is `null`).

@@ -24,7 +24,8 @@ struct Cli {
 /// Where the configuration comes from.
 #[derive(clap::Args)]
 struct ConfigArgs {
-    /// lapo-resnet, lapo-trans or lapo-vlm (the paper's tables).
+    /// lapo-resnet, lapo-trans or lapo-vlm (the paper's tables), or univla
+    /// (the UniVLA baseline on the lapo-trans table).
     #[arg(long, default_value = "lapo-resnet")]
     preset: Preset,
     /// A TOML config (keys as in the paper); replaces the preset.
@@ -166,6 +167,12 @@ enum Command {
         /// Dataset written by `promptlam-env collect` (changed in place).
         #[arg(long, alias = "data")]
         dataset: PathBuf,
+        /// Embed the dataset's task instruction instead (`--prompt`, by
+        /// default `[task]`: "open the drawer") with the served model's
+        /// text tower, as `/instructions/KEY`: UniVLA's lam.instruction.
+        /// Give one --layer (-1: the last hidden state) and --reduce.
+        #[arg(long)]
+        instruction: bool,
         #[command(flatten)]
         encode: EncodeArgs,
     },
@@ -369,6 +376,18 @@ struct SweepArgs {
     /// says its numbers mean nothing.
     #[arg(long)]
     random_weights: bool,
+    /// Add the UniVLA baseline, trained on these per-frame features stored
+    /// in every dataset (`trainer encode` with DINOv2); needs
+    /// --univla-instruction.
+    #[arg(long, requires = "univla_instruction")]
+    univla_features: Option<String>,
+    /// The UniVLA baseline's task-instruction key (`trainer encode
+    /// --instruction` with a text encoder).
+    #[arg(long, requires = "univla_features")]
+    univla_instruction: Option<String>,
+    /// The models behind the UniVLA keys have random weights.
+    #[arg(long)]
+    univla_random_weights: bool,
 }
 
 /// `trainer latent-size`'s options.
@@ -449,6 +468,15 @@ impl SweepArgs {
             batch_size: self.batch_size,
             concurrency: self.concurrency,
             random_weights: self.random_weights,
+            univla: self
+                .univla_features
+                .clone()
+                .zip(self.univla_instruction.clone())
+                .map(|(features, instruction)| sweep::UnivlaKeys {
+                    features,
+                    instruction,
+                    random_weights: self.univla_random_weights,
+                }),
         })
     }
 }
@@ -545,7 +573,28 @@ fn main() -> anyhow::Result<()> {
             }
         }
         Command::Eval { run } => print_json(&run.stages()?.eval()?)?,
-        Command::Encode { dataset, encode } => {
+        Command::Encode {
+            dataset,
+            instruction: true,
+            encode,
+        } => {
+            let ([layer], [reduce]) = (&encode.layer[..], &encode.reduce[..]) else {
+                anyhow::bail!("--instruction stores one embedding: give one --layer and --reduce");
+            };
+            let client = encode::Client::new(&encode.servers, encode.setup().retry)?;
+            let options = encode::InstructionOptions::new(encode.prompt.clone(), *layer, *reduce);
+            let summary = encode::encode_instruction(&dataset, &client, &options)?;
+            print_json(&summary)?;
+            eprintln!(
+                "instruction embedding stored as `{key}`; train UniVLA on it with --set lam.instruction={key}",
+                key = summary.key
+            );
+        }
+        Command::Encode {
+            dataset,
+            instruction: false,
+            encode,
+        } => {
             let setup = encode.setup();
             let (client, plan) = setup.plan(&dataset)?;
             let summary = setup.encode(&dataset, &client, &plan)?;

@@ -122,6 +122,16 @@ pub struct ServedModel {
     pub promptable: bool,
     /// Can pool a greedy answer (`source: generated`).
     pub can_generate: bool,
+    /// The text tower, for models that embed a prompt alone (CLIP, SigLIP,
+    /// text encoders); absent from older servers' `/info`.
+    #[serde(default)]
+    pub text: Option<ServedTextTower>,
+}
+
+/// A served text tower, as `GET /info` describes it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+pub struct ServedTextTower {
+    pub hidden_size: usize,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]

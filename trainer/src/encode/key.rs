@@ -22,8 +22,9 @@ pub struct KeySpec {
     pub source: String,
     /// `mean` or `last`.
     pub reduce: String,
-    /// The model's input size (height, width), from `GET /info`.
-    pub image_size: (usize, usize),
+    /// The model's input size (height, width), from `GET /info`; `None`
+    /// for a text embedding (a task instruction through a text tower).
+    pub image_size: Option<(usize, usize)>,
 }
 
 /// Lower-case ASCII letters and digits, every other run of characters one
@@ -58,12 +59,18 @@ impl KeySpec {
         let _ = writeln!(s, "layer={}", self.layer);
         let _ = writeln!(s, "source={}", self.source);
         let _ = writeln!(s, "reduce={}", self.reduce);
-        let _ = writeln!(s, "image_size={}x{}", self.image_size.0, self.image_size.1);
+        match self.image_size {
+            Some((h, w)) => {
+                let _ = writeln!(s, "image_size={h}x{w}");
+            }
+            None => s.push_str("input=text\n"),
+        }
         s
     }
 
     /// `MODEL[-REV]__PROMPT__layerL-SOURCE-REDUCE-HxW__HASH`, e.g.
-    /// `allenai-molmo-7b-d-0924__best__layer-2-prompt-mean-336x336__1f0c3a9b2e`.
+    /// `allenai-molmo-7b-d-0924__best__layer-2-prompt-mean-336x336__1f0c3a9b2e`;
+    /// `text` instead of `HxW` for a text embedding.
     /// The prompt part is the template's name (a slug of the text for custom
     /// prompts, `noprompt` without one); the hash tells apart what the
     /// readable part shortens.
@@ -80,13 +87,15 @@ impl KeySpec {
             (Some(text), _) => format!("custom-{}", slug(text, 24)),
         };
         let hash = fnv1a(self.canonical().as_bytes());
+        let input = match self.image_size {
+            Some((h, w)) => format!("{h}x{w}"),
+            None => "text".to_string(),
+        };
         format!(
-            "{model}__{prompt}__layer{}-{}-{}-{}x{}__{:010x}",
+            "{model}__{prompt}__layer{}-{}-{}-{input}__{:010x}",
             self.layer,
             slug(&self.source, 12),
             slug(&self.reduce, 12),
-            self.image_size.0,
-            self.image_size.1,
             hash >> 24
         )
     }
@@ -108,7 +117,7 @@ mod tests {
             layer: -2,
             source: "prompt".into(),
             reduce: "mean".into(),
-            image_size: (336, 336),
+            image_size: Some((336, 336)),
         }
     }
 
@@ -135,7 +144,7 @@ mod tests {
     #[test]
     fn every_field_changes_the_key() {
         let base = spec().key();
-        let changes: [fn(&mut KeySpec); 8] = [
+        let changes: [fn(&mut KeySpec); 9] = [
             |s| s.model = "other".into(),
             |s| s.revision = None,
             |s| s.prompt = Some("Segment a robot.".into()),
@@ -143,7 +152,8 @@ mod tests {
             |s| s.layer = -1,
             |s| s.source = "generated".into(),
             |s| s.reduce = "last".into(),
-            |s| s.image_size = (224, 224),
+            |s| s.image_size = Some((224, 224)),
+            |s| s.image_size = None,
         ];
         for change in changes {
             let mut s = spec();
@@ -168,11 +178,31 @@ mod tests {
             layer: -1,
             source: "prompt".into(),
             reduce: "last".into(),
-            image_size: (32, 32),
+            image_size: Some((32, 32)),
         };
         assert!(
             s.key()
                 .starts_with("dinov2__noprompt__layer-1-prompt-last-32x32__"),
+            "{}",
+            s.key()
+        );
+    }
+
+    #[test]
+    fn text_embeddings_say_so_in_place_of_the_image_size() {
+        let s = KeySpec {
+            model: "t5-base".into(),
+            revision: None,
+            prompt_name: Some("instruction".into()),
+            prompt: Some("open the drawer".into()),
+            layer: -1,
+            source: "prompt".into(),
+            reduce: "mean".into(),
+            image_size: None,
+        };
+        assert!(
+            s.key()
+                .starts_with("t5-base__instruction__layer-1-prompt-mean-text__"),
             "{}",
             s.key()
         );

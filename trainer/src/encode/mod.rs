@@ -8,9 +8,11 @@
 //! them into batches for a pool of `concurrency` request threads, and writes
 //! a trajectory only once all its vectors are back and checked, under a
 //! temporary name that is then linked to KEY. A trajectory with KEY is
-//! therefore complete, and a rerun skips it.
+//! therefore complete, and a rerun skips it. [`instruction`] stores the
+//! embedding of the dataset's task instruction (UniVLA's language input).
 
 pub mod client;
+pub mod instruction;
 pub mod key;
 
 use std::collections::HashMap;
@@ -27,6 +29,7 @@ use promptlam_env::dataset::{self, Split, write_text};
 use serde::{Deserialize, Serialize};
 
 pub use client::{Client, ClientError, RetryPolicy, ServedModel};
+pub use instruction::{InstructionOptions, InstructionSummary, encode_instruction};
 pub use key::KeySpec;
 
 use crate::data::EMBEDDINGS_GROUP;
@@ -205,7 +208,7 @@ pub fn plan(client: &Client, options: &EncodeOptions, task: Task) -> Result<Plan
                 layer: r.layer,
                 source: r.source.as_str().into(),
                 reduce: r.reduce.as_str().into(),
-                image_size: (model.image_size.height, model.image_size.width),
+                image_size: Some((model.image_size.height, model.image_size.width)),
             };
             PlannedKey {
                 key: spec.key(),
@@ -486,10 +489,12 @@ fn write_embeddings(
     ds.new_attr::<i64>()
         .create("layer")?
         .write_scalar(&s.layer)?;
-    ds.new_attr::<u64>()
-        .shape([2])
-        .create("image_size")?
-        .write_raw(&[s.image_size.0 as u64, s.image_size.1 as u64])?;
+    if let Some((h, w)) = s.image_size {
+        ds.new_attr::<u64>()
+            .shape([2])
+            .create("image_size")?
+            .write_raw(&[h as u64, w as u64])?;
+    }
     emb.relink(&tmp, &planned.key)
 }
 

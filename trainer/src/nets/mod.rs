@@ -5,9 +5,11 @@
 //! into a continuous latent action `z`; a forward dynamics model predicts the
 //! FDM target from the current observation and `z` — the next frame
 //! ([`fdm::PixelFdm`], [`trans::VitFdm`]) or the next VLM embedding
-//! ([`fdm::LatentFdm`]). Stage 2: [`heads::LatentActor`] imitates `z` from the
-//! frame stack. Stage 3: [`heads::ActionDecoder`] maps `z` to true actions;
-//! [`heads::ActionProbe`] is the linear probe whose MSE is the quality metric.
+//! ([`fdm::LatentFdm`]); UniVLA's baseline ([`univla`]) runs the LAPO-Trans
+//! blocks over per-frame features and the task instruction instead. Stage 2:
+//! [`heads::LatentActor`] imitates `z` from the frame stack. Stage 3:
+//! [`heads::ActionDecoder`] maps `z` to true actions; [`heads::ActionProbe`]
+//! is the linear probe whose MSE is the quality metric.
 //!
 //! Every net is built in one call from a `nn::Path` and a config whose field
 //! names are the paper's keys (its appendix tables), with the paper's values
@@ -27,6 +29,7 @@ pub mod heads;
 pub mod idm;
 pub mod init;
 pub mod trans;
+pub mod univla;
 
 use tch::{Tensor, nn};
 
@@ -35,6 +38,7 @@ pub use fdm::{LatentFdm, LatentFdmConfig, PixelFdm, PixelFdmConfig};
 pub use heads::{ActionDecoder, ActionDecoderConfig, ActionProbe, ActorConfig, LatentActor};
 pub use idm::{Idm, IdmConfig};
 pub use trans::{TransConfig, VitFdm, VitIdm};
+pub use univla::{TokenFdm, TokenIdm, TokenInputs};
 
 /// Colour channels of one frame.
 pub const RGB: i64 = 3;

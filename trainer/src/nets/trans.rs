@@ -36,7 +36,7 @@ const MLP_RATIO: i64 = 4;
 pub const CROSS_ATTN_TOKENS: i64 = 4;
 
 /// Standard deviation of positional embeddings and the class token (ViT's).
-const EMBED_INIT: nn::Init = nn::Init::Randn {
+pub(crate) const EMBED_INIT: nn::Init = nn::Init::Randn {
     mean: 0.0,
     stdev: 0.02,
 };
@@ -89,17 +89,17 @@ impl Default for TransConfig {
 }
 
 /// Width, depth and heads of one transformer, with the keys they came from.
-struct BodySpec {
-    dim: i64,
-    layers: i64,
-    heads: i64,
-    pre_norm: bool,
-    normalize_qk: bool,
-    cross_attn: bool,
+pub(crate) struct BodySpec {
+    pub dim: i64,
+    pub layers: i64,
+    pub heads: i64,
+    pub pre_norm: bool,
+    pub normalize_qk: bool,
+    pub cross_attn: bool,
 }
 
 impl BodySpec {
-    fn check(&self, net: &'static str, prefix: &str) -> Result<(), NetError> {
+    pub(crate) fn check(&self, net: &'static str, prefix: &str) -> Result<(), NetError> {
         check_min(net, &format!("{prefix}_hidden_dim"), self.dim, 1)?;
         check_min(net, &format!("{prefix}_num_layers"), self.layers, 1)?;
         check_min(net, &format!("{prefix}_num_heads"), self.heads, 1)?;
@@ -277,13 +277,13 @@ impl Block {
 /// The block stack, plus the final LayerNorm a pre-norm stack needs (a
 /// post-norm stack already ends normalised).
 #[derive(Debug)]
-struct Body {
+pub(crate) struct Body {
     blocks: Vec<Block>,
     final_norm: Option<nn::LayerNorm>,
 }
 
 impl Body {
-    fn new(p: &nn::Path, spec: &BodySpec) -> Self {
+    pub(crate) fn new(p: &nn::Path, spec: &BodySpec) -> Self {
         Body {
             blocks: (0..spec.layers)
                 .map(|i| Block::new(&(p / format!("block{i}")), spec))
@@ -294,7 +294,7 @@ impl Body {
         }
     }
 
-    fn forward(&self, x: &Tensor, memory: Option<&Tensor>) -> Tensor {
+    pub(crate) fn forward(&self, x: &Tensor, memory: Option<&Tensor>) -> Tensor {
         let x = self
             .blocks
             .iter()

@@ -72,11 +72,13 @@ impl RunResult {
 
 /// The paper's name for a LAM configuration: LAPO (ResNet IDM/FDM
 /// predicting the next frame), `-Trans` for the ViT backbones, `-Twin` for
-/// the clean-twin target, `+VLM(KEY)` for an embedding target.
+/// the clean-twin target, `+VLM(KEY)` for an embedding target; UniVLA for
+/// its baseline (whose features are its inputs as well as its target).
 pub fn method_name(architecture: LamArchitecture, target: &FdmTarget) -> String {
     let base = match architecture {
         LamArchitecture::Resnet => "LAPO",
         LamArchitecture::Trans => "LAPO-Trans",
+        LamArchitecture::Univla => return "UniVLA".to_string(),
     };
     match target {
         FdmTarget::Next => base.to_string(),
@@ -280,6 +282,7 @@ mod tests {
             method_name(Trans, &Embedding("clip".into())),
             "LAPO-Trans+VLM(clip)"
         );
+        assert_eq!(method_name(Univla, &Embedding("dinov2".into())), "UniVLA");
 
         let tmp = TempDir::new("config");
         let path = tmp.0.join("config.toml");

@@ -6,7 +6,7 @@ use std::sync::Arc;
 
 use tch::{Device, nn};
 
-use super::lam::{BatchTensors, InverseModel};
+use super::lam::{BatchTensors, InputDims, InverseModel};
 use super::train_loop::{self, EpochBatches, Learner, Logged};
 use super::{RunDir, StageProgress};
 use crate::TrainerError;
@@ -26,15 +26,15 @@ pub fn actor(p: &nn::Path, config: &Config, img_size: usize) -> Result<LatentAct
     )?)
 }
 
-/// The trained IDM of the run, frozen.
+/// The trained IDM of the run, frozen, for transitions of `data`.
 pub fn frozen_idm(
     config: &Config,
-    img_size: usize,
+    data: &Trajectories,
     run: &RunDir,
     device: Device,
 ) -> Result<(nn::VarStore, InverseModel), TrainerError> {
     let mut vs = nn::VarStore::new(device);
-    let idm = InverseModel::new(&vs.root(), config, img_size)?;
+    let idm = InverseModel::new(&vs.root(), config, InputDims::of(data))?;
     run.load_weights(super::lam::CHECKPOINT, 0, &mut vs)?;
     vs.freeze();
     Ok((vs, idm))
@@ -96,7 +96,7 @@ pub fn train(
 ) -> Result<BcSummary, TrainerError> {
     let bc = &config.bc;
     tch::manual_seed(config.general.seed as i64 + 1);
-    let (_idm_vs, idm) = frozen_idm(config, data.img_size, run, device)?;
+    let (_idm_vs, idm) = frozen_idm(config, &data, run, device)?;
     let vs = nn::VarStore::new(device);
     let actor = actor(&vs.root(), config, data.img_size)?;
     let batches = EpochBatches::new(

@@ -102,7 +102,7 @@ pub fn train(
 ) -> Result<DecoderSummary, TrainerError> {
     let dc = &config.decoder;
     tch::manual_seed(config.general.seed as i64 + 2 + n as i64);
-    let (_idm_vs, idm) = frozen_idm(config, labeled.img_size, run, device)?;
+    let (_idm_vs, idm) = frozen_idm(config, &labeled, run, device)?;
     let vs = nn::VarStore::new(device);
     let net = decoder(&vs.root(), config, labeled.action_dim)?;
     let transitions: Vec<(u32, u32)> = labeled

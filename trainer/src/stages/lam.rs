@@ -7,6 +7,10 @@
 //! embedding space from the embedding of o_t). A linear probe is trained on
 //! the stop-gradient `z` with its own optimiser; its MSE against the true
 //! actions measures how much of the action the latents carry.
+//!
+//! UniVLA (`lam.architecture = "univla"`) trains two such models in a row,
+//! each for half of `lam.num_epochs` ([`super::univla`]); this module holds
+//! the nets of both and the one learner they share.
 
 use std::sync::Arc;
 
@@ -19,7 +23,7 @@ use crate::config::{Config, FdmTarget, LamArchitecture};
 use crate::data::{Batch, Trajectories, frames_to_tensor};
 use crate::nets::{
     ActionProbe, FrameSize, Idm, IdmConfig, LatentFdm, LatentFdmConfig, PixelFdm, PixelFdmConfig,
-    TransConfig, VitFdm, VitIdm,
+    TokenFdm, TokenIdm, TokenInputs, TransConfig, VitFdm, VitIdm,
 };
 use crate::optim::AdamW;
 
@@ -29,6 +33,63 @@ pub struct LatentActionModel {
     fdm: Forward,
     target: FdmTarget,
     frame_stack: usize,
+    /// UniVLA's second stage: the frozen first-stage IDM, whose
+    /// task-irrelevant latent the FDM also decodes from.
+    task_irrelevant: Option<(nn::VarStore, InverseModel)>,
+}
+
+/// What a LAM reads besides the frames' pixels: the sizes in its data.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct InputDims {
+    pub img_size: usize,
+    /// Width of the per-frame embeddings, when loaded.
+    pub embedding_dim: Option<usize>,
+    /// Width of the task instruction's embedding, when loaded.
+    pub instruction_dim: Option<usize>,
+}
+
+impl InputDims {
+    pub fn of(data: &Trajectories) -> Self {
+        Self {
+            img_size: data.img_size,
+            embedding_dim: data.embeddings.as_ref().map(|(d, _)| *d),
+            instruction_dim: data.instruction.as_ref().map(|v| v.len()),
+        }
+    }
+
+    /// Frames alone (no embeddings, no instruction).
+    pub fn pixels(img_size: usize) -> Self {
+        Self {
+            img_size,
+            embedding_dim: None,
+            instruction_dim: None,
+        }
+    }
+}
+
+/// UniVLA's two stages (Bu et al. 2025, Sec. 3.1).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum UnivlaStage {
+    /// IDM and FDM both see the task instruction, so their latent need
+    /// only carry what the instruction does not explain: task-irrelevant
+    /// dynamics.
+    TaskIrrelevant,
+    /// With the first stage frozen, a new IDM (no instruction) learns the
+    /// task-centric latent; the FDM decodes from it and the frozen
+    /// task-irrelevant one. Later stages (BC, decoders) use this IDM.
+    TaskCentric,
+}
+
+impl UnivlaStage {
+    fn takes_instruction(self) -> bool {
+        self == Self::TaskIrrelevant
+    }
+}
+
+fn two_models() -> TrainerError {
+    TrainerError::Config(
+        "UniVLA trains two models, one per stage: build them with LatentActionModel::univla".into(),
+    )
 }
 
 /// The IDM alone: what the later stages use to label transitions with z.
@@ -37,14 +98,47 @@ pub struct InverseModel(Inverse);
 enum Inverse {
     Resnet(Box<Idm>),
     Vit(Box<VitIdm>),
+    Token {
+        idm: Box<TokenIdm>,
+        instructed: bool,
+    },
+}
+
+/// What UniVLA's nets read, for `stage`.
+fn token_inputs(
+    config: &Config,
+    dims: InputDims,
+    stage: UnivlaStage,
+) -> Result<TokenInputs, TrainerError> {
+    let feature_dim = dims.embedding_dim.ok_or_else(|| {
+        TrainerError::Config(format!(
+            "UniVLA needs the per-frame features of lam.target = {} in the dataset",
+            config.lam.target
+        ))
+    })?;
+    let instruction_dim = if stage.takes_instruction() {
+        Some(dims.instruction_dim.ok_or_else(|| {
+            TrainerError::Config(format!(
+                "UniVLA's first stage needs the task instruction's embedding `{}` in the dataset",
+                config.lam.instruction.as_deref().unwrap_or("")
+            ))
+        })? as i64)
+    } else {
+        None
+    };
+    Ok(TokenInputs {
+        feature_dim: feature_dim as i64,
+        instruction_dim,
+    })
 }
 
 impl InverseModel {
     /// Builds the IDM under `p / "idm"` (the same names as in the LAM's
-    /// checkpoint, so its weights load into it).
-    pub fn new(p: &nn::Path, config: &Config, img_size: usize) -> Result<Self, TrainerError> {
+    /// checkpoint, so its weights load into it); for UniVLA the
+    /// task-centric IDM, the one the later stages use.
+    pub fn new(p: &nn::Path, config: &Config, dims: InputDims) -> Result<Self, TrainerError> {
         let lam = &config.lam;
-        let frame = FrameSize::square(img_size as i64);
+        let frame = FrameSize::square(dims.img_size as i64);
         Ok(Self(match lam.architecture {
             LamArchitecture::Resnet => Inverse::Resnet(Box::new(Idm::new(
                 &(p / "idm"),
@@ -56,6 +150,24 @@ impl InverseModel {
                 &TransConfig::from(config),
                 frame,
             )?)),
+            LamArchitecture::Univla => {
+                return Self::univla(p, config, dims, UnivlaStage::TaskCentric);
+            }
+        }))
+    }
+
+    /// UniVLA's IDM of `stage`, under `p / "idm"`.
+    pub fn univla(
+        p: &nn::Path,
+        config: &Config,
+        dims: InputDims,
+        stage: UnivlaStage,
+    ) -> Result<Self, TrainerError> {
+        let inputs = token_inputs(config, dims, stage)?;
+        let idm = TokenIdm::new(&(p / "idm"), &TransConfig::from(config), inputs)?;
+        Ok(Self(Inverse::Token {
+            idm: Box::new(idm),
+            instructed: stage.takes_instruction(),
         }))
     }
 
@@ -64,6 +176,10 @@ impl InverseModel {
         Ok(match &self.0 {
             Inverse::Resnet(idm) => idm.forward(&tensors.stack, &tensors.next)?,
             Inverse::Vit(idm) => idm.forward(&tensors.stack, &tensors.next)?,
+            Inverse::Token { idm, instructed } => idm.forward(
+                tensors.feature_stack()?,
+                instructed.then(|| tensors.instruction()).transpose()?,
+            )?,
         })
     }
 }
@@ -72,20 +188,24 @@ enum Forward {
     Pixel(Box<PixelFdm>),
     Vit(Box<VitFdm>),
     Latent(Box<LatentFdm>),
+    Token {
+        fdm: Box<TokenFdm>,
+        instructed: bool,
+    },
 }
 
 impl LatentActionModel {
-    /// Builds the nets under `p` for frames of `img_size` (and, for
-    /// embedding targets, embeddings of `embedding_dim`).
-    pub fn new(
-        p: &nn::Path,
-        config: &Config,
-        img_size: usize,
-        embedding_dim: Option<usize>,
-    ) -> Result<Self, TrainerError> {
+    /// Builds the nets under `p` for frames of `dims.img_size` (and, for
+    /// embedding targets, embeddings of `dims.embedding_dim`). UniVLA's two
+    /// models are built by [`LatentActionModel::univla`].
+    pub fn new(p: &nn::Path, config: &Config, dims: InputDims) -> Result<Self, TrainerError> {
         let lam = &config.lam;
-        let frame = FrameSize::square(img_size as i64);
-        let idm = InverseModel::new(p, config, img_size)?;
+        if lam.architecture == LamArchitecture::Univla {
+            return Err(two_models());
+        }
+        let frame = FrameSize::square(dims.img_size as i64);
+        let embedding_dim = dims.embedding_dim;
+        let idm = InverseModel::new(p, config, dims)?;
         let fdm = match (&lam.target, lam.architecture) {
             (FdmTarget::Embedding(key), _) => {
                 let dim = embedding_dim.ok_or_else(|| {
@@ -104,12 +224,48 @@ impl LatentActionModel {
                 let cfg = TransConfig::from(config);
                 Forward::Vit(Box::new(VitFdm::new(&(p / "fdm"), &cfg, frame, 1)?))
             }
+            (_, LamArchitecture::Univla) => return Err(two_models()),
         };
         Ok(Self {
             idm,
             fdm,
             target: lam.target.clone(),
             frame_stack: config.general.frame_stack,
+            task_irrelevant: None,
+        })
+    }
+
+    /// UniVLA's model of `stage` under `p`; the task-centric one takes the
+    /// frozen first-stage IDM (`task_irrelevant`, its own VarStore).
+    pub fn univla(
+        p: &nn::Path,
+        config: &Config,
+        dims: InputDims,
+        stage: UnivlaStage,
+        task_irrelevant: Option<(nn::VarStore, InverseModel)>,
+    ) -> Result<Self, TrainerError> {
+        let latents = match (stage, &task_irrelevant) {
+            (UnivlaStage::TaskIrrelevant, None) => 1,
+            (UnivlaStage::TaskCentric, Some(_)) => 2,
+            _ => {
+                return Err(TrainerError::Config(
+                    "UniVLA's task-centric stage (and only it) takes the frozen first-stage IDM"
+                        .into(),
+                ));
+            }
+        };
+        let idm = InverseModel::univla(p, config, dims, stage)?;
+        let inputs = token_inputs(config, dims, stage)?;
+        let fdm = TokenFdm::new(&(p / "fdm"), &TransConfig::from(config), inputs, latents)?;
+        Ok(Self {
+            idm,
+            fdm: Forward::Token {
+                fdm: Box::new(fdm),
+                instructed: stage.takes_instruction(),
+            },
+            target: config.lam.target.clone(),
+            frame_stack: config.general.frame_stack,
+            task_irrelevant,
         })
     }
 
@@ -122,9 +278,7 @@ impl LatentActionModel {
     pub fn fdm_loss(&self, tensors: &BatchTensors, z: &Tensor) -> Result<Tensor, TrainerError> {
         let (prediction, target) = match &self.fdm {
             Forward::Latent(fdm) => {
-                let (now, next) = tensors.embeddings.as_ref().ok_or_else(|| {
-                    TrainerError::Config("embedding target without embeddings".into())
-                })?;
+                let (now, next) = tensors.features()?;
                 (fdm.forward(now, z)?, next.shallow_clone())
             }
             Forward::Pixel(fdm) => (
@@ -135,6 +289,20 @@ impl LatentActionModel {
                 fdm.forward(&tensors.current, z)?,
                 self.pixel_target(tensors),
             ),
+            Forward::Token { fdm, instructed } => {
+                let (now, next) = tensors.features()?;
+                let frozen = match &self.task_irrelevant {
+                    Some((_, idm)) => Some(tch::no_grad(|| idm.latent_actions(tensors))?),
+                    None => None,
+                };
+                let mut latents = vec![z];
+                latents.extend(frozen.as_ref());
+                let instruction = instructed.then(|| tensors.instruction()).transpose()?;
+                (
+                    fdm.forward(now, &latents, instruction)?,
+                    next.shallow_clone(),
+                )
+            }
         };
         Ok(prediction.mse_loss(&target, tch::Reduction::Mean))
     }
@@ -164,11 +332,38 @@ pub struct BatchTensors {
     pub clean_next: Tensor,
     /// Embeddings of o_t and o_{t+1}: ([B, D], [B, D]).
     pub embeddings: Option<(Tensor, Tensor)>,
+    /// Embeddings of the stack and the next frame: [B, k+1, D].
+    pub embedding_stack: Option<Tensor>,
+    /// The task instruction's embedding: [B, D_text].
+    pub instruction: Option<Tensor>,
     /// [B, action_dim].
     pub actions: Tensor,
 }
 
 impl BatchTensors {
+    /// The embeddings of (o_t, o_{t+1}), which embedding targets need.
+    pub fn features(&self) -> Result<&(Tensor, Tensor), TrainerError> {
+        self.embeddings.as_ref().ok_or_else(|| {
+            TrainerError::Config("an embedding target, and no embeddings were loaded".into())
+        })
+    }
+
+    /// The embeddings of the stack and the next frame.
+    pub fn feature_stack(&self) -> Result<&Tensor, TrainerError> {
+        self.embedding_stack.as_ref().ok_or_else(|| {
+            TrainerError::Config("an IDM on embeddings, and no embeddings were loaded".into())
+        })
+    }
+
+    pub fn instruction(&self) -> Result<&Tensor, TrainerError> {
+        self.instruction.as_ref().ok_or_else(|| {
+            TrainerError::Config(
+                "a net that takes the task instruction, and no instruction embedding was loaded (lam.instruction)"
+                    .into(),
+            )
+        })
+    }
+
     pub fn new(batch: &Batch, device: Device) -> Self {
         let (b, k, s) = (batch.size, batch.frame_stack, batch.img_size);
         let all = frames_to_tensor(&batch.frames, b, k + 1, s, device);
@@ -176,11 +371,19 @@ impl BatchTensors {
         let current = all.narrow(1, 3 * (k as i64 - 1), 3);
         let next = all.narrow(1, 3 * k as i64, 3);
         let clean_next = frames_to_tensor(&batch.clean_next, b, 1, s, device);
-        let embeddings = batch.embeddings.as_ref().map(|(d, values)| {
-            let e = Tensor::from_slice(values)
+        let embedding_stack = batch.embeddings.as_ref().map(|(d, values)| {
+            Tensor::from_slice(values)
                 .to_device(device)
-                .view([b as i64, 2, *d as i64]);
-            (e.select(1, 0), e.select(1, 1))
+                .view([b as i64, k as i64 + 1, *d as i64])
+        });
+        let embeddings = embedding_stack
+            .as_ref()
+            .map(|e| (e.select(1, k as i64 - 1), e.select(1, k as i64)));
+        let instruction = batch.instruction.as_ref().map(|v| {
+            Tensor::from_slice(v)
+                .to_device(device)
+                .view([1, v.len() as i64])
+                .expand([b as i64, -1], false)
         });
         let actions = Tensor::from_slice(&batch.actions)
             .to_device(device)
@@ -191,6 +394,8 @@ impl BatchTensors {
             next,
             clean_next,
             embeddings,
+            embedding_stack,
+            instruction,
             actions,
         }
     }
@@ -246,15 +451,27 @@ impl LamLearner {
     /// Seeds libtorch with `general.seed` and builds the nets on `device`.
     pub fn new(
         config: &Config,
-        img_size: usize,
+        dims: InputDims,
         action_dim: usize,
-        embedding_dim: Option<usize>,
         device: Device,
     ) -> Result<Self, TrainerError> {
-        let lam = &config.lam;
         tch::manual_seed(config.general.seed as i64);
+        Self::with_model(config, action_dim, device, |p| {
+            LatentActionModel::new(p, config, dims)
+        })
+    }
+
+    /// The learner of the model `build` makes under its VarStore's root
+    /// (libtorch seeded by the caller), with a fresh probe.
+    pub(super) fn with_model(
+        config: &Config,
+        action_dim: usize,
+        device: Device,
+        build: impl FnOnce(&nn::Path) -> Result<LatentActionModel, TrainerError>,
+    ) -> Result<Self, TrainerError> {
+        let lam = &config.lam;
         let vs = nn::VarStore::new(device);
-        let model = LatentActionModel::new(&vs.root(), config, img_size, embedding_dim)?;
+        let model = build(&vs.root())?;
         let probe_vs = nn::VarStore::new(device);
         let probe = ActionProbe::new(&probe_vs.root(), lam.latent_action_dim, action_dim as i64)?;
         Ok(Self {
@@ -351,7 +568,8 @@ impl Learner for LamStage<'_> {
     }
 }
 
-/// Trains the LAM on the unlabelled split of `dataset`, into `run`.
+/// Trains the LAM on the unlabelled split of `dataset`, into `run` (for
+/// UniVLA both of its stages, [`super::univla::train`]).
 pub fn train(
     config: &Config,
     data: Arc<Trajectories>,
@@ -359,44 +577,70 @@ pub fn train(
     device: Device,
     progress: &dyn StageProgress,
 ) -> Result<LamSummary, TrainerError> {
-    let lam = &config.lam;
-    let mut learner = LamLearner::new(
+    if config.lam.architecture == LamArchitecture::Univla {
+        return super::univla::train(config, data, run, device, progress);
+    }
+    let mut learner = LamLearner::new(config, InputDims::of(&data), data.action_dim, device)?;
+    let summary = train_learner(
+        &mut learner,
+        &data,
+        Epochs {
+            name: CHECKPOINT,
+            count: config.lam.num_epochs,
+            seed: config.general.seed,
+        },
         config,
-        data.img_size,
-        data.action_dim,
-        data.embeddings.as_ref().map(|(d, _)| *d),
+        run,
         device,
+        progress,
     )?;
+    run.write_json(crate::run_folder::LAM_SUMMARY, &summary)?;
+    Ok(summary)
+}
+
+/// One LAM's share of training: its checkpoint's (and metrics') name, its
+/// epochs and the seed of their batch order.
+pub(super) struct Epochs {
+    pub name: &'static str,
+    pub count: usize,
+    pub seed: u64,
+}
+
+/// Runs `learner` over `epochs` of `data` (resuming its checkpoint), then
+/// measures its probe over the whole dataset.
+pub(super) fn train_learner(
+    learner: &mut LamLearner,
+    data: &Arc<Trajectories>,
+    epochs: Epochs,
+    config: &Config,
+    run: &RunDir,
+    device: Device,
+    progress: &dyn StageProgress,
+) -> Result<LamSummary, TrainerError> {
+    let lam = &config.lam;
     let batches = EpochBatches::new(
         data.clone(),
         learner.frame_stack(),
         lam.batch_size,
-        config.general.seed,
-        lam.num_epochs,
+        epochs.seed,
+        epochs.count,
     );
-    let schedule = batches.schedule(CHECKPOINT, lam.warmup_epochs, lam.learning_rate);
+    let schedule = batches.schedule(epochs.name, lam.warmup_epochs, lam.learning_rate);
     let mut stage = LamStage {
-        learner: &mut learner,
+        learner,
         batches,
         device,
     };
     let finished = train_loop::train(&schedule, &mut stage, run, progress)?;
-    let final_probe_mse = evaluate_probe(
-        &learner.model,
-        &learner.probe,
-        &data,
-        lam.batch_size,
-        device,
-    )?;
-    let summary = LamSummary {
+    let final_probe_mse =
+        evaluate_probe(&learner.model, &learner.probe, data, lam.batch_size, device)?;
+    Ok(LamSummary {
         task: data.task.clone(),
         distractors_enabled: data.distractors_enabled,
         steps: finished.steps,
         final_fdm_loss: finished.last_loss,
         final_probe_mse,
-    };
-    run.write_json(crate::run_folder::LAM_SUMMARY, &summary)?;
-    Ok(summary)
+    })
 }
 
 /// Mean probe MSE over every transition, without gradients.
@@ -462,6 +706,7 @@ pub(crate) mod tests {
             frames,
             actions,
             embeddings: None,
+            instruction: None,
             episodes,
         }
     }

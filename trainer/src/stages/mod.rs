@@ -14,6 +14,7 @@ pub mod decoder;
 pub mod eval;
 pub mod lam;
 pub mod train_loop;
+pub mod univla;
 
 use std::io::Write;
 use std::path::{Path, PathBuf};

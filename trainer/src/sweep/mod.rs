@@ -18,7 +18,7 @@ pub mod plan;
 pub mod run;
 
 pub use collect::{Collected, collect};
-pub use plan::{PlanOptions, PlannedRun, SweepPlan, plan};
+pub use plan::{PlanOptions, PlannedRun, SweepPlan, UnivlaKeys, plan};
 pub use run::{RunTally, run};
 
 use std::collections::BTreeMap;
@@ -219,6 +219,9 @@ pub enum RowKind {
     /// LAPO (next-frame target) on the distracted datasets, or on the
     /// clean ones (the paper's "LAPO without distractors").
     Reference { distractors: bool },
+    /// A baseline method on the distracted datasets (UniVLA), trained on
+    /// embeddings stored beforehand.
+    Baseline { name: String },
 }
 
 /// One row of the table: probe MSE per task.
@@ -231,8 +234,13 @@ pub struct Row {
 }
 
 impl Row {
+    /// References and baselines: the rows the combinations are ranked
+    /// against.
     pub fn is_reference(&self) -> bool {
-        matches!(self.kind, RowKind::Reference { .. })
+        matches!(
+            self.kind,
+            RowKind::Reference { .. } | RowKind::Baseline { .. }
+        )
     }
 
     /// The group the row belongs to in the plots: the model, or the reference.
@@ -241,6 +249,7 @@ impl Row {
             RowKind::Combination { model, .. } => model.clone(),
             RowKind::Reference { distractors: true } => "LAPO".into(),
             RowKind::Reference { distractors: false } => "LAPO w/o distractors".into(),
+            RowKind::Baseline { name } => name.clone(),
         }
     }
 
@@ -254,7 +263,7 @@ impl Row {
                 c.reduce.as_str(),
                 c.source.as_str()
             ),
-            RowKind::Reference { .. } => self.group(),
+            RowKind::Reference { .. } | RowKind::Baseline { .. } => self.group(),
         }
     }
 
@@ -310,6 +319,14 @@ fn columns(row: &Row) -> [String; 6] {
             }
             .into(),
         ],
+        RowKind::Baseline { name } => [
+            name.clone(),
+            String::new(),
+            String::new(),
+            String::new(),
+            String::new(),
+            "baseline".into(),
+        ],
     }
 }
 
@@ -352,7 +369,7 @@ pub fn markdown(rows: &[Row], tasks: &[String], notes: &[String]) -> String {
     }
     out.push_str(
         "Ranked by the mean over tasks of the final action-probe MSE (lower is better). \
-         LAPO references in bold.\n\n",
+         LAPO references and baselines in bold.\n\n",
     );
     out.push_str("| rank | model | prompt | layer | source | reduce | reference |");
     for task in tasks {

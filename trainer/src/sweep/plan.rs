@@ -41,6 +41,21 @@ pub struct PlanOptions {
     pub concurrency: usize,
     /// The served model has random weights: the table says so.
     pub random_weights: bool,
+    /// The UniVLA baseline's stored keys; `None` leaves it out.
+    pub univla: Option<UnivlaKeys>,
+}
+
+/// What a UniVLA run trains on, stored in every dataset beforehand by
+/// `trainer encode` (with an image encoder, DINOv2 in the paper) and
+/// `trainer encode --instruction` (with a text encoder, T5 in the paper).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct UnivlaKeys {
+    /// Per-frame features: `lam.target = embedding:KEY`.
+    pub features: String,
+    /// The task instruction: `lam.instruction`.
+    pub instruction: String,
+    /// The models that made them have random weights: the table says so.
+    pub random_weights: bool,
 }
 
 /// Embeddings a run needs, and the one pass that stores them: every
@@ -198,6 +213,29 @@ pub fn plan(options: &PlanOptions) -> Result<SweepPlan, SweepError> {
         rows.push(RowKind::Reference { distractors: false });
         rows.len() - 1
     });
+    let univla = match &options.univla {
+        Some(keys) => {
+            let mut config = preset_with(Preset::Univla, &options.overrides)?;
+            config.lam.target = FdmTarget::Embedding(keys.features.clone());
+            config.lam.instruction = Some(keys.instruction.clone());
+            config.validate()?;
+            notes.push(format!(
+                "UniVLA: features `{}`, instruction `{}`{}.",
+                keys.features,
+                keys.instruction,
+                if keys.random_weights {
+                    " (**from random-weight models: its numbers mean nothing**)"
+                } else {
+                    ""
+                }
+            ));
+            rows.push(RowKind::Baseline {
+                name: "UniVLA".into(),
+            });
+            Some((rows.len() - 1, config))
+        }
+        None => None,
+    };
 
     let mut runs = Vec::new();
     let mut add = |task: &str, dataset: &Path, row, name: &str, encode, config: Config| {
@@ -238,6 +276,9 @@ pub fn plan(options: &PlanOptions) -> Result<SweepPlan, SweepError> {
         add(task, dataset, lapo_row, "lapo", None, lapo_config.clone());
         if let (Some(clean), Some(row)) = (clean, clean_row) {
             add(task, clean, row, "lapo-clean", None, lapo_config.clone());
+        }
+        if let Some((row, config)) = &univla {
+            add(task, dataset, *row, "univla", None, config.clone());
         }
     }
     let plan = SweepPlan {

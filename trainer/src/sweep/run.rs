@@ -13,7 +13,6 @@ use promptlam_env::dataset::Split;
 
 use super::SweepError;
 use super::plan::{self, PlannedRun};
-use crate::data::Trajectories;
 use crate::encode::{self, Client, RetryPolicy};
 use crate::run_folder;
 use crate::stages::{Quiet, RunDir, lam};
@@ -170,14 +169,13 @@ fn train(
     dir: &Path,
     device: tch::Device,
 ) -> Result<lam::LamSummary, SweepError> {
-    let key = planned.encode.as_ref().map(|e| e.key.as_str());
     let data = {
         let _reader = Lock::take(&planned.dataset, false)?;
-        Trajectories::load(
+        crate::pipeline::load_for(
+            &planned.config,
             &planned.dataset,
             Split::Unlabeled,
             Some(planned.limit_trajectories),
-            key,
         )?
     };
     let run_dir = RunDir::open(dir, &planned.config, true, planned.checkpoint_every, None)?;
