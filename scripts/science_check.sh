@@ -106,7 +106,10 @@ success_check() {
     stop_server
     log "encoding the task instruction with the tiny random CLIP text tower"
     start_server "$OUT/models/clip" "$OUT/embed-server-clip.log"
-    instruction=$("$BIN/trainer" encode --instruction --dataset "$noisy" --server "$server_url" --layer -1 --reduce mean | json_field key)
+    # The tiny CLIP takes 16 tokens: the task's object stands in for the
+    # whole instruction.
+    instruction=$("$BIN/trainer" encode --instruction --dataset "$noisy" --server "$server_url" \
+      --prompt "${INSTRUCTION:-[task-obj]}" --layer -1 --reduce mean | json_field key)
     stop_server
     trap - EXIT
     [[ -n "$features" && -n "$instruction" ]] || { log "encoding gave no keys"; exit 1; }

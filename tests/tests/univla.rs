@@ -89,14 +89,17 @@ fn univla_runs_through_pipeline_and_sweep() {
         json(&run(Command::new(bin_path("trainer"))
             .args(["encode", "--instruction", "--dataset"])
             .arg(&data)
-            .args(["--server", &text.base_url, "--layer", "-1"])))
+            .args(["--server", &text.base_url, "--layer", "-1"])
+            // The tiny CLIP takes 16 tokens: the task's object, not the
+            // whole instruction ("reach the goal position").
+            .args(["--prompt", "[task-obj]"])))
     };
     let instruction = encode_instruction();
-    assert_eq!(instruction["text"], "reach the goal position");
+    assert_eq!(instruction["text"], "goal position");
     assert_eq!(instruction["encoded"], true);
     let key = instruction["key"].as_str().unwrap().to_string();
     assert!(
-        key.contains("__instruction__layer-1-prompt-mean-text__"),
+        key.contains("__custom-goal-position__layer-1-prompt-mean-text__"),
         "{key}"
     );
     let again = encode_instruction();

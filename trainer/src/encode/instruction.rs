@@ -172,3 +172,20 @@ pub fn encode_instruction(
     file.flush().map_err(h5)?;
     Ok(summary(true))
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_default_instruction_is_the_tasks_description() {
+        let options = InstructionOptions::new(None, -1, Reduce::Mean);
+        assert_eq!(options.prompt.name, "instruction");
+        assert_eq!(
+            options.prompt.fill(promptlam_env::Task::DrawerOpen),
+            "open the drawer"
+        );
+        let custom = InstructionOptions::new(Some("[task-obj]".parse().unwrap()), -2, Reduce::Last);
+        assert_eq!(custom.prompt.fill(promptlam_env::Task::Push), "puck");
+    }
+}
