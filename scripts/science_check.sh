@@ -82,8 +82,10 @@ probe_check() {
 
 success_check() {
   local DOCS="${DOCS:-$ROOT/docs/science/success}"
-  local EPISODES="${EPISODES:-64}" LABELED="${LABELED:-16}" STEPS="${STEPS:-100}" IMG="${IMG:-64}"
-  local EPOCHS="${EPOCHS:-6}" BC_EPOCHS="${BC_EPOCHS:-3}" DECODER_UPDATES="${DECODER_UPDATES:-1000}"
+  # Sized (estimated, not measured: see the README) for about two hours on
+  # 2 idle cores: 9 pixel LAMs of 4 x 75 steps, 15 BCs, decoders, evaluations.
+  local EPISODES="${EPISODES:-48}" LABELED="${LABELED:-16}" STEPS="${STEPS:-100}" IMG="${IMG:-64}"
+  local EPOCHS="${EPOCHS:-4}" BC_EPOCHS="${BC_EPOCHS:-3}" DECODER_UPDATES="${DECODER_UPDATES:-500}"
   local EVAL_EPISODES="${EVAL_EPISODES:-20}" EVAL_STEPS="${EVAL_STEPS:-150}"
   local SEEDS="${SEEDS:-0 1 2}" BASELINES="${BASELINES:-1}"
   local CHANNELS="${CHANNELS:-[8, 8, 16, 16, 32, 32, 64]}"
@@ -126,14 +128,14 @@ success_check() {
     --set "decoder.num_labeled_trajectories=[$LABELED]" --set "decoder.total_updates=$DECODER_UPDATES"
   )
   pipeline() { # NAME SEED DATASET ARGS...
-    local run="$RUNS/$1/seed$2" data="$3"
+    local run="$RUNS/$1/seed$2" seed="$2" data="$3"
     shift 3
     if [[ -f "$run/eval.json" ]]; then log "$run done"; return; fi
     local resume=()
     [[ -f "$run/config.toml" ]] && resume=(--resume)
     log "pipeline $run"
     "$BIN/trainer" pipeline --dataset "$data" --run-dir "$run" "${common[@]}" \
-      --set "general.seed=$2" "$@" "${resume[@]}" >/dev/null
+      --set "general.seed=$seed" "$@" "${resume[@]}" >/dev/null
   }
   local started=$SECONDS
   for seed in $SEEDS; do

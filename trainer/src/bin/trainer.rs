@@ -298,7 +298,7 @@ enum SweepStep {
     /// Write every run of the sweep as one line of JSON (OUT/plan.jsonl:
     /// what to encode, what to train, where) and the table's layout
     /// (OUT/plan.json). Asks the server for its model; trains nothing.
-    Plan(SweepArgs),
+    Plan(Box<SweepArgs>),
     /// Do the planned runs at --index: finished ones are skipped, partial
     /// ones resumed; any number of processes may run at once.
     Run {
