@@ -125,6 +125,10 @@ pub struct ServedModel {
     /// OTTER's text-aware features (`source: otter`), when served.
     #[serde(default)]
     pub otter: Option<OtterFeatures>,
+    /// The text tower, for models that embed a prompt alone (CLIP, SigLIP,
+    /// text encoders); absent from older servers' `/info`.
+    #[serde(default)]
+    pub text: Option<ServedTextTower>,
 }
 
 /// What `source: otter` gives, from `GET /info`.
@@ -132,6 +136,12 @@ pub struct ServedModel {
 pub struct OtterFeatures {
     /// Width of the features (CLIP's joint space).
     pub projection_dim: usize,
+}
+
+/// A served text tower, as `GET /info` describes it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+pub struct ServedTextTower {
+    pub hidden_size: usize,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
