@@ -154,6 +154,7 @@ impl CausalLmConfig {
             qkv_bias: model_type == "qwen2" || attention_bias,
             o_bias: model_type == "llama" && attention_bias,
             mlp_bias: model_type == "llama" && t.mlp_bias.unwrap_or(false),
+            fused_projections: false,
             sliding_windows,
             vocab_size: t.vocab_size.unwrap_or(vocab),
             tie_word_embeddings: t.tie_word_embeddings.or(top_tie).unwrap_or(false),

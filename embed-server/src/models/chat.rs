@@ -31,6 +31,16 @@ pub struct ChatTemplate {
     eos_token: String,
     /// The file it came from, for errors.
     path: PathBuf,
+    /// For templates that only take string content (Phi-4-multimodal's hub
+    /// template): the placeholder written before the prompt where the
+    /// image goes, as the model card writes the turn.
+    text_image: Option<String>,
+}
+
+#[derive(Serialize)]
+struct TextMessage<'a> {
+    role: &'static str,
+    content: &'a str,
 }
 
 #[derive(Serialize)]
@@ -89,6 +99,13 @@ impl ChatTemplate {
     /// `None` when it has none. A template that does not render one user
     /// turn is an error naming its file.
     pub fn load(dir: &Path) -> Result<Option<Self>> {
+        Self::load_with(dir, None)
+    }
+
+    /// As [`Self::load`]; a template that cannot render typed content but
+    /// renders a string is used with `text_image` + the prompt as the
+    /// user turn's content.
+    pub fn load_with(dir: &Path, text_image: Option<&str>) -> Result<Option<Self>> {
         let config_path = dir.join("tokenizer_config.json");
         let config = if config_path.is_file() {
             read_json(&config_path)?
@@ -123,17 +140,43 @@ impl ChatTemplate {
         let Some((path, text)) = found else {
             return Ok(None);
         };
-        let template = Self::new(
-            path,
-            text,
+        let (bos, eos) = (
             token_text(&config, "bos_token"),
             token_text(&config, "eos_token"),
-        )?;
-        Ok(Some(template))
+        );
+        let typed = Self::new(path.clone(), text.clone(), bos.clone(), eos.clone());
+        match (typed, text_image) {
+            (Ok(t), _) => Ok(Some(t)),
+            (Err(typed_error), Some(marker)) => {
+                let mut t = Self::build(path, text, bos, eos)?;
+                t.text_image = Some(marker.to_string());
+                match t.probe() {
+                    Ok(()) => Ok(Some(t)),
+                    Err(_) => Err(typed_error),
+                }
+            }
+            (Err(e), None) => Err(e),
+        }
     }
 
     /// A template from its text; checked by rendering a probe turn.
     pub fn new(path: PathBuf, text: String, bos_token: String, eos_token: String) -> Result<Self> {
+        let template = Self::build(path, text, bos_token, eos_token)?;
+        template.probe()?;
+        Ok(template)
+    }
+
+    /// Renders a probe turn; an error names the template's file.
+    fn probe(&self) -> Result<()> {
+        self.render_user_turn("Describe the image.")
+            .map(|_| ())
+            .map_err(|e| match e {
+                ModelError::InvalidInput(message) => bad(&self.path, message),
+                other => other,
+            })
+    }
+
+    fn build(path: PathBuf, text: String, bos_token: String, eos_token: String) -> Result<Self> {
         let mut env = Environment::new();
         env.set_trim_blocks(true);
         env.set_lstrip_blocks(true);
@@ -146,24 +189,58 @@ impl ChatTemplate {
         );
         env.add_template_owned("chat", text)
             .map_err(|e| bad(&path, format!("the chat template does not parse: {e:#}")))?;
-        let template = Self {
+        Ok(Self {
             env,
             bos_token,
             eos_token,
             path,
-        };
-        template
-            .render_user_turn("Describe the image.")
-            .map_err(|e| match e {
-                ModelError::InvalidInput(message) => bad(&template.path, message),
-                other => other,
-            })?;
-        Ok(template)
+            text_image: None,
+        })
+    }
+
+    /// The placeholder of a string-content template, if that is how it is
+    /// rendered.
+    pub fn text_image(&self) -> Option<&str> {
+        self.text_image.as_deref()
     }
 
     /// One user turn of the image, then `prompt`, ready for the assistant.
     pub fn render_user_turn(&self, prompt: &str) -> Result<String> {
-        let messages = [Message {
+        let template = self
+            .env
+            .get_template("chat")
+            .map_err(|e| ModelError::InvalidInput(e.to_string()))?;
+        let rendered = match &self.text_image {
+            Some(marker) => {
+                let content = format!("{marker}{prompt}");
+                let messages = [TextMessage {
+                    role: "user",
+                    content: &content,
+                }];
+                template.render(context! {
+                    messages => messages,
+                    add_generation_prompt => true,
+                    bos_token => self.bos_token,
+                    eos_token => self.eos_token,
+                })
+            }
+            None => template.render(context! {
+                messages => Self::typed_turn(prompt),
+                add_generation_prompt => true,
+                bos_token => self.bos_token,
+                eos_token => self.eos_token,
+            }),
+        };
+        rendered.map_err(|e| {
+            ModelError::InvalidInput(format!(
+                "the chat template of {} does not render one user turn: {e:#}",
+                self.path.display()
+            ))
+        })
+    }
+
+    fn typed_turn(prompt: &str) -> [Message<'_>; 1] {
+        [Message {
             role: "user",
             content: vec![
                 Part {
@@ -175,24 +252,7 @@ impl ChatTemplate {
                     text: Some(prompt),
                 },
             ],
-        }];
-        let template = self
-            .env
-            .get_template("chat")
-            .map_err(|e| ModelError::InvalidInput(e.to_string()))?;
-        template
-            .render(context! {
-                messages => messages,
-                add_generation_prompt => true,
-                bos_token => self.bos_token,
-                eos_token => self.eos_token,
-            })
-            .map_err(|e| {
-                ModelError::InvalidInput(format!(
-                    "the chat template of {} does not render one user turn: {e:#}",
-                    self.path.display()
-                ))
-            })
+        }]
     }
 }
 
@@ -203,13 +263,24 @@ pub struct ImagePrompter {
     template: ChatTemplate,
     tokenizer: tokenizers::Tokenizer,
     image_token_id: u32,
+    /// The image token's text, which a string-content template's
+    /// placeholder becomes before tokenising.
+    image_token: String,
 }
 
 impl ImagePrompter {
     /// The template and `tokenizer.json` of the checkpoint in `dir`, whose
     /// image placeholder token is `image_token_id`.
     pub fn load(dir: &Path, image_token_id: u32) -> Result<Self> {
-        let template = ChatTemplate::load(dir)?.ok_or_else(|| ModelError::Config {
+        Self::load_with(dir, image_token_id, None)
+    }
+
+    /// As [`Self::load`], for a family whose hub template takes string
+    /// content only: the turn is then `text_image` + the prompt, and
+    /// `text_image` stands for the image token (as the family's processor
+    /// replaces it).
+    pub fn load_with(dir: &Path, image_token_id: u32, text_image: Option<&str>) -> Result<Self> {
+        let template = ChatTemplate::load_with(dir, text_image)?.ok_or_else(|| ModelError::Config {
             path: dir.to_path_buf(),
             message: "no chat template (chat_template.jinja, chat_template.json or tokenizer_config.json's chat_template): a chat VLM checkpoint ships one".into(),
         })?;
@@ -219,10 +290,20 @@ impl ImagePrompter {
                 dir: dir.to_path_buf(),
                 message: e.to_string(),
             })?;
+        let image_token =
+            tokenizer
+                .id_to_token(image_token_id)
+                .ok_or_else(|| ModelError::Config {
+                    path: path.clone(),
+                    message: format!(
+                        "the image token id {image_token_id} is not in the vocabulary"
+                    ),
+                })?;
         let prompter = Self {
             template,
             tokenizer,
             image_token_id,
+            image_token,
         };
         // The template must place the image, or no prompt could carry it.
         let probe = prompter.ids("Describe the image.", 1)?;
@@ -241,7 +322,10 @@ impl ImagePrompter {
     /// The ids of one user turn (image, then `prompt`), each image token
     /// expanded to `image_tokens` copies.
     pub fn ids(&self, prompt: &str, image_tokens: usize) -> Result<Vec<u32>> {
-        let text = self.template.render_user_turn(prompt)?;
+        let mut text = self.template.render_user_turn(prompt)?;
+        if let Some(marker) = self.template.text_image() {
+            text = text.replace(marker, &self.image_token);
+        }
         let encoding =
             self.tokenizer
                 .encode(text.as_str(), true)
@@ -353,6 +437,32 @@ mod tests {
         std::fs::write(d.join("chat_template.jinja"), "{% for %}").unwrap();
         let err = ChatTemplate::load(&d).unwrap_err().to_string();
         assert!(err.contains("does not parse"), "{err}");
+        std::fs::remove_dir_all(&d).unwrap();
+    }
+
+    #[test]
+    fn string_content_templates_get_the_image_placeholder_before_the_prompt() {
+        let d = dir("text");
+        std::fs::write(
+            d.join("chat_template.jinja"),
+            "{% for m in messages %}{{ '<|' + m['role'] + '|>' + m['content'] + '<|end|>' }}{% endfor %}{% if add_generation_prompt %}<|assistant|>{% endif %}",
+        )
+        .unwrap();
+        assert!(ChatTemplate::load(&d).is_err());
+        let t = ChatTemplate::load_with(&d, Some("<|image_1|>"))
+            .unwrap()
+            .unwrap();
+        assert_eq!(t.text_image(), Some("<|image_1|>"));
+        assert_eq!(
+            t.render_user_turn("Hi").unwrap(),
+            "<|user|><|image_1|>Hi<|end|><|assistant|>"
+        );
+        // A typed template stays typed.
+        std::fs::write(d.join("chat_template.jinja"), QWEN_STYLE).unwrap();
+        let t = ChatTemplate::load_with(&d, Some("<|image_1|>"))
+            .unwrap()
+            .unwrap();
+        assert_eq!(t.text_image(), None);
         std::fs::remove_dir_all(&d).unwrap();
     }
 }

@@ -36,6 +36,9 @@ pub struct DecoderConfig {
     pub o_bias: bool,
     /// Whether the MLP projections have biases (Llama's `mlp_bias`).
     pub mlp_bias: bool,
+    /// Phi-3's fused weights: `self_attn.qkv_proj` (q, k, v rows in that
+    /// order) and `mlp.gate_up_proj` (gate rows, then up), split at load.
+    pub fused_projections: bool,
     /// Per layer: the sliding window, or `None` for full attention.
     pub sliding_windows: Vec<Option<usize>>,
     pub vocab_size: usize,
@@ -69,34 +72,57 @@ impl RmsNorm {
     }
 }
 
-/// Rotary angles of every query position: `cos`/`sin` `[B, T, head_dim/2]`
-/// `f32`, applied in the rotate-half layout.
+/// Rotary angles of every query position: `cos`/`sin` `[B, T, rot/2]`
+/// `f32`, applied in the rotate-half layout to the first `rot` dims of each
+/// head (all of them, or Phi-3's `partial_rotary_factor` of them).
 pub(crate) struct RopeAngles {
     pub cos: Tensor,
     pub sin: Tensor,
 }
 
 impl RopeAngles {
-    /// `angles` `[B * T * head_dim/2]` row-major.
+    /// `angles` `[B * T * rot/2]` row-major.
     pub fn from_angles(
         angles: &[f32],
         b: usize,
         t: usize,
         device: &Device,
     ) -> candle_core::Result<Self> {
-        let cos: Vec<f32> = angles.iter().map(|a| a.cos()).collect();
-        let sin: Vec<f32> = angles.iter().map(|a| a.sin()).collect();
+        Self::scaled(angles, 1.0, b, t, device)
+    }
+
+    /// `cos`/`sin` of `angles` times `scale` (LongRoPE's attention factor).
+    pub fn scaled(
+        angles: &[f32],
+        scale: f32,
+        b: usize,
+        t: usize,
+        device: &Device,
+    ) -> candle_core::Result<Self> {
+        let cos: Vec<f32> = angles.iter().map(|a| a.cos() * scale).collect();
+        let sin: Vec<f32> = angles.iter().map(|a| a.sin() * scale).collect();
         Ok(Self {
             cos: Tensor::from_vec(cos, (b, t, angles.len() / (b * t).max(1)), device)?,
             sin: Tensor::from_vec(sin, (b, t, angles.len() / (b * t).max(1)), device)?,
         })
     }
 
-    /// `x` `[B, heads, T, hd]`, rotated in `f32` and cast back.
+    /// `x` `[B, heads, T, hd]`, rotated in `f32` and cast back; dims past
+    /// `rot` pass through.
     pub fn apply(&self, x: &Tensor) -> candle_core::Result<Tensor> {
         let dtype = x.dtype();
-        let x = x.to_dtype(DType::F32)?.contiguous()?;
-        candle_nn::rotary_emb::rope(&x, &self.cos, &self.sin)?.to_dtype(dtype)
+        let hd = x.dim(D::Minus1)?;
+        let rot = 2 * self.cos.dim(D::Minus1)?;
+        let x = x.to_dtype(DType::F32)?;
+        let rotated = if rot < hd {
+            let head = x.narrow(D::Minus1, 0, rot)?.contiguous()?;
+            let head = candle_nn::rotary_emb::rope(&head, &self.cos, &self.sin)?;
+            let pass = x.narrow(D::Minus1, rot, hd - rot)?.contiguous()?;
+            Tensor::cat(&[&head, &pass], D::Minus1)?.contiguous()?
+        } else {
+            candle_nn::rotary_emb::rope(&x.contiguous()?, &self.cos, &self.sin)?
+        };
+        rotated.to_dtype(dtype)
     }
 }
 
@@ -350,6 +376,35 @@ fn linear(i: usize, o: usize, bias: bool, vb: VarBuilder) -> candle_core::Result
     }
 }
 
+/// A fused linear layer `[sum(outs), i]` read once and split by rows into
+/// one layer per part.
+fn split_linear(
+    i: usize,
+    outs: &[usize],
+    bias: bool,
+    vb: VarBuilder,
+) -> candle_core::Result<Vec<Linear>> {
+    let total = outs.iter().sum::<usize>();
+    let weight = vb.get((total, i), "weight")?;
+    let b = if bias {
+        Some(vb.get(total, "bias")?)
+    } else {
+        None
+    };
+    let mut at = 0;
+    let mut parts = Vec::with_capacity(outs.len());
+    for &o in outs {
+        let w = weight.narrow(0, at, o)?.contiguous()?;
+        let b = b
+            .as_ref()
+            .map(|b| b.narrow(0, at, o)?.contiguous())
+            .transpose()?;
+        parts.push(Linear::new(w, b));
+        at += o;
+    }
+    Ok(parts)
+}
+
 struct Attention {
     q_proj: Linear,
     k_proj: Linear,
@@ -363,11 +418,23 @@ struct Attention {
 impl Attention {
     fn load(c: &DecoderConfig, vb: VarBuilder) -> candle_core::Result<Self> {
         let (d, hd) = (c.hidden_size, c.head_dim);
-        let qkv = |out: usize, name: &str| linear(d, out, c.qkv_bias, vb.pp(name));
+        let (q, kv) = (c.num_attention_heads * hd, c.num_key_value_heads * hd);
+        let (q_proj, k_proj, v_proj) = if c.fused_projections {
+            let mut parts = split_linear(d, &[q, kv, kv], c.qkv_bias, vb.pp("qkv_proj"))?;
+            let v = parts.pop();
+            let k = parts.pop();
+            match (parts.pop(), k, v) {
+                (Some(q), Some(k), Some(v)) => (q, k, v),
+                _ => candle_core::bail!("qkv_proj split into fewer than 3 parts"),
+            }
+        } else {
+            let qkv = |out: usize, name: &str| linear(d, out, c.qkv_bias, vb.pp(name));
+            (qkv(q, "q_proj")?, qkv(kv, "k_proj")?, qkv(kv, "v_proj")?)
+        };
         Ok(Self {
-            q_proj: qkv(c.num_attention_heads * hd, "q_proj")?,
-            k_proj: qkv(c.num_key_value_heads * hd, "k_proj")?,
-            v_proj: qkv(c.num_key_value_heads * hd, "v_proj")?,
+            q_proj,
+            k_proj,
+            v_proj,
             o_proj: linear(c.num_attention_heads * hd, d, c.o_bias, vb.pp("o_proj"))?,
             heads: c.num_attention_heads,
             kv_heads: c.num_key_value_heads,
@@ -422,6 +489,18 @@ impl Layer {
     fn load(c: &DecoderConfig, window: Option<usize>, vb: VarBuilder) -> candle_core::Result<Self> {
         let (d, i) = (c.hidden_size, c.intermediate_size);
         let mlp = vb.pp("mlp");
+        let (gate_proj, up_proj) = if c.fused_projections {
+            let mut parts = split_linear(d, &[i, i], c.mlp_bias, mlp.pp("gate_up_proj"))?;
+            match (parts.pop(), parts.pop()) {
+                (Some(up), Some(gate)) => (gate, up),
+                _ => candle_core::bail!("gate_up_proj split into fewer than 2 parts"),
+            }
+        } else {
+            (
+                linear(d, i, c.mlp_bias, mlp.pp("gate_proj"))?,
+                linear(d, i, c.mlp_bias, mlp.pp("up_proj"))?,
+            )
+        };
         Ok(Self {
             input_layernorm: RmsNorm::load(d, c.rms_norm_eps, vb.pp("input_layernorm"))?,
             self_attn: Attention::load(c, vb.pp("self_attn"))?,
@@ -430,8 +509,8 @@ impl Layer {
                 c.rms_norm_eps,
                 vb.pp("post_attention_layernorm"),
             )?,
-            gate_proj: linear(d, i, c.mlp_bias, mlp.pp("gate_proj"))?,
-            up_proj: linear(d, i, c.mlp_bias, mlp.pp("up_proj"))?,
+            gate_proj,
+            up_proj,
             down_proj: linear(i, d, c.mlp_bias, mlp.pp("down_proj"))?,
             act: c.hidden_act,
             window,

@@ -33,6 +33,7 @@ use super::{
     ModelError, ModelInfo, Result, Taps, load_processor, load_weights, parse_config, run_tapped,
 };
 use crate::preprocess::ProcessorKind;
+use crate::preprocess::torch_resize::bicubic_matrix;
 
 /// An `int` or an `[h, w]` pair, as transformers allows for sizes.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
@@ -200,31 +201,6 @@ impl Layer {
     }
 }
 
-/// PyTorch's bicubic resampling weights along one axis, as a dense
-/// `[out_size, in_size]` matrix: `upsample_bicubic2d` with
-/// `align_corners=False` and no scale factor (cubic convolution with
-/// A = -0.75, source index `scale * (i + 0.5) - 0.5` with `scale = in / out`,
-/// taps clamped to the border), all in `f32` as PyTorch's CPU kernel does.
-fn bicubic_matrix(in_size: usize, out_size: usize) -> Vec<f32> {
-    const A: f32 = -0.75;
-    let conv1 = |x: f32| ((A + 2.0) * x - (A + 3.0)) * x * x + 1.0;
-    let conv2 = |x: f32| ((A * x - 5.0 * A) * x + 8.0 * A) * x - 4.0 * A;
-    let scale = in_size as f32 / out_size as f32;
-    let last = in_size as i64 - 1;
-    let mut m = vec![0f32; out_size * in_size];
-    for o in 0..out_size {
-        let real = scale * (o as f32 + 0.5) - 0.5;
-        let index = (real.floor() as i64).min(last);
-        let t = (real - index as f32).clamp(0.0, 1.0);
-        let weights = [conv2(t + 1.0), conv1(t), conv1(1.0 - t), conv2(2.0 - t)];
-        for (j, w) in weights.into_iter().enumerate() {
-            let i = (index - 1 + j as i64).clamp(0, last) as usize;
-            m[o * in_size + i] += w;
-        }
-    }
-    m
-}
-
 /// transformers' `Dinov2Embeddings.interpolate_pos_encoding` for an image of
 /// `pixels` `(height, width)` cut into a `grid` of patches: `[1, 1 + gh·gw, D]`.
 fn interpolate_positions(
@@ -360,60 +336,6 @@ impl Towers for Backbone {
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn bicubic_weights_match_torch() {
-        // F.interpolate(torch.eye(n).reshape(1, n, 1, n), size=(1, m),
-        // mode="bicubic", align_corners=False): the weights of n -> m.
-        let cases: [(usize, usize, &[f32]); 2] = [
-            (
-                5,
-                4,
-                &[
-                    0.895_507_8,
-                    0.114_746_09,
-                    -0.010_253_906,
-                    0.0,
-                    0.0, //
-                    -0.109_863_28,
-                    0.749_511_7,
-                    0.426_269_53,
-                    -0.065_917_97,
-                    0.0, //
-                    0.0,
-                    -0.065_917_97,
-                    0.426_269_53,
-                    0.749_511_7,
-                    -0.109_863_28, //
-                    0.0,
-                    0.0,
-                    -0.010_253_906,
-                    0.114_746_09,
-                    0.895_507_8,
-                ],
-            ),
-            (
-                2,
-                3,
-                &[
-                    1.086_805_8,
-                    -0.086_805_58,
-                    0.5,
-                    0.5,
-                    -0.086_805_34,
-                    1.086_805_5,
-                ],
-            ),
-        ];
-        for (n, m, want) in cases {
-            let got = bicubic_matrix(n, m);
-            for (g, w) in got.iter().zip(want) {
-                // Within a couple of f32 ulps: PyTorch's vectorised loop may
-                // round a product or sum differently.
-                assert!((g - w).abs() < 1e-6, "{n}->{m}: {got:?} vs {want:?}");
-            }
-        }
-    }
 
     #[test]
     fn config_defaults_and_mlp_widths() {

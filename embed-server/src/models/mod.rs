@@ -21,6 +21,8 @@ mod layers;
 pub mod llava;
 pub mod lora;
 pub mod molmo;
+pub mod phi3;
+pub mod phi4_mm;
 pub mod qwen2_vl;
 pub mod siglip;
 mod tokenizer;
@@ -54,6 +56,8 @@ pub const SUPPORTED_MODEL_TYPES: &[&str] = &[
     "qwen2_5_vl",
     "llava_next",
     "llava_onevision",
+    "phi4_multimodal",
+    "phi4mm",
 ];
 
 /// The families that take a LoRA adapter (merged at load).
@@ -456,6 +460,7 @@ pub fn load(
         "molmo" => Box::new(molmo::Molmo::load(dir, device, dtype)?),
         "qwen2_vl" | "qwen2_5_vl" => Box::new(qwen2_vl::QwenVl::load(dir, adapter, device, dtype)?),
         "llava_next" | "llava_onevision" => Box::new(llava::Llava::load(dir, device, dtype)?),
+        "phi4_multimodal" | "phi4mm" => Box::new(phi4_mm::Phi4Mm::load(dir, device, dtype)?),
         other => {
             return Err(ModelError::UnknownModelType {
                 found: other.to_string(),

@@ -17,6 +17,7 @@
 //! in their config.) The output is a `[3, H, W]` `f32` tensor on the CPU.
 
 pub mod resample;
+pub mod torch_resize;
 
 use std::ops::Range;
 use std::path::{Path, PathBuf};

@@ -278,6 +278,7 @@ impl QwenVlConfig {
             qkv_bias: true,
             o_bias: false,
             mlp_bias: false,
+            fused_projections: false,
             sliding_windows,
             vocab_size: text.vocab_size,
             tie_word_embeddings: top

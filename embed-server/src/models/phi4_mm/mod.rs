@@ -1,0 +1,549 @@
+//! Phi-4-multimodal (`phi4_multimodal`, transformers' native port, and
+//! `phi4mm`, the hub's main branch with remote code): SigLIP over
+//! dynamic-HD crops, 2x2 token compression, learnt separators and a GELU
+//! projector ([`vision`]), in front of the Phi-4-mini decoder (the shared
+//! [`crate::models::decoder`] with Phi-3's fused projections, partial
+//! rotary and LongRoPE: [`crate::models::phi3`]).
+//!
+//! An item is an image and a prompt: the checkpoint's chat template around
+//! one user turn (image, then text), its image token expanded to the
+//! image's token count ([`processor`]). The hub's template takes string
+//! content only; it gets the model card's `<|image_1|>` + prompt, the
+//! placeholder standing for the image token as the remote processor has it. The checkpoint's vision LoRA
+//! (`vision-lora/`, the adapter the model applies to image inputs) is
+//! merged into the decoder at load; the speech encoder and the speech LoRA
+//! are never read. The `hidden_states` are the decoder's, as transformers
+//! returns them.
+//!
+//! Weights load lazily in either naming: the native one and the hub's
+//! (`img_projection.0`/`.2`, `glb_GN`, `sub_GN`, the adapted layers as
+//! PEFT's `base_layer`, inline `lora_*.vision`/`lora_*.speech` tensors that
+//! are not read). LongRoPE's factors are picked per row by its own length,
+//! so a batch equals its items one by one; a greedy answer that would cross
+//! `original_max_position_embeddings` (where transformers recomputes the
+//! whole sequence with the long factors) is refused.
+
+mod config;
+mod processor;
+mod vision;
+
+use std::collections::HashSet;
+use std::path::Path;
+
+use candle_core::{DType, Device, Tensor};
+use candle_nn::var_builder::SimpleBackend;
+use image::DynamicImage;
+
+pub use config::{Phi4MmConfig, VisionConfig};
+pub use processor::{HdImage, HdProcessor};
+
+use super::causal_lm::generation_eos;
+use super::chat::ImagePrompter;
+use super::decoder::{Decoder, KvCache, SeqIndex};
+use super::greedy::{self, GreedyDecoder};
+use super::lora::{Adapter, LoraInfo};
+use super::weights::LazySafetensors;
+use super::{
+    Answer, BatchHiddenStates, EmbedModel, ImageSize, ModelError, ModelInfo, Prepared, Result,
+    Taps, Tower, expect_language, image_and_prompt, language_item, read_json,
+};
+use vision::ImageEmbedding;
+
+/// One item, processed.
+#[derive(Debug, Clone)]
+pub struct Phi4MmInput {
+    /// The prompt's ids with the image token expanded.
+    pub input_ids: Vec<u32>,
+    pub image: HdImage,
+}
+
+impl Phi4MmInput {
+    pub fn seq_len(&self) -> usize {
+        self.input_ids.len()
+    }
+}
+
+/// Where the image goes in a string-content turn (the model card's
+/// `<|user|><|image_1|>{prompt}<|end|><|assistant|>`); the remote processor
+/// expands it to the image tokens.
+const TEXT_IMAGE: &str = "<|image_1|>";
+
+/// The decoder layers both LoRA adapters change.
+const LORA_TARGETS: [&str; 4] = [
+    ".self_attn.qkv_proj.weight",
+    ".self_attn.o_proj.weight",
+    ".mlp.gate_up_proj.weight",
+    ".mlp.down_proj.weight",
+];
+
+/// The hub's names of the native image-embedding parameters.
+const HUB_RENAMES: [(&str, &str); 4] = [
+    (
+        "image_embed.img_projection_up.",
+        "image_embed.img_projection.0.",
+    ),
+    (
+        "image_embed.img_projection_down.",
+        "image_embed.img_projection.2.",
+    ),
+    (
+        "image_embed.global_img_feature_extensor",
+        "image_embed.glb_GN",
+    ),
+    ("image_embed.sub_img_feature_extensor", "image_embed.sub_GN"),
+];
+
+/// Maps the native weight names onto the checkpoint's, as probed from it.
+#[derive(Debug, Clone, Copy)]
+struct Naming {
+    /// `img_projection.0`, `glb_GN`, ... (the hub's remote code).
+    hub_embedding: bool,
+    /// The adapted layers' weights under `base_layer` (PEFT inside).
+    base_layer: bool,
+}
+
+impl Naming {
+    fn probe(lazy: &LazySafetensors) -> Self {
+        let names: HashSet<&str> = lazy.names().collect();
+        Self {
+            hub_embedding: names.iter().any(|n| n.contains("image_embed.glb_GN")),
+            base_layer: names.iter().any(|n| n.ends_with(".base_layer.weight")),
+        }
+    }
+
+    fn file_name(&self, native: &str) -> String {
+        let mut name = native.to_string();
+        if self.hub_embedding {
+            for (from, to) in HUB_RENAMES {
+                name = name.replace(from, to);
+            }
+        }
+        if self.base_layer
+            && name.starts_with("model.layers.")
+            && LORA_TARGETS.iter().any(|t| name.ends_with(t))
+            && let Some(stem) = name.strip_suffix(".weight")
+        {
+            name = format!("{stem}.base_layer.weight");
+        }
+        name
+    }
+}
+
+pub struct Phi4Mm {
+    config: Phi4MmConfig,
+    images: HdProcessor,
+    prompter: ImagePrompter,
+    vision: ImageEmbedding,
+    decoder: Decoder,
+    eos: Vec<u32>,
+    info: ModelInfo,
+    device: Device,
+    dtype: DType,
+}
+
+impl Phi4Mm {
+    /// The checkpoint in `dir`, its `vision-lora/` merged.
+    pub fn load(dir: &Path, device: &Device, dtype: DType) -> Result<Self> {
+        let config_path = dir.join("config.json");
+        let config = Phi4MmConfig::from_value(&read_json(&config_path)?).map_err(|message| {
+            ModelError::Config {
+                path: config_path.clone(),
+                message,
+            }
+        })?;
+        let images = HdProcessor::load(dir)?;
+        let v = &config.vision;
+        if images.crop != v.image_size || images.patch != v.patch_size {
+            return Err(ModelError::Config {
+                path: dir.to_path_buf(),
+                message: format!(
+                    "the processor makes {}-px crops of {}-px patches; the vision tower takes {} and {}",
+                    images.crop, images.patch, v.image_size, v.patch_size
+                ),
+            });
+        }
+        // The hub's template takes string content: the model card's turn.
+        let prompter = ImagePrompter::load_with(dir, v.image_token_id, Some(TEXT_IMAGE))?;
+        let lazy = LazySafetensors::open(dir)?;
+        let naming = Naming::probe(&lazy);
+        let lora_dir = dir.join("vision-lora");
+        let (backend, lora): (Box<dyn SimpleBackend>, Option<LoraInfo>) = if lora_dir
+            .join("adapter_config.json")
+            .is_file()
+        {
+            let adapter = Adapter::load(&lora_dir, "vision-lora")?;
+            let (b, info) = adapter.merged(Box::new(lazy), |path| naming.file_name(path))?;
+            (b, Some(info))
+        } else {
+            tracing::warn!(
+                dir = %dir.display(),
+                "no vision-lora/ adapter: serving the decoder without the LoRA Phi-4-multimodal applies to image inputs"
+            );
+            (Box::new(lazy), None)
+        };
+        let vb = candle_nn::VarBuilder::from_backend(backend, dtype, device.clone())
+            .rename_f(move |name| naming.file_name(name));
+        let d = config.text.decoder.hidden_size;
+        let embed = vb.pp("model.embed_tokens_extend.image_embed");
+        let vision = ImageEmbedding::load(v, embed.pp("img_processor"), embed.clone(), d)?;
+        let decoder = Decoder::load(&config.text.decoder, vb.pp("model"), vb.clone())?;
+        let eos = generation_eos(dir)?.unwrap_or_else(|| config.text.eos_token_ids.clone());
+        let g = v.pooled();
+        let info = ModelInfo {
+            model_type: config.model_type.clone(),
+            hidden_size: d,
+            num_hidden_states: decoder.num_layers() + 1,
+            image_size: ImageSize {
+                height: v.image_size,
+                width: v.image_size,
+            },
+            num_image_tokens: g * g,
+            promptable: true,
+            has_text_tower: false,
+            text: None,
+            can_generate: true,
+            lora,
+        };
+        Ok(Self {
+            config,
+            images,
+            prompter,
+            vision,
+            decoder,
+            eos,
+            info,
+            device: device.clone(),
+            dtype,
+        })
+    }
+
+    pub fn config(&self) -> &Phi4MmConfig {
+        &self.config
+    }
+
+    pub fn num_hidden_states(&self) -> usize {
+        self.decoder.num_layers() + 1
+    }
+
+    /// The processor's outputs for one image and prompt (CPU only).
+    pub fn process(&self, image: &DynamicImage, prompt: &str) -> Result<Phi4MmInput> {
+        let image = self.images.process(image)?;
+        let input_ids = self.prompter.ids(prompt, image.tokens)?;
+        Ok(Phi4MmInput { input_ids, image })
+    }
+
+    fn check(&self, item: &Phi4MmInput) -> Result<()> {
+        let vocab = self.decoder.vocab_size();
+        if let Some(id) = item.input_ids.iter().find(|&&i| i as usize >= vocab) {
+            return Err(ModelError::InvalidInput(format!(
+                "token id {id} outside the vocabulary of {vocab}"
+            )));
+        }
+        let (rows, cols) = item.image.grid;
+        let s = self.config.vision.image_size;
+        let p = self.config.vision.patches();
+        let n = 1 + rows * cols;
+        if item.image.pixel_values.dims() != [n, 3, s, s]
+            || item.image.attention_mask.dims() != [n, p, p]
+        {
+            return Err(ModelError::InvalidInput(format!(
+                "pixel values {:?} / masks {:?} for {n} crops of {s} px",
+                item.image.pixel_values.dims(),
+                item.image.attention_mask.dims()
+            )));
+        }
+        Ok(())
+    }
+
+    /// Embeddings (hidden state 0) of a right-padded batch, the image
+    /// features in place of the image tokens.
+    fn embed_batch(&self, batch: &[&Phi4MmInput]) -> Result<(Tensor, Vec<usize>)> {
+        if batch.is_empty() {
+            return Err(ModelError::InvalidInput("empty batch".into()));
+        }
+        for item in batch {
+            self.check(item)?;
+        }
+        let images: Vec<&HdImage> = batch.iter().map(|i| &i.image).collect();
+        let features = self.vision.forward(&images, self.dtype)?;
+        let s = batch.iter().map(|i| i.seq_len()).max().unwrap_or(0);
+        let d = self.config.text.decoder.hidden_size;
+        let image = self.config.vision.image_token_id;
+        let mut rows = Vec::with_capacity(batch.len());
+        for (item, feats) in batch.iter().zip(&features) {
+            let ids = &item.input_ids;
+            let n = ids.len();
+            let count = ids.iter().filter(|&&i| i == image).count();
+            if count != feats.dim(0)? {
+                return Err(ModelError::InvalidInput(format!(
+                    "{count} image tokens for {} image features",
+                    feats.dim(0)?
+                )));
+            }
+            // Text embeddings, then the features: each position picks its row.
+            let mut next = n as u32;
+            let index: Vec<u32> = ids
+                .iter()
+                .enumerate()
+                .map(|(i, &id)| {
+                    if id == image {
+                        next += 1;
+                        next - 1
+                    } else {
+                        i as u32
+                    }
+                })
+                .collect();
+            let text = self.decoder.embed(ids)?.to_dtype(self.dtype)?;
+            let all = Tensor::cat(&[&text, &feats.to_dtype(self.dtype)?], 0)?;
+            let mut row = all.index_select(&Tensor::from_vec(index, n, &self.device)?, 0)?;
+            if n < s {
+                row = Tensor::cat(
+                    &[&row, &Tensor::zeros((s - n, d), self.dtype, &self.device)?],
+                    0,
+                )?;
+            }
+            rows.push(row);
+        }
+        let lengths = batch.iter().map(|i| i.seq_len()).collect();
+        Ok((Tensor::stack(&rows, 0)?, lengths))
+    }
+
+    /// Positions `0..t` of every row, each row's rotary frequencies chosen
+    /// by its own length.
+    fn prompt_rope(
+        &self,
+        lengths: &[usize],
+        t: usize,
+    ) -> candle_core::Result<super::decoder::RopeAngles> {
+        let positions: Vec<u32> = lengths.iter().flat_map(|_| 0..t as u32).collect();
+        self.config
+            .text
+            .rope
+            .angles(&positions, lengths, t, &self.device)
+    }
+
+    /// The tapped decoder hidden states of a batch of any image sizes and
+    /// lengths, right-padded; row `b` equals the item run alone on its real
+    /// positions (`mask`).
+    pub fn tapped_hidden_states(
+        &self,
+        batch: &[&Phi4MmInput],
+        taps: &Taps,
+    ) -> Result<BatchHiddenStates> {
+        taps.check(self.num_hidden_states())?;
+        let (x, lengths) = self.embed_batch(batch)?;
+        let t = x.dim(1)?;
+        let rope = self.prompt_rope(&lengths, t)?;
+        let index = SeqIndex::prompt(&lengths, t);
+        let (layers, _) = self.decoder.forward(x, &rope, &index, None, taps)?;
+        BatchHiddenStates::right_padded(taps.clone(), layers, &lengths)
+    }
+
+    /// Greedy answers with every tapped state (see [`greedy::generate`]);
+    /// a row whose answer could cross the LongRoPE switch is refused.
+    pub fn generate_batch(
+        &self,
+        batch: &[Answer<'_, Phi4MmInput>],
+        taps: &Taps,
+    ) -> Result<Vec<Result<greedy::Generated>>> {
+        let rope = &self.config.text.rope;
+        let crossing: Vec<bool> = batch
+            .iter()
+            .map(|a| {
+                let n = a.input.seq_len();
+                rope.crosses_switch(n, n.saturating_add(a.max_new_tokens))
+            })
+            .collect();
+        let runnable: Vec<Answer<'_, Phi4MmInput>> = batch
+            .iter()
+            .zip(&crossing)
+            .filter(|(_, c)| !**c)
+            .map(|(a, _)| Answer {
+                input: a.input,
+                max_new_tokens: a.max_new_tokens,
+                keep_going: a.keep_going,
+            })
+            .collect();
+        let mut answers = greedy::generate(self, &runnable, taps)?.into_iter();
+        let switch = rope.original_max_position_embeddings;
+        Ok(batch
+            .iter()
+            .zip(crossing)
+            .map(|(a, crosses)| {
+                if crosses {
+                    Err(ModelError::InvalidInput(format!(
+                        "{} prompt tokens + max_new_tokens {} cross this model's LongRoPE switch at {switch} positions (the reference recomputes the whole sequence there): ask for at most {}",
+                        a.input.seq_len(),
+                        a.max_new_tokens,
+                        switch.saturating_sub(a.input.seq_len())
+                    )))
+                } else {
+                    answers.next().unwrap_or_else(|| {
+                        Err(ModelError::InvalidInput("a row was not run".into()))
+                    })
+                }
+            })
+            .collect())
+    }
+}
+
+impl GreedyDecoder for Phi4Mm {
+    type Input = Phi4MmInput;
+    type Cache = KvCache;
+
+    fn device(&self) -> &Device {
+        &self.device
+    }
+
+    fn dtype(&self) -> DType {
+        self.dtype
+    }
+
+    fn hidden_size(&self) -> usize {
+        self.config.text.decoder.hidden_size
+    }
+
+    fn logits_size(&self) -> usize {
+        self.decoder.logits_size()
+    }
+
+    fn num_hidden_states(&self) -> usize {
+        Phi4Mm::num_hidden_states(self)
+    }
+
+    fn max_positions(&self) -> usize {
+        self.config.text.max_position_embeddings
+    }
+
+    fn prompt_len(&self, input: &Phi4MmInput) -> usize {
+        input.seq_len()
+    }
+
+    fn is_eos(&self, token: u32) -> bool {
+        self.eos.contains(&token)
+    }
+
+    fn prefill(&self, batch: &[&Phi4MmInput], cache: &mut KvCache) -> Result<Tensor> {
+        let (x, lengths) = self.embed_batch(batch)?;
+        let t = x.dim(1)?;
+        let rope = self.prompt_rope(&lengths, t)?;
+        let index = SeqIndex::prompt(&lengths, t);
+        let (_, last) = self
+            .decoder
+            .forward(x, &rope, &index, Some(cache), &Taps::default())?;
+        last.ok_or_else(|| ModelError::InvalidInput("no final state".into()))
+    }
+
+    fn step(
+        &self,
+        rows: &[&Phi4MmInput],
+        tokens: &[u32],
+        step: usize,
+        padded: usize,
+        cache: &mut KvCache,
+        taps: &Taps,
+    ) -> Result<(Vec<Tensor>, Tensor)> {
+        let b = rows.len();
+        let x = self
+            .decoder
+            .embed(tokens)?
+            .to_dtype(self.dtype)?
+            .reshape((b, 1, ()))?;
+        let lengths: Vec<usize> = rows.iter().map(|r| r.seq_len()).collect();
+        let positions: Vec<u32> = lengths.iter().map(|&l| (l + step) as u32).collect();
+        let sequence: Vec<usize> = lengths.iter().map(|&l| l + step + 1).collect();
+        let rope = self
+            .config
+            .text
+            .rope
+            .angles(&positions, &sequence, 1, &self.device)?;
+        let index = SeqIndex::step(&lengths, padded, step);
+        let (tapped, last) = self.decoder.forward(x, &rope, &index, Some(cache), taps)?;
+        let last = last.ok_or_else(|| ModelError::InvalidInput("no final state".into()))?;
+        Ok((tapped, last))
+    }
+
+    fn logits(&self, h: &Tensor) -> Result<Tensor> {
+        Ok(self.decoder.logits(h)?)
+    }
+}
+
+/// Phi-4-multimodal as a served model: every item is an image and a prompt
+/// through the decoder (`Tower::Language`).
+impl EmbedModel for Phi4Mm {
+    type Input = Phi4MmInput;
+
+    fn info(&self) -> &ModelInfo {
+        &self.info
+    }
+
+    fn prepare(
+        &self,
+        image: Option<&DynamicImage>,
+        prompt: Option<&str>,
+    ) -> Result<Prepared<Phi4MmInput>> {
+        let (image, prompt) = image_and_prompt(&self.info, image, prompt)?;
+        let input = self.process(image, prompt)?;
+        let len = input.seq_len();
+        language_item(input, len, self.config.text.max_position_embeddings)
+    }
+
+    fn forward(
+        &self,
+        tower: Tower,
+        batch: &[&Phi4MmInput],
+        taps: &Taps,
+    ) -> Result<BatchHiddenStates> {
+        expect_language(&self.info, tower)?;
+        self.tapped_hidden_states(batch, taps)
+    }
+
+    fn generate(
+        &self,
+        batch: &[Answer<'_, Phi4MmInput>],
+        taps: &Taps,
+    ) -> Result<Vec<Result<BatchHiddenStates>>> {
+        Ok(greedy::as_hidden_states(
+            self.generate_batch(batch, taps)?,
+            taps,
+        ))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn hub_names_follow_the_remote_code() {
+        let hub = Naming {
+            hub_embedding: true,
+            base_layer: true,
+        };
+        assert_eq!(
+            hub.file_name("model.layers.3.self_attn.qkv_proj.weight"),
+            "model.layers.3.self_attn.qkv_proj.base_layer.weight"
+        );
+        assert_eq!(
+            hub.file_name("model.layers.3.input_layernorm.weight"),
+            "model.layers.3.input_layernorm.weight"
+        );
+        assert_eq!(
+            hub.file_name("model.embed_tokens_extend.image_embed.img_projection_down.bias"),
+            "model.embed_tokens_extend.image_embed.img_projection.2.bias"
+        );
+        assert_eq!(
+            hub.file_name("model.embed_tokens_extend.image_embed.sub_img_feature_extensor"),
+            "model.embed_tokens_extend.image_embed.sub_GN"
+        );
+        let native = Naming {
+            hub_embedding: false,
+            base_layer: false,
+        };
+        assert_eq!(
+            native.file_name("model.layers.0.mlp.down_proj.weight"),
+            "model.layers.0.mlp.down_proj.weight"
+        );
+    }
+}
