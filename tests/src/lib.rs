@@ -48,6 +48,12 @@ pub fn qwen_vl_models() -> PathBuf {
     made_by_script("make_qwen_vl.py", "refs/cases.json")
 }
 
+/// The tiny Phi-4-multimodal checkpoint in both layouts and its reference
+/// outputs, made by `tests/parity/make_phi4_mm.py` (native/, hub/, refs/).
+pub fn phi4_mm_models() -> PathBuf {
+    made_by_script("make_phi4_mm.py", "refs/cases.json")
+}
+
 /// The output folder of `tests/parity/SCRIPT`, built once per version of the
 /// script and shared by the test binaries: made in a temporary folder, then
 /// renamed into place once `marker` exists in it.

@@ -1,0 +1,185 @@
+//! The real embed-server serving the tiny Phi-4-multimodal checkpoint of
+//! `tests/parity/make_phi4_mm.py` in both layouts: `/v1/embed` gives
+//! transformers' pooled vectors (prompt mean/last of layer -2, the greedy
+//! answer's mean) with the vision LoRA merged, the hub layout gives the same
+//! vectors, a batch of mixed image sizes equals the items one by one, and
+//! `/v1/embeddings` with chat messages equals `/v1/embed`.
+
+use base64::Engine;
+use promptlam_tests::json_vector as vector;
+use promptlam_tests::{Server, phi4_mm_models, safetensors_f32};
+use serde_json::{Value, json};
+
+const ATOL: f64 = 1e-4;
+const RTOL: f64 = 1e-4;
+const FOCUS: &str =
+    "Do not describe background features. Focus on the robot arm and the drawer handle.";
+const DOING: &str = "What is the robot doing?";
+
+fn post(client: &reqwest::blocking::Client, url: &str, body: &Value) -> (u16, Value) {
+    let r = client.post(url).json(body).send().unwrap();
+    let status = r.status().as_u16();
+    (status, r.json().unwrap())
+}
+
+fn assert_close(got: &[f64], want: &[f32], what: &str) {
+    assert_eq!(got.len(), want.len(), "{what}: width");
+    for (i, (a, b)) in got.iter().zip(want).enumerate() {
+        let b = f64::from(*b);
+        assert!(
+            (a - b).abs() <= ATOL + RTOL * b.abs(),
+            "{what}[{i}]: {a} vs {b}"
+        );
+    }
+}
+
+fn image_b64(name: &str) -> String {
+    let png = std::fs::read(phi4_mm_models().join(format!("{name}.png"))).unwrap();
+    base64::engine::general_purpose::STANDARD.encode(png)
+}
+
+fn refs(case: &str) -> std::path::PathBuf {
+    phi4_mm_models()
+        .join("refs")
+        .join(format!("{case}.safetensors"))
+}
+
+/// Mean over the generated positions of a reference `generated.<layer>`.
+fn generated_mean(case: &str, layer: usize, width: usize) -> Vec<f32> {
+    let rows = safetensors_f32(&refs(case), &format!("generated.{layer}"));
+    let n = rows.len() / width;
+    (0..width)
+        .map(|j| (0..n).map(|i| rows[i * width + j]).sum::<f32>() / n as f32)
+        .collect()
+}
+
+/// Prompt means of layer -2 of the test images, checked against the
+/// reference; the first image's vector is returned with the others.
+fn check_means(server: &Server, images: &[&str]) -> Vec<Vec<f64>> {
+    let client = reqwest::blocking::Client::new();
+    let url = server.url("/v1/embed");
+    images
+        .iter()
+        .map(|image| {
+            let item = json!([{"image": image_b64(image), "prompt": FOCUS}]);
+            let case = format!("{image}__focus");
+            let (status, mean) = post(&client, &url, &json!({"items": item, "layer": -2}));
+            assert_eq!(status, 200, "{case}: {mean}");
+            let got = vector(&mean["data"][0]["embedding"]);
+            assert_close(
+                &got,
+                &safetensors_f32(&refs(&case), "mean"),
+                &format!("{case} mean"),
+            );
+            got
+        })
+        .collect()
+}
+
+#[test]
+fn phi4_multimodal_serves_transformers_vectors_in_both_layouts() {
+    let models = phi4_mm_models();
+    let images = ["frame", "wide", "grid"];
+    let server = Server::start(&[
+        "--model",
+        models.join("native").to_str().unwrap(),
+        "--max-batch-size",
+        "4",
+    ]);
+    let client = reqwest::blocking::Client::new();
+    let url = server.url("/v1/embed");
+    let info = server.get_json("/info");
+    assert_eq!(info["model"]["model_type"], "phi4_multimodal");
+    assert_eq!(info["model"]["promptable"], true);
+    assert_eq!(info["model"]["can_generate"], true);
+    assert_eq!(info["model"]["num_hidden_states"], 4);
+    assert_eq!(info["model"]["lora"]["merged_modules"], 12);
+    let width = info["model"]["hidden_size"].as_u64().unwrap() as usize;
+    let singles = check_means(&server, &images);
+
+    // The last position of layer -2.
+    let item = json!([{"image": image_b64("grid"), "prompt": FOCUS}]);
+    let (status, last) = post(
+        &client,
+        &url,
+        &json!({"items": item, "layer": -2, "reduce": "last"}),
+    );
+    assert_eq!(status, 200, "{last}");
+    assert_close(
+        &vector(&last["data"][0]["embedding"]),
+        &safetensors_f32(&refs("grid__focus"), "last"),
+        "grid last",
+    );
+
+    // Mixed image sizes in one batch equal the items one by one.
+    let items: Vec<Value> = images
+        .iter()
+        .map(|i| json!({"image": image_b64(i), "prompt": FOCUS}))
+        .collect();
+    let (status, batch) = post(&client, &url, &json!({"items": items, "layer": -2}));
+    assert_eq!(status, 200, "{batch}");
+    for (i, single) in singles.iter().enumerate() {
+        let got = vector(&batch["data"][i]["embedding"]);
+        for (a, b) in got.iter().zip(single) {
+            assert!((a - b).abs() < 1e-5, "item {i}: {a} vs {b}");
+        }
+    }
+
+    // The greedy answer (EOS or the limit).
+    let item = json!([{"image": image_b64("frame"), "prompt": DOING}]);
+    let (status, answer) = post(
+        &client,
+        &url,
+        &json!({"items": item, "layer": -1, "source": "generated", "max_new_tokens": 6}),
+    );
+    assert_eq!(status, 200, "{answer}");
+    let generated_ids = safetensors_f32(&refs("frame__doing"), "generated.0").len() / width;
+    assert_eq!(answer["data"][0]["n_tokens"], generated_ids);
+    assert_close(
+        &vector(&answer["data"][0]["embedding"]),
+        &generated_mean("frame__doing", 3, width),
+        "generated mean L-1",
+    );
+
+    // Chat messages on the OpenAI-style route give the /v1/embed vector.
+    let (status, chat) = post(
+        &client,
+        &server.url("/v1/embeddings"),
+        &json!({
+            "messages": [{"role": "user", "content": [
+                {"type": "image_url",
+                 "image_url": {"url": format!("data:image/png;base64,{}", image_b64("frame"))}},
+                {"type": "text", "text": FOCUS},
+            ]}],
+            "layer": -2,
+        }),
+    );
+    assert_eq!(status, 200, "{chat}");
+    let got = vector(&chat["data"][0]["embedding"]);
+    for (a, b) in got.iter().zip(&singles[0]) {
+        assert!(
+            (a - b).abs() < 1e-6,
+            "/v1/embeddings vs /v1/embed: {a} vs {b}"
+        );
+    }
+
+    // An extreme aspect ratio is a 400, not a panic.
+    let thin = promptlam_tests::png_b64(2000, 4, 3);
+    let (status, err) = post(
+        &client,
+        &url,
+        &json!({"items": [{"image": thin, "prompt": FOCUS}]}),
+    );
+    assert_eq!(status, 400, "{err}");
+    drop(server);
+
+    // The hub's main-branch layout of the same weights.
+    let hub = Server::start(&["--model", models.join("hub").to_str().unwrap()]);
+    let info = hub.get_json("/info");
+    assert_eq!(info["model"]["model_type"], "phi4mm");
+    assert_eq!(info["model"]["lora"]["merged_modules"], 12);
+    let from_hub = check_means(&hub, &images);
+    for (a, b) in from_hub.iter().flatten().zip(singles.iter().flatten()) {
+        assert!((a - b).abs() < 1e-6, "hub vs native layout: {a} vs {b}");
+    }
+}
