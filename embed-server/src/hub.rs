@@ -22,6 +22,13 @@ const OPTIONAL_FILES: &[&str] = &[
     "chat_template.json",
 ];
 
+/// Adapter folders a family applies itself, fetched for its `model_type`:
+/// Phi-4-multimodal merges `vision-lora/` for image inputs.
+const FAMILY_ADAPTERS: &[(&str, &str)] = &[
+    ("phi4mm", "vision-lora"),
+    ("phi4_multimodal", "vision-lora"),
+];
+
 #[derive(Debug, thiserror::Error)]
 pub enum HubError {
     #[error(
@@ -180,6 +187,20 @@ fn resolve_one(spec: &str, revision: Option<&str>) -> Result<ModelSource, HubErr
     for file in OPTIONAL_FILES {
         if let Err(e) = fetcher.required(file) {
             tracing::debug!(file, error = %e, "optional file not fetched");
+        }
+    }
+    let model_type = std::fs::read_to_string(&config)
+        .ok()
+        .and_then(|text| serde_json::from_str::<serde_json::Value>(&text).ok())
+        .and_then(|v| v.get("model_type")?.as_str().map(str::to_string));
+    for (kind, folder) in FAMILY_ADAPTERS {
+        if model_type.as_deref() == Some(*kind) {
+            for file in ADAPTER_FILES {
+                let file = format!("{folder}/{file}");
+                if let Err(e) = fetcher.required(&file) {
+                    tracing::warn!(file, error = %e, "the family's adapter was not fetched");
+                }
+            }
         }
     }
     if fetcher.required("model.safetensors").is_err() {

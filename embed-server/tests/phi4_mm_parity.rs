@@ -143,6 +143,20 @@ fn the_vision_lora_changes_the_decoder() {
         }
     }
     let without = Phi4Mm::load(&bare, &Device::Cpu, DType::F32).unwrap();
+    // The hub layout without its adapter folder is refused, not served bare.
+    let hub_bare = f.dir.join("hub-bare");
+    std::fs::create_dir_all(&hub_bare).unwrap();
+    for entry in std::fs::read_dir(f.dir.join("hub")).unwrap() {
+        let entry = entry.unwrap();
+        if entry.file_type().unwrap().is_file() {
+            std::fs::copy(entry.path(), hub_bare.join(entry.file_name())).unwrap();
+        }
+    }
+    let err = Phi4Mm::load(&hub_bare, &Device::Cpu, DType::F32)
+        .err()
+        .expect("a hub checkpoint without vision-lora/ is refused")
+        .to_string();
+    assert!(err.contains("vision-lora"), "{err}");
     assert!(without.info().lora.is_none());
     let with = load("native");
     let input = with.process(&f.image("frame"), "Hi").unwrap();

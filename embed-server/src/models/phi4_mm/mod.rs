@@ -174,6 +174,13 @@ impl Phi4Mm {
             let adapter = Adapter::load(&lora_dir, "vision-lora")?;
             let (b, info) = adapter.merged(Box::new(lazy), |path| naming.file_name(path))?;
             (b, Some(info))
+        } else if naming.base_layer {
+            // The hub layout wraps the decoder in PEFT; its vision LoRA
+            // must come along, or image inputs would run without it.
+            return Err(ModelError::Config {
+                path: lora_dir,
+                message: "missing: this hub-layout checkpoint applies its vision LoRA from vision-lora/ (adapter_config.json + adapter_model.safetensors); copy that folder of the hub repo beside config.json".into(),
+            });
         } else {
             tracing::warn!(
                 dir = %dir.display(),
