@@ -22,6 +22,8 @@ pub mod llava;
 pub mod lora;
 pub mod molmo;
 pub mod otter;
+pub mod phi3;
+pub mod phi4_mm;
 pub mod qwen2_vl;
 pub mod siglip;
 pub mod t5;
@@ -58,6 +60,8 @@ pub const SUPPORTED_MODEL_TYPES: &[&str] = &[
     "llava_onevision",
     "t5",
     "mt5",
+    "phi4_multimodal",
+    "phi4mm",
 ];
 
 /// The families that take a LoRA adapter (merged at load).
@@ -491,6 +495,7 @@ pub fn load(
                         .into(),
             });
         }
+        "phi4_multimodal" | "phi4mm" => Box::new(phi4_mm::Phi4Mm::load(dir, device, dtype)?),
         other => {
             return Err(ModelError::UnknownModelType {
                 found: other.to_string(),
