@@ -24,10 +24,10 @@
 use std::path::Path;
 
 use candle_core::{D, DType, Device, Module, Tensor};
-use candle_nn::{LayerNorm, Linear, VarBuilder};
+use candle_nn::{LayerNorm, VarBuilder};
 use serde::Deserialize;
 
-use super::layers::{Activation, Attention, PatchEmbed};
+use super::layers::{Activation, Attention, Linear, PatchEmbed};
 use super::towers::{Model, Towers};
 use super::{
     ModelError, ModelInfo, Result, Taps, load_processor, load_weights, parse_config, run_tapped,
@@ -120,15 +120,15 @@ impl Mlp {
         Ok(if c.use_swiglu_ffn {
             let hidden = c.swiglu_hidden();
             Self::SwiGlu {
-                weights_in: candle_nn::linear(d, 2 * hidden, vb.pp("weights_in"))?,
-                weights_out: candle_nn::linear(hidden, d, vb.pp("weights_out"))?,
+                weights_in: candle_nn::linear(d, 2 * hidden, vb.pp("weights_in"))?.into(),
+                weights_out: candle_nn::linear(hidden, d, vb.pp("weights_out"))?.into(),
                 hidden,
             }
         } else {
             let hidden = c.mlp_hidden();
             Self::Gelu {
-                fc1: candle_nn::linear(d, hidden, vb.pp("fc1"))?,
-                fc2: candle_nn::linear(hidden, d, vb.pp("fc2"))?,
+                fc1: candle_nn::linear(d, hidden, vb.pp("fc1"))?.into(),
+                fc2: candle_nn::linear(hidden, d, vb.pp("fc2"))?.into(),
                 act: c.hidden_act,
             }
         })

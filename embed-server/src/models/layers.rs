@@ -3,10 +3,11 @@
 //! and attention masks.
 
 use candle_core::{DType, Module, Tensor};
-use candle_nn::{LayerNorm, Linear, VarBuilder};
+use candle_nn::{LayerNorm, VarBuilder};
 use serde::Deserialize;
 
-use super::{Taps, run_tapped};
+pub(crate) use super::cpu_ops::Linear;
+use super::{Taps, cpu_ops, run_tapped};
 
 /// HF's `hidden_act` names (`ACT2FN`) for the activations these families use.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
@@ -27,62 +28,20 @@ pub enum Activation {
 }
 
 impl Activation {
+    /// On the CPU in parallel chunks ([`cpu_ops`]), elsewhere candle's ops.
     pub fn forward(self, xs: &Tensor) -> candle_core::Result<Tensor> {
+        cpu_ops::apply_activation(self, xs)
+    }
+
+    /// candle's own ops, on any device.
+    pub(crate) fn forward_on_device(self, xs: &Tensor) -> candle_core::Result<Tensor> {
         match self {
             Self::Gelu => xs.gelu_erf(),
             Self::GeluTanh => xs.gelu(),
-            Self::QuickGelu if xs.device().is_cpu() => {
-                xs.contiguous()?.apply_op1_no_bwd(&QuickGeluCpu)
-            }
             Self::QuickGelu => xs * candle_nn::ops::sigmoid(&(xs * 1.702)?)?,
             Self::Relu => xs.relu(),
             Self::Silu => xs.silu(),
         }
-    }
-}
-
-/// `x * sigmoid(1.702 x)` in one pass over the data on the CPU (three
-/// elementwise ops, each a full copy of CLIP's widest activations, otherwise).
-struct QuickGeluCpu;
-
-impl candle_core::CustomOp1 for QuickGeluCpu {
-    fn name(&self) -> &'static str {
-        "quick-gelu"
-    }
-
-    fn cpu_fwd(
-        &self,
-        storage: &candle_core::CpuStorage,
-        layout: &candle_core::Layout,
-    ) -> candle_core::Result<(candle_core::CpuStorage, candle_core::Shape)> {
-        use candle_core::CpuStorage as S;
-        let Some((start, end)) = layout.contiguous_offsets() else {
-            candle_core::bail!("quick-gelu: the input must be contiguous");
-        };
-        let f = |x: f32| x / (1.0 + (-1.702 * x).exp());
-        let out = match storage {
-            S::F32(v) => S::F32(v[start..end].iter().map(|&x| f(x)).collect()),
-            S::F64(v) => S::F64(
-                v[start..end]
-                    .iter()
-                    .map(|&x| x / (1.0 + (-1.702 * x).exp()))
-                    .collect(),
-            ),
-            S::F16(v) => S::F16(
-                v[start..end]
-                    .iter()
-                    .map(|&x| half::f16::from_f32(f(x.to_f32())))
-                    .collect(),
-            ),
-            S::BF16(v) => S::BF16(
-                v[start..end]
-                    .iter()
-                    .map(|&x| half::bf16::from_f32(f(x.to_f32())))
-                    .collect(),
-            ),
-            _ => candle_core::bail!("quick-gelu: only float tensors"),
-        };
-        Ok((out, layout.shape().clone()))
     }
 }
 
@@ -100,10 +59,10 @@ pub(crate) struct Attention {
 impl Attention {
     /// `q`, `k`, `v` map `D` to `num_heads * head_dim` each.
     pub fn new(
-        q: Linear,
-        k: Linear,
-        v: Linear,
-        out: Linear,
+        q: candle_nn::Linear,
+        k: candle_nn::Linear,
+        v: candle_nn::Linear,
+        out: candle_nn::Linear,
         num_heads: usize,
         head_dim: usize,
     ) -> candle_core::Result<Self> {
@@ -125,7 +84,7 @@ impl Attention {
         };
         Ok(Self {
             qkv: Linear::new(weight, bias),
-            out,
+            out: out.into(),
             num_heads,
             head_dim,
         })
@@ -201,8 +160,8 @@ impl EncoderLayer {
             layer_norm1: candle_nn::layer_norm(d, dims.layer_norm_eps, vb.pp("layer_norm1"))?,
             self_attn,
             layer_norm2: candle_nn::layer_norm(d, dims.layer_norm_eps, vb.pp("layer_norm2"))?,
-            fc1: candle_nn::linear(d, dims.intermediate_size, vb.pp("mlp.fc1"))?,
-            fc2: candle_nn::linear(dims.intermediate_size, d, vb.pp("mlp.fc2"))?,
+            fc1: candle_nn::linear(d, dims.intermediate_size, vb.pp("mlp.fc1"))?.into(),
+            fc2: candle_nn::linear(dims.intermediate_size, d, vb.pp("mlp.fc2"))?.into(),
             act: dims.hidden_act,
         })
     }
@@ -313,35 +272,6 @@ pub(crate) fn additive_mask(keep: &Tensor, causal: bool) -> candle_core::Result<
 mod tests {
     use super::*;
     use candle_core::Device;
-
-    #[test]
-    fn the_fused_quick_gelu_equals_the_composed_one() {
-        let x = Tensor::arange(-40f32, 40.0, &Device::Cpu)
-            .unwrap()
-            .affine(0.25, 0.0)
-            .unwrap()
-            .reshape((8, 10))
-            .unwrap()
-            .t()
-            .unwrap();
-        for dtype in [DType::F32, DType::F16, DType::BF16] {
-            let x = x.to_dtype(dtype).unwrap();
-            let fused = Activation::QuickGelu.forward(&x).unwrap();
-            let composed = (&x * candle_nn::ops::sigmoid(&(&x * 1.702).unwrap()).unwrap()).unwrap();
-            assert_eq!(fused.dims(), composed.dims());
-            let diff = (fused.to_dtype(DType::F32).unwrap()
-                - composed.to_dtype(DType::F32).unwrap())
-            .unwrap()
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
-            let tol = if dtype == DType::F32 { 1e-6 } else { 0.05 };
-            assert!(diff <= tol, "{dtype:?}: {diff}");
-        }
-    }
 
     #[test]
     fn activations_match_torch() {

@@ -14,6 +14,7 @@
 pub mod causal_lm;
 pub mod chat;
 pub mod clip;
+mod cpu_ops;
 pub mod decoder;
 pub mod dinov2;
 pub mod greedy;
