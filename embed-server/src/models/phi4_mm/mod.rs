@@ -206,9 +206,11 @@ impl Phi4Mm {
             },
             num_image_tokens: g * g,
             promptable: true,
+            text_only: false,
             has_text_tower: false,
             text: None,
             can_generate: true,
+            otter: None,
             lora,
         };
         Ok(Self {
