@@ -5,7 +5,10 @@
 //! one (SigLIP whose image size is no multiple of its patch + Qwen2, with
 //! `anyres_max_2` scaling), made by `tests/parity/make_llava.py` with the
 //! .venv transformers (PIL image processors, eager attention). Images take
-//! both unpad branches, one tile and several.
+//! both unpad branches, one tile and several. And Pixtral (`llava` with a
+//! `pixtral` tower + Mistral without a sliding window, two vision layers'
+//! features), made by `tests/parity/make_pixtral.py`: images at their own
+//! size in several patch rows, square, wide, tall and smaller than the fit.
 //!
 //! Checked at float32: pixel values (every tile) exactly, image sizes and
 //! ids identical, every decoder hidden state within 1e-4 + 1e-4 relative,
@@ -23,22 +26,34 @@ mod common;
 
 use common::{BATCH_TOL, Case, Fixture, TOL, excess, ids};
 
-fn fixture() -> &'static Fixture {
+fn anyres() -> &'static Fixture {
     static FIXTURE: OnceLock<Fixture> = OnceLock::new();
     FIXTURE.get_or_init(|| Fixture::make("make_llava.py", "llava_parity"))
 }
 
+fn pixtral() -> &'static Fixture {
+    static FIXTURE: OnceLock<Fixture> = OnceLock::new();
+    FIXTURE.get_or_init(|| Fixture::make("make_pixtral.py", "pixtral_parity"))
+}
+
+/// The fixture that holds a model.
+fn fixture_of(name: &str) -> &'static Fixture {
+    if name.starts_with("pixtral") {
+        pixtral()
+    } else {
+        anyres()
+    }
+}
+
 fn load(name: &str) -> Llava {
-    Llava::load(&fixture().dir.join(name), &Device::Cpu, DType::F32)
+    Llava::load(&fixture_of(name).dir.join(name), &Device::Cpu, DType::F32)
         .unwrap_or_else(|e| panic!("loading {name}: {e}"))
 }
 
 /// The largest hidden-state difference seen.
-fn check_case(model: &Llava, case: &Case, max_new_tokens: usize) -> f32 {
-    let r = fixture().refs(&case.case);
-    let input = model
-        .process(&fixture().image(&case.image), &case.prompt)
-        .unwrap();
+fn check_case(model: &Llava, f: &Fixture, case: &Case) -> f32 {
+    let r = f.refs(&case.case);
+    let input = model.process(&f.image(&case.image), &case.prompt).unwrap();
     let name = &case.case;
     assert_eq!(
         input.tiles.pixel_values.dims(),
@@ -66,7 +81,7 @@ fn check_case(model: &Llava, case: &Case, max_new_tokens: usize) -> f32 {
         let keep_going = || true;
         let answer = Answer {
             input: &input,
-            max_new_tokens,
+            max_new_tokens: f.cases.max_new_tokens,
             keep_going: &keep_going,
         };
         let g = model
@@ -86,23 +101,56 @@ fn check_case(model: &Llava, case: &Case, max_new_tokens: usize) -> f32 {
 
 const MODELS: [&str; 3] = ["llava_next-mistral", "llava_next-llama", "llava_onevision"];
 
+/// Every case of `kind`'s checkpoint in each of its weight layouts.
+fn check_layouts(kind: &str, layouts: &[&str]) {
+    let f = fixture_of(kind);
+    for layout in layouts {
+        let model = load(&format!("{kind}{layout}"));
+        let mut worst = 0f32;
+        let cases: Vec<&Case> = f.cases.cases.iter().filter(|c| c.model == kind).collect();
+        assert!(!cases.is_empty(), "{kind}: no cases");
+        for case in cases {
+            worst = worst.max(check_case(&model, f, case));
+        }
+        eprintln!("{kind}{layout}: largest hidden-state difference {worst:e}");
+    }
+}
+
 #[test]
 fn every_case_matches_transformers_in_every_layout() {
-    let f = fixture();
     for kind in MODELS {
         let mut layouts = vec!["", "-hub"];
         if kind == "llava_onevision" {
             layouts.push("-saved");
         }
-        for layout in layouts {
-            let model = load(&format!("{kind}{layout}"));
-            let mut worst = 0f32;
-            for case in f.cases.cases.iter().filter(|c| c.model == kind) {
-                worst = worst.max(check_case(&model, case, f.cases.max_new_tokens));
-            }
-            eprintln!("{kind}{layout}: largest hidden-state difference {worst:e}");
-        }
+        check_layouts(kind, &layouts);
     }
+}
+
+#[test]
+fn pixtral_matches_transformers_in_both_layouts() {
+    check_layouts("pixtral", &["", "-hub"]);
+}
+
+#[test]
+fn pixtral_images_span_several_patch_rows_of_their_own_shape() {
+    let model = load("pixtral");
+    let mut shapes = std::collections::BTreeSet::new();
+    for name in ["frame", "small", "wide", "tall", "big"] {
+        let input = model.process(&pixtral().image(name), "Hi").unwrap();
+        let (h, w) = input.tiles.image_size;
+        assert!(
+            h.max(w) <= 48 && h % 8 == 0 && w % 8 == 0,
+            "{name}: {h}x{w}"
+        );
+        shapes.insert((h, w));
+        let rows = h / 8;
+        assert!(rows > 1, "{name}: one patch row");
+    }
+    // Square, wider and taller shapes all occur.
+    assert!(shapes.iter().any(|(h, w)| h == w));
+    assert!(shapes.iter().any(|(h, w)| h < w));
+    assert!(shapes.iter().any(|(h, w)| h > w));
 }
 
 #[test]
@@ -114,7 +162,7 @@ fn the_images_cover_both_unpad_branches_several_tiles_and_the_scaling() {
         let mut multi = false;
         let mut scaled = false;
         for name in ["frame", "small", "wide", "tall", "big"] {
-            let im = fixture().image(name);
+            let im = anyres().image(name);
             let l = model
                 .feature_layout((im.height() as usize, im.width() as usize))
                 .unwrap();
@@ -131,16 +179,19 @@ fn the_images_cover_both_unpad_branches_several_tiles_and_the_scaling() {
 
 #[test]
 fn mixed_image_sizes_in_a_batch_equal_one_by_one() {
-    for kind in MODELS {
+    for kind in MODELS.into_iter().chain(["pixtral"]) {
         let model = load(kind);
+        let f = fixture_of(kind);
         let n = model.num_hidden_states();
         let items: Vec<LlavaInput> = [
             ("big", "What is the robot doing?"),
             ("small", "Hi"),
             ("wide", "Focus on the robot arm."),
+            // Two images of one size share a tower batch.
+            ("big", "Hi"),
         ]
         .iter()
-        .map(|(img, p)| model.process(&fixture().image(img), p).unwrap())
+        .map(|(img, p)| model.process(&f.image(img), p).unwrap())
         .collect();
         let batch_refs: Vec<&LlavaInput> = items.iter().collect();
         let taps = Taps::all(n);
@@ -158,7 +209,7 @@ fn mixed_image_sizes_in_a_batch_equal_one_by_one() {
         let keep_going = || true;
         let answers: Vec<Answer<'_, LlavaInput>> = items
             .iter()
-            .zip([3, 5, 4])
+            .zip([3, 5, 4, 2])
             .map(|(input, max_new_tokens)| Answer {
                 input,
                 max_new_tokens,

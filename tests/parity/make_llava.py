@@ -132,7 +132,7 @@ def perturb(model: torch.nn.Module, seed: int) -> None:
             p.add_(torch.randn(p.shape, generator=gen) * 0.1)
 
 
-def trained_tokenizer() -> Tokenizer:
+def trained_tokenizer(special_tokens: list[str] = SPECIAL_TOKENS) -> Tokenizer:
     tok = Tokenizer(models.BPE(unk_token="<unk>"))
     tok.pre_tokenizer = pre_tokenizers.ByteLevel(add_prefix_space=False)
     tok.decoder = decoders.ByteLevel()
@@ -140,7 +140,7 @@ def trained_tokenizer() -> Tokenizer:
         vocab_size=380,
         min_frequency=1,
         initial_alphabet=pre_tokenizers.ByteLevel.alphabet(),
-        special_tokens=SPECIAL_TOKENS,
+        special_tokens=special_tokens,
         show_progress=False,
     )
     tok.train_from_iterator(CORPUS, trainer)
@@ -364,7 +364,9 @@ def rename_weights(folder: Path, layout: str) -> None:
     save_file({renamed(k, layout): v.contiguous() for k, v in weights.items()}, folder / "model.safetensors", metadata={"format": "pt"})
 
 
-def write_hub_layout(src: Path, dst: Path, template: str) -> None:
+def write_hub_layout(src: Path, dst: Path, template: str, rename: bool = True) -> None:
+    """`src` (as transformers 5.23 saves it) in the hub's file layout; with
+    `rename`, CLIP/SigLIP towers get the hub's `vision_tower.vision_model.*`."""
     dst.mkdir(parents=True, exist_ok=True)
     config = json.loads((src / "config.json").read_text())
     text = config["text_config"]
@@ -373,17 +375,24 @@ def write_hub_layout(src: Path, dst: Path, template: str) -> None:
     if rope.get("rope_type") not in (None, "default"):
         rope["type"] = rope.pop("rope_type")
         text["rope_scaling"] = rope
+    vision = config["vision_config"]
+    if "rope_parameters" in vision:
+        vision["rope_theta"] = vision.pop("rope_parameters")["rope_theta"]
     (dst / "config.json").write_text(json.dumps(config, indent=2))
     processor = json.loads((src / "processor_config.json").read_text())
     pre = dict(processor.pop("image_processor"))
     pre["image_processor_type"] = pre.get("image_processor_type", "").removesuffix("Pil")
     (dst / "preprocessor_config.json").write_text(json.dumps(pre, indent=2))
+    # The processor's own keys (patch size, image tokens, ...) stay in
+    # processor_config.json, as the hub keeps them.
+    (dst / "processor_config.json").write_text(json.dumps(processor, indent=2))
     (dst / "chat_template.json").write_text(json.dumps({"chat_template": template}, indent=2))
     for f in ("tokenizer.json", "tokenizer_config.json", "generation_config.json"):
         if (src / f).exists():
             (dst / f).write_bytes((src / f).read_bytes())
     (dst / "model.safetensors").write_bytes((src / "model.safetensors").read_bytes())
-    rename_weights(dst, "hub")
+    if rename:
+        rename_weights(dst, "hub")
 
 
 def test_images() -> dict:
@@ -415,8 +424,11 @@ def reference(model, processor, image, prompt: str, want_generation: bool) -> di
     inputs = processor(text=[text], images=[image], return_tensors="pt")
     inputs.pop("batch_num_images", None)
     out = model(**inputs, output_hidden_states=True)
+    # One item's tiles `[tiles, 3, s, s]`; Pixtral's one image stays `[1, 3, H, W]`.
+    pixels = inputs["pixel_values"]
+    pixels = pixels[0] if pixels.dim() == 5 else pixels
     t = {
-        "pixel_values": inputs["pixel_values"][0].float().clone().contiguous(),
+        "pixel_values": pixels.float().clone().contiguous(),
         "image_sizes": inputs["image_sizes"][0].to(torch.int64).clone().contiguous(),
         "input_ids": inputs["input_ids"][0].to(torch.int64).clone().contiguous(),
     }

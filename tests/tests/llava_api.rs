@@ -1,6 +1,7 @@
 //! The real embed-server serving the tiny LLaVA-family checkpoints of
 //! `tests/parity/make_llava.py` (`llava_next` with CLIP + Mistral, and
-//! `llava_onevision` with SigLIP + Qwen2): `/v1/embed` with an image and a
+//! `llava_onevision` with SigLIP + Qwen2) and `tests/parity/make_pixtral.py`
+//! (`llava` with Pixtral + Mistral): `/v1/embed` with an image and a
 //! prompt gives the mean of transformers' hidden states at layer -2 over the
 //! prompt positions and over a greedy answer's positions, and a batch of two
 //! image sizes equals the items one by one.
@@ -16,19 +17,20 @@ use serde_json::{Value, json};
 const ATOL: f64 = 1e-4;
 const RTOL: f64 = 1e-4;
 
-fn fixtures() -> PathBuf {
-    let dir = Path::new(env!("CARGO_TARGET_TMPDIR")).join("llava_api");
+/// Runs `tests/parity/SCRIPT` into `CARGO_TARGET_TMPDIR/NAME`.
+fn fixtures(script: &str, name: &str) -> PathBuf {
+    let dir = Path::new(env!("CARGO_TARGET_TMPDIR")).join(name);
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).unwrap();
     let python = workspace_root().join(".venv/bin/python");
     let out = Command::new(&python)
-        .arg(workspace_root().join("tests/parity/make_llava.py"))
+        .arg(workspace_root().join("tests/parity").join(script))
         .arg(&dir)
         .output()
         .unwrap_or_else(|e| panic!("running {}: {e}", python.display()));
     assert!(
         out.status.success(),
-        "make_llava.py failed:\n{}",
+        "{script} failed:\n{}",
         String::from_utf8_lossy(&out.stderr)
     );
     dir
@@ -60,13 +62,27 @@ fn png_b64(path: &Path) -> String {
 
 #[test]
 fn llava_models_serve_transformers_hidden_states() {
-    let dir = fixtures();
+    serve_and_compare(
+        &fixtures("make_llava.py", "llava_api"),
+        &["llava_next-mistral", "llava_onevision"],
+    );
+}
+
+#[test]
+fn pixtral_serves_transformers_hidden_states() {
+    serve_and_compare(&fixtures("make_pixtral.py", "pixtral_api"), &["pixtral-hub"]);
+}
+
+/// Each of `models` (folders of `dir`) served: its wide and tall cases, as
+/// prompts and as greedy answers, and the two images in one batch.
+fn serve_and_compare(dir: &Path, models: &[&str]) {
     let cases: Value =
         serde_json::from_slice(&std::fs::read(dir.join("refs/cases.json")).unwrap()).unwrap();
     let max_new_tokens = cases["max_new_tokens"].as_u64().unwrap();
     let client = reqwest::blocking::Client::new();
-    for model in ["llava_next-mistral", "llava_onevision"] {
-        let server = Server::start(&["--model", dir.join(model).to_str().unwrap()]);
+    for &folder in models {
+        let model = folder.trim_end_matches("-hub");
+        let server = Server::start(&["--model", dir.join(folder).to_str().unwrap()]);
         let info = server.get_json("/info");
         let width = info["model"]["hidden_size"].as_u64().unwrap() as usize;
         let layers = info["model"]["num_hidden_states"].as_u64().unwrap() as usize;

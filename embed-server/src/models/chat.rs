@@ -241,6 +241,18 @@ impl ImagePrompter {
     /// The ids of one user turn (image, then `prompt`), each image token
     /// expanded to `image_tokens` copies.
     pub fn ids(&self, prompt: &str, image_tokens: usize) -> Result<Vec<u32>> {
+        self.ids_with(prompt, &vec![self.image_token_id; image_tokens])
+    }
+
+    /// The id of a token of the vocabulary (special tokens included).
+    pub fn token_id(&self, token: &str) -> Option<u32> {
+        self.tokenizer.token_to_id(token)
+    }
+
+    /// The ids of one user turn (image, then `prompt`), each image token
+    /// replaced by `placeholder` (the family's layout of image and marker
+    /// tokens, e.g. Pixtral's rows closed by `[IMG_BREAK]`).
+    pub fn ids_with(&self, prompt: &str, placeholder: &[u32]) -> Result<Vec<u32>> {
         let text = self.template.render_user_turn(prompt)?;
         let encoding =
             self.tokenizer
@@ -249,10 +261,10 @@ impl ImagePrompter {
                     dir: Default::default(),
                     message: e.to_string(),
                 })?;
-        let mut ids = Vec::with_capacity(encoding.len() + image_tokens);
+        let mut ids = Vec::with_capacity(encoding.len() + placeholder.len());
         for &id in encoding.get_ids() {
             if id == self.image_token_id {
-                ids.extend(std::iter::repeat_n(id, image_tokens));
+                ids.extend_from_slice(placeholder);
             } else {
                 ids.push(id);
             }

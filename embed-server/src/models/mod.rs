@@ -21,6 +21,7 @@ mod layers;
 pub mod llava;
 pub mod lora;
 pub mod molmo;
+pub mod pixtral;
 pub mod qwen2_vl;
 pub mod siglip;
 mod tokenizer;
@@ -54,6 +55,7 @@ pub const SUPPORTED_MODEL_TYPES: &[&str] = &[
     "qwen2_5_vl",
     "llava_next",
     "llava_onevision",
+    "llava",
 ];
 
 /// The families that take a LoRA adapter (merged at load).
@@ -455,7 +457,9 @@ pub fn load(
         "dinov2" => Box::new(dinov2::Dinov2::load(dir, &config, device, dtype)?),
         "molmo" => Box::new(molmo::Molmo::load(dir, device, dtype)?),
         "qwen2_vl" | "qwen2_5_vl" => Box::new(qwen2_vl::QwenVl::load(dir, adapter, device, dtype)?),
-        "llava_next" | "llava_onevision" => Box::new(llava::Llava::load(dir, device, dtype)?),
+        "llava_next" | "llava_onevision" | "llava" => {
+            Box::new(llava::Llava::load(dir, device, dtype)?)
+        }
         other => {
             return Err(ModelError::UnknownModelType {
                 found: other.to_string(),

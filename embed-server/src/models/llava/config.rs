@@ -1,15 +1,17 @@
-//! `config.json` of `llava_next` and `llava_onevision` checkpoints: a vision
-//! tower (`clip_vision_model` or `siglip_vision_model`), a causal LM
-//! `text_config` (see [`crate::models::causal_lm`]) and the keys that
-//! compose them, with transformers' defaults (`LlavaNextConfig`,
-//! `LlavaOnevisionConfig`). The hub and transformers 5 write the same nested
-//! layout; they differ in the rotary keys, which `causal_lm` reads both ways.
+//! `config.json` of `llava_next`, `llava_onevision` and `llava` (Pixtral)
+//! checkpoints: a vision tower (`clip_vision_model`, `siglip_vision_model`
+//! or `pixtral`), a causal LM `text_config` (see
+//! [`crate::models::causal_lm`]) and the keys that compose them, with
+//! transformers' defaults (`LlavaNextConfig`, `LlavaOnevisionConfig`,
+//! `LlavaConfig`). The hub and transformers 5 write the same nested layout;
+//! they differ in the rotary keys, which are read both ways.
 
 use serde::Deserialize;
 
 use crate::models::Activation;
 use crate::models::causal_lm::CausalLmConfig;
 use crate::models::clip::ClipVisionConfig;
+use crate::models::pixtral::PixtralVisionConfig;
 use crate::models::siglip::SiglipVisionConfig;
 
 /// Which vision tower.
@@ -17,6 +19,8 @@ use crate::models::siglip::SiglipVisionConfig;
 pub enum VisionConfig {
     Clip(ClipVisionConfig),
     Siglip(SiglipVisionConfig),
+    /// Images at their own size (`llava`'s Pixtral).
+    Pixtral(PixtralVisionConfig),
 }
 
 impl VisionConfig {
@@ -24,6 +28,7 @@ impl VisionConfig {
         match self {
             Self::Clip(c) => c.hidden_size,
             Self::Siglip(c) => c.hidden_size,
+            Self::Pixtral(c) => c.hidden_size,
         }
     }
 
@@ -31,23 +36,30 @@ impl VisionConfig {
         match self {
             Self::Clip(c) => c.num_hidden_layers,
             Self::Siglip(c) => c.num_hidden_layers,
+            Self::Pixtral(c) => c.num_hidden_layers,
         }
     }
 
-    /// The square input of the tower, in pixels.
+    /// The square input of the tower, in pixels (Pixtral: the largest).
     pub fn image_size(&self) -> usize {
         match self {
             Self::Clip(c) => c.image_size,
             Self::Siglip(c) => c.image_size,
+            Self::Pixtral(c) => c.image_size,
+        }
+    }
+
+    pub fn patch_size(&self) -> usize {
+        match self {
+            Self::Clip(c) => c.patch_size,
+            Self::Siglip(c) => c.patch_size,
+            Self::Pixtral(c) => c.patch_size,
         }
     }
 
     /// Patches per side (the convolution drops what is left over).
     pub fn grid(&self) -> usize {
-        match self {
-            Self::Clip(c) => c.image_size / c.patch_size.max(1),
-            Self::Siglip(c) => c.image_size / c.patch_size.max(1),
-        }
+        self.image_size() / self.patch_size().max(1)
     }
 
     /// Tokens the tower gives per tile (CLIP adds a class token).
@@ -55,7 +67,7 @@ impl VisionConfig {
         let g = self.grid();
         match self {
             Self::Clip(_) => g * g + 1,
-            Self::Siglip(_) => g * g,
+            Self::Siglip(_) | Self::Pixtral(_) => g * g,
         }
     }
 }
@@ -83,7 +95,7 @@ struct RawTop {
     vision_aspect_ratio: Option<String>,
 }
 
-/// A `llava_next` / `llava_onevision` checkpoint, resolved.
+/// A `llava_next` / `llava_onevision` / `llava` checkpoint, resolved.
 #[derive(Debug, Clone, PartialEq)]
 pub struct LlavaConfig {
     pub model_type: String,
@@ -97,7 +109,8 @@ pub struct LlavaConfig {
     pub feature_layers: Vec<usize>,
     /// `vision_feature_select_strategy == "default"`: drop the class token.
     pub drop_cls: bool,
-    /// `(height, width)` resolutions the image may be tiled to.
+    /// `(height, width)` resolutions the image may be tiled to (none for
+    /// Pixtral, which takes an image at its own size).
     pub pinpoints: Vec<(u32, u32)>,
     /// OneVision's `anyres_max_N`: the tile grid's features are scaled down
     /// to about `N` tiles' worth when larger.
@@ -108,10 +121,11 @@ impl LlavaConfig {
     /// Parses `config.json`; `Err` says what is unsupported or inconsistent.
     pub fn from_value(value: &serde_json::Value) -> Result<Self, String> {
         let top: RawTop = serde_json::from_value(value.clone()).map_err(|e| e.to_string())?;
-        let onevision = match top.model_type.as_str() {
-            "llava_next" => false,
-            "llava_onevision" => true,
-            other => return Err(format!("model_type `{other}` is not a LLaVA-NeXT model")),
+        let (onevision, plain) = match top.model_type.as_str() {
+            "llava_next" => (false, false),
+            "llava_onevision" => (true, false),
+            "llava" => (false, true),
+            other => return Err(format!("model_type `{other}` is not a LLaVA model")),
         };
         let vision_value = top
             .vision_config
@@ -123,6 +137,15 @@ impl LlavaConfig {
                 serde_json::from_value(vision_value)
                     .map_err(|e| parse("siglip") + &e.to_string())?,
             ),
+            Some("pixtral") if plain => {
+                VisionConfig::Pixtral(PixtralVisionConfig::from_value(&vision_value)?)
+            }
+            Some("clip_vision_model") | None if plain => {
+                return Err(
+                    "`llava` is implemented with a `pixtral` vision tower (Pixtral); LLaVA-1.5's CLIP tower is not"
+                        .into(),
+                );
+            }
             Some("clip_vision_model") => VisionConfig::Clip(
                 serde_json::from_value(vision_value).map_err(|e| parse("clip") + &e.to_string())?,
             ),
@@ -136,14 +159,12 @@ impl LlavaConfig {
             ),
             Some(other) => {
                 return Err(format!(
-                    "vision tower `{other}` is not implemented (clip_vision_model, siglip_vision_model)"
+                    "vision tower `{other}` is not implemented for `{}` (clip_vision_model, siglip_vision_model; pixtral for llava)",
+                    top.model_type
                 ));
             }
         };
-        let (patch, image) = match &vision {
-            VisionConfig::Clip(c) => (c.patch_size, c.image_size),
-            VisionConfig::Siglip(c) => (c.patch_size, c.image_size),
-        };
+        let (patch, image) = (vision.patch_size(), vision.image_size());
         if patch == 0 || image < patch {
             return Err(format!(
                 "vision image_size {image} must hold at least one patch of {patch}"
@@ -164,6 +185,14 @@ impl LlavaConfig {
             "full" => false,
             other => return Err(format!("vision_feature_select_strategy `{other}`")),
         };
+        if drop_cls && plain {
+            // transformers drops the first patch of the batch's one sequence
+            // and then cannot split the features back into images.
+            return Err(
+                "vision_feature_select_strategy `default` drops a patch of Pixtral's features; Pixtral needs `full`"
+                    .into(),
+            );
+        }
         let count = vision.num_hidden_layers() as i64 + 1;
         let layers = match top
             .vision_feature_layer
@@ -198,16 +227,20 @@ impl LlavaConfig {
                 "vision_feature_select_strategy `{strategy}` leaves {per_tile} features per tile for a {g}x{g} patch grid"
             ));
         }
-        let pinpoints: Vec<(u32, u32)> = top
-            .image_grid_pinpoints
-            .clone()
-            .map(|p| p.into_iter().map(|[h, w]| (h, w)).collect())
-            .unwrap_or_else(|| default_pinpoints(onevision));
+        let pinpoints: Vec<(u32, u32)> = if plain {
+            Vec::new()
+        } else {
+            top.image_grid_pinpoints
+                .clone()
+                .map(|p| p.into_iter().map(|[h, w]| (h, w)).collect())
+                .unwrap_or_else(|| default_pinpoints(onevision))
+        };
         let side = vision.image_size() as u32;
-        if pinpoints.is_empty()
-            || pinpoints
-                .iter()
-                .any(|&(h, w)| h == 0 || w == 0 || h % side != 0 || w % side != 0)
+        if !plain
+            && (pinpoints.is_empty()
+                || pinpoints
+                    .iter()
+                    .any(|&(h, w)| h == 0 || w == 0 || h % side != 0 || w % side != 0))
         {
             return Err(format!(
                 "image_grid_pinpoints {pinpoints:?} must be non-empty multiples of the vision image_size {side}"
@@ -308,5 +341,40 @@ mod tests {
         let mut bad = next.clone();
         bad["vision_feature_layer"] = serde_json::json!(-30);
         assert!(LlavaConfig::from_value(&bad).is_err());
+    }
+
+    #[test]
+    fn llava_takes_a_pixtral_tower_with_full_features() {
+        let pixtral = serde_json::json!({
+            "model_type": "llava",
+            "vision_config": {"model_type": "pixtral", "hidden_size": 64, "num_attention_heads": 4,
+                "num_hidden_layers": 3, "image_size": 64, "patch_size": 8, "rope_theta": 10000.0},
+            "text_config": {"model_type": "mistral", "sliding_window": null},
+            "vision_feature_select_strategy": "full",
+            "vision_feature_layer": [-1, 0],
+            "image_token_index": 10
+        });
+        let c = LlavaConfig::from_value(&pixtral).unwrap();
+        assert!(matches!(c.vision, VisionConfig::Pixtral(_)));
+        assert_eq!(c.feature_layers, vec![3, 0]);
+        assert!(c.pinpoints.is_empty() && c.max_tiles.is_none() && !c.drop_cls);
+        assert_eq!(c.image_token_id, 10);
+        assert_eq!(c.text.decoder.sliding_windows, vec![None; 32]);
+        // transformers' LlavaConfig defaults to `default`, which Pixtral cannot use.
+        let mut bad = pixtral.clone();
+        bad.as_object_mut()
+            .unwrap()
+            .remove("vision_feature_select_strategy");
+        assert!(LlavaConfig::from_value(&bad).unwrap_err().contains("full"));
+        let mut clip = pixtral.clone();
+        clip["vision_config"]["model_type"] = "clip_vision_model".into();
+        assert!(
+            LlavaConfig::from_value(&clip)
+                .unwrap_err()
+                .contains("pixtral")
+        );
+        let mut next = pixtral.clone();
+        next["model_type"] = "llava_next".into();
+        assert!(LlavaConfig::from_value(&next).is_err());
     }
 }

@@ -1,6 +1,7 @@
-//! The LLaVA-NeXT family: `llava_next` (LLaVA-NeXT, UniME, E5-V) and
-//! `llava_onevision` (LLaVA-OneVision), a vision tower, a two-layer
-//! projector and a causal LM composed the LLaVA way.
+//! The LLaVA family: `llava_next` (LLaVA-NeXT, UniME, E5-V),
+//! `llava_onevision` (LLaVA-OneVision) and `llava` with a Pixtral tower
+//! (Pixtral): a vision tower, a two-layer projector and a causal LM composed
+//! the LLaVA way.
 //!
 //! An item is an image and a prompt: the prompt is the checkpoint's chat
 //! template around one user turn (image, then text); the image is tiled
@@ -16,18 +17,26 @@
 //! [`crate::models::decoder`]) runs with 1-D rotary positions. The
 //! `hidden_states` are the decoder's, as transformers returns them.
 //!
+//! Pixtral ([`pixtral`]) instead takes the image at its own size (shrunk to
+//! fit `longest_edge`, in whole patches) through the Pixtral encoder
+//! ([`crate::models::pixtral`]); every patch's projected feature replaces
+//! one `[IMG]`, the prompt carrying an `[IMG_BREAK]` after each patch row
+//! and `[IMG_END]` for the last.
+//!
 //! Not candle-transformers' `llava`: it implements LLaVA-1.5/NeXT over its
 //! own `llama` only, without the unpad of the tiles or OneVision's scaling,
 //! and returns only the logits, never a per-layer state.
 //!
 //! Weights load lazily in any of the namings checkpoints carry: the hub's
-//! (`vision_tower.vision_model.*`, `multi_modal_projector.*`,
+//! (`vision_tower.vision_model.*` — Pixtral's `vision_tower.*` —,
+//! `multi_modal_projector.*`,
 //! `language_model.model.*`, `language_model.lm_head.*`, `image_newline`),
 //! transformers 5's module paths (`model.vision_tower.*`,
 //! `model.language_model.*`, `lm_head.*`, ...) and what transformers 5.23
 //! writes (`vision_tower.*` without `vision_model.`).
 
 mod config;
+mod pixtral;
 mod processor;
 
 use std::path::Path;
@@ -37,6 +46,7 @@ use candle_nn::{Linear, VarBuilder};
 use image::DynamicImage;
 
 pub use config::{LlavaConfig, VisionConfig};
+pub use pixtral::PixtralProcessor;
 pub use processor::{AnyresProcessor, Tiles, select_best_resolution};
 
 use super::causal_lm::generation_eos;
@@ -64,9 +74,26 @@ impl LlavaInput {
     }
 }
 
+/// The tile encoder of the anyres families.
 enum VisionEncoder {
     Clip(clip::Tower),
     Siglip(siglip::Tower),
+}
+
+/// How an image becomes decoder features.
+enum ImagePath {
+    /// LLaVA-NeXT / OneVision: anyres tiles through CLIP or SigLIP, the
+    /// tile features unpadded, `newline` `[D]` after every row.
+    Anyres {
+        processor: AnyresProcessor,
+        tower: VisionEncoder,
+        newline: Tensor,
+    },
+    /// Pixtral: the image at its own size, one feature per patch.
+    Pixtral {
+        processor: PixtralProcessor,
+        tower: super::pixtral::Tower,
+    },
 }
 
 impl VisionEncoder {
@@ -124,7 +151,8 @@ struct Naming {
 }
 
 impl Naming {
-    fn probe(lazy: &LazySafetensors) -> Self {
+    /// `vision_probe`: a weight of the vision tower under its prefix.
+    fn probe(lazy: &LazySafetensors, vision_probe: &str) -> Self {
         let names: std::collections::HashSet<&str> = lazy.names().collect();
         let pick = |candidates: &[&str], probe: &str| {
             candidates
@@ -144,7 +172,7 @@ impl Naming {
                         "vision_tower.vision_model.",
                         "vision_tower.",
                     ],
-                    "embeddings.patch_embedding.weight",
+                    vision_probe,
                 ),
             ),
             (
@@ -185,12 +213,9 @@ impl Naming {
 
 pub struct Llava {
     config: LlavaConfig,
-    images: AnyresProcessor,
     prompter: ImagePrompter,
-    vision: VisionEncoder,
+    images: ImagePath,
     projector: Projector,
-    /// `[D]`, appended to every row of the tile features.
-    newline: Tensor,
     decoder: Decoder,
     inv_freq: Vec<f32>,
     eos: Vec<u32>,
@@ -208,42 +233,46 @@ impl Llava {
                 message,
             }
         })?;
-        let onevision = config.max_tiles.is_some();
-        let images = AnyresProcessor::load(dir, onevision)?;
-        let side = config.vision.image_size();
-        if images.tile as usize != side || images.tile_output() != Some((side as u32, side as u32))
-        {
-            return Err(ModelError::Config {
-                path: dir.to_path_buf(),
-                message: format!(
-                    "the processor makes {}-px tiles ({:?} after its steps); the vision tower takes {side}",
-                    images.tile,
-                    images.tile_output()
-                ),
-            });
-        }
-        let mut images = images;
-        // The model's pinpoints place the features; the processor's must
-        // tile the same way.
-        if images.pinpoints.is_empty() {
-            images.pinpoints = config.pinpoints.clone();
-        } else if images.pinpoints != config.pinpoints {
-            return Err(ModelError::Config {
-                path: dir.to_path_buf(),
-                message: "the processor's image_grid_pinpoints differ from the model's".into(),
-            });
-        }
         let prompter = ImagePrompter::load(dir, config.image_token_id)?;
         let lazy = LazySafetensors::open(dir)?;
-        let naming = Naming::probe(&lazy);
+        let vision_probe = match config.vision {
+            VisionConfig::Pixtral(_) => "patch_conv.weight",
+            _ => "embeddings.patch_embedding.weight",
+        };
+        let naming = Naming::probe(&lazy, vision_probe);
         let vb = VarBuilder::from_backend(Box::new(lazy), dtype, device.clone())
             .rename_f(move |name| naming.file_name(name));
-        let tower_vb = vb.pp("model.vision_tower");
-        let vision = match &config.vision {
-            VisionConfig::Clip(c) => VisionEncoder::Clip(clip::Tower::load(tower_vb, c)?),
-            VisionConfig::Siglip(c) => VisionEncoder::Siglip(siglip::Tower::load(tower_vb, c)?),
-        };
         let d = config.text.decoder.hidden_size;
+        let tower_vb = vb.pp("model.vision_tower");
+        let anyres = |tower: VisionEncoder| -> Result<ImagePath> {
+            Ok(ImagePath::Anyres {
+                processor: Self::anyres_processor(dir, &config)?,
+                tower,
+                newline: vb.get(d, "model.image_newline")?,
+            })
+        };
+        let images = match &config.vision {
+            VisionConfig::Pixtral(c) => {
+                let processor = PixtralProcessor::load(dir, &prompter, config.image_token_id)?;
+                if processor.patch as usize != c.patch_size {
+                    return Err(ModelError::Config {
+                        path: dir.to_path_buf(),
+                        message: format!(
+                            "the processor cuts {}-px patches (patch_size x spatial_merge_size); the vision tower's are {} px",
+                            processor.patch, c.patch_size
+                        ),
+                    });
+                }
+                ImagePath::Pixtral {
+                    processor,
+                    tower: super::pixtral::Tower::load(tower_vb, c)?,
+                }
+            }
+            VisionConfig::Clip(c) => anyres(VisionEncoder::Clip(clip::Tower::load(tower_vb, c)?))?,
+            VisionConfig::Siglip(c) => {
+                anyres(VisionEncoder::Siglip(siglip::Tower::load(tower_vb, c)?))?
+            }
+        };
         let dv = config.vision.hidden_size() * config.feature_layers.len();
         let proj = vb.pp("model.multi_modal_projector");
         let linear = |i, o, vb| {
@@ -258,23 +287,34 @@ impl Llava {
             act: config.projector_act,
             linear_2: linear(d, d, proj.pp("linear_2"))?,
         };
-        let newline = vb.get(d, "model.image_newline")?;
         let decoder = Decoder::load(
             &config.text.decoder,
             vb.pp("model.language_model"),
             vb.clone(),
         )?;
         let eos = generation_eos(dir)?.unwrap_or_else(|| config.text.eos_token_ids.clone());
-        let g = config.vision.grid();
+        // One crop's size and tokens; for Pixtral the largest image's.
+        let (side, crop) = match &images {
+            ImagePath::Pixtral { processor, .. } => {
+                let side = config.vision.image_size() as u32;
+                let (h, w) = processor.output_size(processor.max_size().unwrap_or((side, side)));
+                let (gh, gw) = processor.grid((h as usize, w as usize));
+                ((h as usize, w as usize), gh * gw)
+            }
+            ImagePath::Anyres { .. } => {
+                let (s, g) = (config.vision.image_size(), config.vision.grid());
+                ((s, s), g * g)
+            }
+        };
         let info = ModelInfo {
             model_type: config.model_type.clone(),
             hidden_size: d,
             num_hidden_states: decoder.num_layers() + 1,
             image_size: ImageSize {
-                height: side,
-                width: side,
+                height: side.0,
+                width: side.1,
             },
-            num_image_tokens: g * g,
+            num_image_tokens: crop,
             promptable: true,
             has_text_tower: false,
             text: None,
@@ -284,17 +324,44 @@ impl Llava {
         Ok(Self {
             inv_freq: config.text.inverse_frequencies(),
             config,
-            images,
             prompter,
-            vision,
+            images,
             projector,
-            newline,
             decoder,
             eos,
             info,
             device: device.clone(),
             dtype,
         })
+    }
+
+    /// The anyres processor of `dir`, checked against the model's tiles.
+    fn anyres_processor(dir: &Path, config: &LlavaConfig) -> Result<AnyresProcessor> {
+        let onevision = config.max_tiles.is_some();
+        let mut images = AnyresProcessor::load(dir, onevision)?;
+        let side = config.vision.image_size();
+        if images.tile as usize != side || images.tile_output() != Some((side as u32, side as u32))
+        {
+            return Err(ModelError::Config {
+                path: dir.to_path_buf(),
+                message: format!(
+                    "the processor makes {}-px tiles ({:?} after its steps); the vision tower takes {side}",
+                    images.tile,
+                    images.tile_output()
+                ),
+            });
+        }
+        // The model's pinpoints place the features; the processor's must
+        // tile the same way.
+        if images.pinpoints.is_empty() {
+            images.pinpoints = config.pinpoints.clone();
+        } else if images.pinpoints != config.pinpoints {
+            return Err(ModelError::Config {
+                path: dir.to_path_buf(),
+                message: "the processor's image_grid_pinpoints differ from the model's".into(),
+            });
+        }
+        Ok(images)
     }
 
     pub fn config(&self) -> &LlavaConfig {
@@ -351,7 +418,7 @@ impl Llava {
         })
     }
 
-    /// Tokens an image of `(height, width)` gives the decoder.
+    /// Tokens an image of `(height, width)` gives the decoder (anyres).
     pub fn image_tokens(&self, size: (usize, usize)) -> Result<usize> {
         let g = self.config.vision.grid();
         Ok(g * g + self.feature_layout(size)?.tile_tokens())
@@ -359,19 +426,35 @@ impl Llava {
 
     /// The processor's outputs for one image and prompt (CPU only).
     pub fn process(&self, image: &DynamicImage, prompt: &str) -> Result<LlavaInput> {
-        let tiles = self.images.process(image)?;
-        let tokens = self.image_tokens(tiles.image_size)?;
-        let input_ids = self.prompter.ids(prompt, tokens)?;
+        let (tiles, input_ids) = match &self.images {
+            ImagePath::Anyres { processor, .. } => {
+                let tiles = processor.process(image)?;
+                let tokens = self.image_tokens(tiles.image_size)?;
+                let ids = self.prompter.ids(prompt, tokens)?;
+                (tiles, ids)
+            }
+            ImagePath::Pixtral { processor, .. } => {
+                let tiles = processor.process(image)?;
+                let placeholder = processor.placeholder(tiles.image_size);
+                let ids = self.prompter.ids_with(prompt, &placeholder)?;
+                (tiles, ids)
+            }
+        };
         Ok(LlavaInput { input_ids, tiles })
     }
 
-    fn check(&self, item: &LlavaInput) -> Result<FeatureLayout> {
+    fn check_ids(&self, item: &LlavaInput) -> Result<()> {
         let vocab = self.decoder.vocab_size();
-        if let Some(id) = item.input_ids.iter().find(|&&i| i as usize >= vocab) {
-            return Err(ModelError::InvalidInput(format!(
+        match item.input_ids.iter().find(|&&i| i as usize >= vocab) {
+            Some(id) => Err(ModelError::InvalidInput(format!(
                 "token id {id} outside the vocabulary of {vocab}"
-            )));
+            ))),
+            None => Ok(()),
         }
+    }
+
+    fn check_tiles(&self, item: &LlavaInput) -> Result<FeatureLayout> {
+        self.check_ids(item)?;
         let layout = self.feature_layout(item.tiles.image_size)?;
         let side = self.config.vision.image_size();
         let n = 1 + layout.tiles.0 * layout.tiles.1;
@@ -384,19 +467,9 @@ impl Llava {
         Ok(layout)
     }
 
-    /// The image features of each item (`[tokens, D]`), the vision tower
-    /// run once over every tile of the batch.
-    fn image_features(&self, batch: &[&LlavaInput]) -> Result<Vec<Tensor>> {
-        let layouts = batch
-            .iter()
-            .map(|i| self.check(i))
-            .collect::<Result<Vec<_>>>()?;
-        let pixels: Vec<&Tensor> = batch.iter().map(|i| &i.tiles.pixel_values).collect();
-        let pixels = Tensor::cat(&pixels, 0)?
-            .to_device(&self.device)?
-            .to_dtype(self.dtype)?;
-        let taps = Taps::new(self.config.feature_layers.iter().copied());
-        let states = self.vision.forward(&pixels, &taps)?;
+    /// `vision_feature_layer`'s states of the tapped `states`, concatenated
+    /// along the features (class token dropped under `default`), projected.
+    fn project(&self, states: &[Tensor], taps: &Taps) -> Result<Tensor> {
         let picked = self
             .config
             .feature_layers
@@ -413,19 +486,96 @@ impl Llava {
             let t = selected.dim(1)?;
             selected = selected.narrow(1, 1, t - 1)?;
         }
-        let features = self.projector.forward(&selected)?;
+        Ok(self.projector.forward(&selected)?)
+    }
+
+    /// The image features of each item (`[tokens, D]`).
+    fn image_features(&self, batch: &[&LlavaInput]) -> Result<Vec<Tensor>> {
+        let taps = Taps::new(self.config.feature_layers.iter().copied());
+        match &self.images {
+            ImagePath::Anyres { tower, newline, .. } => {
+                self.anyres_features(batch, tower, newline, &taps)
+            }
+            ImagePath::Pixtral { processor, tower } => {
+                self.pixtral_features(batch, processor, tower, &taps)
+            }
+        }
+    }
+
+    /// Anyres: the vision tower run once over every tile of the batch.
+    fn anyres_features(
+        &self,
+        batch: &[&LlavaInput],
+        tower: &VisionEncoder,
+        newline: &Tensor,
+        taps: &Taps,
+    ) -> Result<Vec<Tensor>> {
+        let layouts = batch
+            .iter()
+            .map(|i| self.check_tiles(i))
+            .collect::<Result<Vec<_>>>()?;
+        let pixels: Vec<&Tensor> = batch.iter().map(|i| &i.tiles.pixel_values).collect();
+        let pixels = Tensor::cat(&pixels, 0)?
+            .to_device(&self.device)?
+            .to_dtype(self.dtype)?;
+        let features = self.project(&tower.forward(&pixels, taps)?, taps)?;
         let mut out = Vec::with_capacity(batch.len());
         let mut at = 0;
         for layout in &layouts {
             let n = 1 + layout.tiles.0 * layout.tiles.1;
-            out.push(self.pack(&features.narrow(0, at, n)?, layout)?);
+            out.push(self.pack(&features.narrow(0, at, n)?, layout, newline)?);
             at += n;
         }
         Ok(out)
     }
 
+    /// Pixtral: the images of one size batched through the encoder, each
+    /// attending only to itself; one feature per patch, row-major.
+    fn pixtral_features(
+        &self,
+        batch: &[&LlavaInput],
+        processor: &PixtralProcessor,
+        tower: &super::pixtral::Tower,
+        taps: &Taps,
+    ) -> Result<Vec<Tensor>> {
+        let mut sizes = Vec::with_capacity(batch.len());
+        for item in batch {
+            self.check_ids(item)?;
+            let (h, w) = item.tiles.image_size;
+            let (rows, cols) = processor.grid((h, w));
+            if item.tiles.pixel_values.dims() != [1, 3, h, w] || rows * cols == 0 {
+                return Err(ModelError::InvalidInput(format!(
+                    "pixel values {:?} for one {h}x{w} image",
+                    item.tiles.pixel_values.dims()
+                )));
+            }
+            sizes.push((h, w));
+        }
+        let mut out: Vec<Option<Tensor>> = vec![None; batch.len()];
+        let mut groups: Vec<(usize, usize)> = sizes.clone();
+        groups.sort_unstable();
+        groups.dedup();
+        for size in groups {
+            let members: Vec<usize> = (0..batch.len()).filter(|&i| sizes[i] == size).collect();
+            let pixels: Vec<&Tensor> = members
+                .iter()
+                .map(|&i| &batch[i].tiles.pixel_values)
+                .collect();
+            let pixels = Tensor::cat(&pixels, 0)?
+                .to_device(&self.device)?
+                .to_dtype(self.dtype)?;
+            let features = self.project(&tower.forward(&pixels, taps)?, taps)?;
+            for (row, &i) in members.iter().enumerate() {
+                out[i] = Some(features.get(row)?);
+            }
+        }
+        out.into_iter()
+            .map(|f| f.ok_or_else(|| ModelError::InvalidInput("an image got no features".into())))
+            .collect()
+    }
+
     /// `pack_image_features` for one image: `features` `[1 + tiles, g*g, D]`.
-    fn pack(&self, features: &Tensor, layout: &FeatureLayout) -> Result<Tensor> {
+    fn pack(&self, features: &Tensor, layout: &FeatureLayout, newline: &Tensor) -> Result<Tensor> {
         let g = self.config.vision.grid();
         let (th, tw) = layout.tiles;
         let d = features.dim(2)?;
@@ -443,8 +593,7 @@ impl Llava {
             map
         };
         let (oh, ow) = layout.out;
-        let newline = self
-            .newline
+        let newline = newline
             .to_dtype(map.dtype())?
             .reshape((d, 1, 1))?
             .broadcast_as((d, oh, 1))?;

@@ -31,13 +31,15 @@ struct RawAnyres {
     do_convert_rgb: Option<bool>,
 }
 
-/// One image, tiled.
+/// One image as the processor gives it (`pixel_values`, `image_sizes`).
 #[derive(Debug, Clone)]
 pub struct Tiles {
-    /// `[1 + tiles, 3, s, s]` `f32`: the whole image, then the tiles in
-    /// row-major order.
+    /// `f32`. Anyres: `[1 + tiles, 3, s, s]`, the whole image, then the
+    /// tiles in row-major order. Pixtral: `[1, 3, H, W]`, the image at its
+    /// processed size.
     pub pixel_values: Tensor,
-    /// `(height, width)` of the image (`image_sizes`).
+    /// `(height, width)` (`image_sizes`): anyres, of the image given;
+    /// Pixtral, after its resize.
     pub image_size: (usize, usize),
 }
 
@@ -191,7 +193,7 @@ impl AnyresProcessor {
     }
 }
 
-fn bad(path: &Path, message: impl Into<String>) -> ModelError {
+pub(super) fn bad(path: &Path, message: impl Into<String>) -> ModelError {
     ModelError::Config {
         path: path.to_path_buf(),
         message: message.into(),
