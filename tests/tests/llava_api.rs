@@ -70,7 +70,10 @@ fn llava_models_serve_transformers_hidden_states() {
 
 #[test]
 fn pixtral_serves_transformers_hidden_states() {
-    serve_and_compare(&fixtures("make_pixtral.py", "pixtral_api"), &["pixtral-hub"]);
+    serve_and_compare(
+        &fixtures("make_pixtral.py", "pixtral_api"),
+        &["pixtral-hub"],
+    );
 }
 
 /// Each of `models` (folders of `dir`) served: its wide and tall cases, as
