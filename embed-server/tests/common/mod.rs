@@ -1,6 +1,6 @@
-//! What the chat-VLM parity tests share: the fixture a parity script makes
-//! (tiny checkpoints, PNGs and `refs/<case>.safetensors` listed in
-//! `refs/cases.json`), and the comparisons.
+//! What the chat-VLM parity tests share: running a parity script, the
+//! fixture it makes (tiny checkpoints, PNGs and `refs/<case>.safetensors`
+//! listed in `refs/cases.json`), and the comparisons.
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
@@ -37,21 +37,7 @@ pub struct Fixture {
 impl Fixture {
     /// Runs `tests/parity/SCRIPT` into `CARGO_TARGET_TMPDIR/NAME`.
     pub fn make(script: &str, name: &str) -> Self {
-        let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
-        let dir = Path::new(env!("CARGO_TARGET_TMPDIR")).join(name);
-        let _ = std::fs::remove_dir_all(&dir);
-        std::fs::create_dir_all(&dir).unwrap();
-        let python = root.join(".venv/bin/python");
-        let out = Command::new(&python)
-            .arg(root.join("tests/parity").join(script))
-            .arg(&dir)
-            .output()
-            .unwrap_or_else(|e| panic!("running {}: {e} (run scripts/setup.sh)", python.display()));
-        assert!(
-            out.status.success(),
-            "{script} failed:\n{}",
-            String::from_utf8_lossy(&out.stderr)
-        );
+        let dir = run_script(script, name);
         let cases =
             serde_json::from_str(&std::fs::read_to_string(dir.join("refs/cases.json")).unwrap())
                 .unwrap();
@@ -68,6 +54,27 @@ impl Fixture {
     pub fn image(&self, name: &str) -> image::DynamicImage {
         image::open(self.dir.join(format!("{name}.png"))).unwrap()
     }
+}
+
+/// Runs `tests/parity/SCRIPT OUT` with the .venv Python, `OUT` a fresh
+/// `CARGO_TARGET_TMPDIR/NAME`, which it returns.
+pub fn run_script(script: &str, name: &str) -> PathBuf {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let dir = Path::new(env!("CARGO_TARGET_TMPDIR")).join(name);
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let python = root.join(".venv/bin/python");
+    let out = Command::new(&python)
+        .arg(root.join("tests/parity").join(script))
+        .arg(&dir)
+        .output()
+        .unwrap_or_else(|e| panic!("running {}: {e} (run scripts/setup.sh)", python.display()));
+    assert!(
+        out.status.success(),
+        "{script} failed:\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    dir
 }
 
 /// `max |a - b| - rel * |b|`, which must stay below the absolute tolerance.
