@@ -236,3 +236,17 @@ fn mixed_image_sizes_in_a_batch_equal_one_by_one() {
         }
     }
 }
+
+#[test]
+fn parameter_counts_are_the_checkpoints_tensors() {
+    for kind in MODELS.into_iter().chain(["pixtral"]) {
+        let model = load(kind);
+        let path = fixture_of(kind).dir.join(kind).join("model.safetensors");
+        let stored: usize = candle_core::safetensors::load(&path, &Device::Cpu)
+            .unwrap()
+            .values()
+            .map(|t| t.elem_count())
+            .sum();
+        assert_eq!(model.config().parameter_count(), stored, "{kind}");
+    }
+}

@@ -43,6 +43,24 @@ pub struct DecoderConfig {
     pub tie_word_embeddings: bool,
 }
 
+impl DecoderConfig {
+    /// Parameters of a decoder of this shape: embeddings, layers, final
+    /// norm, and `lm_head` unless tied.
+    pub fn parameter_count(&self) -> usize {
+        let d = self.hidden_size;
+        let q = self.num_attention_heads * self.head_dim;
+        let kv = self.num_key_value_heads * self.head_dim;
+        let i = self.intermediate_size;
+        let bias = |on: bool, n: usize| if on { n } else { 0 };
+        let attention =
+            d * q + 2 * d * kv + q * d + bias(self.qkv_bias, q + 2 * kv) + bias(self.o_bias, d);
+        let mlp = 3 * d * i + bias(self.mlp_bias, 2 * i + d);
+        let embed = self.vocab_size * d;
+        let head = if self.tie_word_embeddings { 0 } else { embed };
+        embed + self.sliding_windows.len() * (2 * d + attention + mlp) + d + head
+    }
+}
+
 /// RMSNorm as transformers computes it: normalise in `f32`, cast back, then
 /// scale by the weight in the model's dtype.
 pub(crate) struct RmsNorm {

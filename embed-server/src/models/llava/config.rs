@@ -115,6 +115,61 @@ pub struct LlavaConfig {
     /// OneVision's `anyres_max_N`: the tile grid's features are scaled down
     /// to about `N` tiles' worth when larger.
     pub max_tiles: Option<usize>,
+    /// SigLIP's `vision_use_head`: the checkpoint holds the attention
+    /// pooling head (unused here: it pools `last_hidden_state` only).
+    pub vision_head: bool,
+}
+
+impl LlavaConfig {
+    /// Parameters of the checkpoint this config describes: vision tower
+    /// (every layer and norm it stores, used or not), projector,
+    /// `image_newline` (anyres) and the decoder.
+    pub fn parameter_count(&self) -> usize {
+        // A pre-norm CLIP/SigLIP encoder layer: two LayerNorms, attention
+        // and a two-layer MLP, all with biases.
+        let encoder_layer = |d: usize, i: usize| 4 * d + 4 * (d * d + d) + 2 * d * i + i + d;
+        let vision = match &self.vision {
+            VisionConfig::Clip(c) => {
+                let (d, g) = (c.hidden_size, c.image_size / c.patch_size);
+                d * c.num_channels * c.patch_size * c.patch_size
+                    + d
+                    + (g * g + 1) * d
+                    + 2 * d
+                    + c.num_hidden_layers * encoder_layer(d, c.intermediate_size)
+                    + 2 * d
+            }
+            VisionConfig::Siglip(c) => {
+                let (d, i, g) = (
+                    c.hidden_size,
+                    c.intermediate_size,
+                    c.image_size / c.patch_size,
+                );
+                let head = if self.vision_head {
+                    d + 3 * (d * d + d) + (d * d + d) + 2 * d + 2 * d * i + i + d
+                } else {
+                    0
+                };
+                d * c.num_channels * c.patch_size * c.patch_size
+                    + d
+                    + g * g * d
+                    + c.num_hidden_layers * encoder_layer(d, i)
+                    + 2 * d
+                    + head
+            }
+            VisionConfig::Pixtral(c) => {
+                let (d, i) = (c.hidden_size, c.intermediate_size);
+                d * c.num_channels * c.patch_size * c.patch_size
+                    + d
+                    + c.num_hidden_layers * (2 * d + 4 * d * d + 3 * d * i)
+            }
+        };
+        let d = self.text.decoder.hidden_size;
+        let dv = self.vision.hidden_size() * self.feature_layers.len();
+        let bias = if self.projector_bias { 2 * d } else { 0 };
+        let projector = dv * d + d * d + bias;
+        let newline = if self.pinpoints.is_empty() { 0 } else { d };
+        vision + projector + newline + self.text.decoder.parameter_count()
+    }
 }
 
 impl LlavaConfig {
@@ -131,6 +186,9 @@ impl LlavaConfig {
             .vision_config
             .clone()
             .ok_or("no vision_config: the vision tower is unknown")?;
+        let vision_value_head = vision_value
+            .get("vision_use_head")
+            .and_then(|v| v.as_bool());
         let parse = |what: &str| format!("vision_config ({what}): ");
         let vision = match vision_value.get("model_type").and_then(|t| t.as_str()) {
             Some("siglip_vision_model") => VisionConfig::Siglip(
@@ -263,7 +321,10 @@ impl LlavaConfig {
         } else {
             None
         };
+        let vision_head =
+            matches!(vision, VisionConfig::Siglip(_)) && vision_value_head.unwrap_or(true);
         Ok(Self {
+            vision_head,
             model_type: top.model_type,
             vision,
             text,
@@ -376,5 +437,24 @@ mod tests {
         let mut next = pixtral.clone();
         next["model_type"] = "llava_next".into();
         assert!(LlavaConfig::from_value(&next).is_err());
+    }
+
+    /// mistral-community/pixtral-12b's published config gives its model
+    /// card's 12.7B parameters (transformers counts 12,682,739,712).
+    #[test]
+    fn parameter_count_of_pixtral_12b() {
+        let config = serde_json::json!({
+            "model_type": "llava", "image_token_index": 10, "projector_hidden_act": "gelu",
+            "vision_feature_layer": -1, "vision_feature_select_strategy": "full",
+            "vision_config": {"model_type": "pixtral", "hidden_size": 1024, "intermediate_size": 4096,
+                "num_hidden_layers": 24, "num_attention_heads": 16, "image_size": 1024, "patch_size": 16,
+                "hidden_act": "silu", "rope_theta": 10000.0},
+            "text_config": {"model_type": "mistral", "hidden_size": 5120, "head_dim": 128,
+                "intermediate_size": 14336, "num_hidden_layers": 40, "num_attention_heads": 32,
+                "num_key_value_heads": 8, "vocab_size": 131072, "rope_theta": 1000000000.0,
+                "sliding_window": null, "max_position_embeddings": 1024000}
+        });
+        let c = LlavaConfig::from_value(&config).unwrap();
+        assert_eq!(c.parameter_count(), 12_682_739_712);
     }
 }

@@ -293,6 +293,12 @@ impl Llava {
             vb.clone(),
         )?;
         let eos = generation_eos(dir)?.unwrap_or_else(|| config.text.eos_token_ids.clone());
+        let parameters = config.parameter_count();
+        tracing::info!(
+            parameters,
+            gib = (parameters * dtype.size_in_bytes()) as f64 / (1u64 << 30) as f64,
+            "LLaVA weights"
+        );
         // One crop's size and tokens; for Pixtral the largest image's.
         let (side, crop) = match &images {
             ImagePath::Pixtral { processor, .. } => {
