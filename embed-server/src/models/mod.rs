@@ -25,6 +25,7 @@ pub mod molmo;
 pub mod otter;
 pub mod phi3;
 pub mod phi4_mm;
+pub mod pixtral;
 pub mod qwen2_vl;
 pub mod siglip;
 pub mod t5;
@@ -63,6 +64,7 @@ pub const SUPPORTED_MODEL_TYPES: &[&str] = &[
     "mt5",
     "phi4_multimodal",
     "phi4mm",
+    "llava",
 ];
 
 /// The families that take a LoRA adapter (merged at load).
@@ -486,7 +488,9 @@ pub fn load(
         "dinov2" => Box::new(dinov2::Dinov2::load(dir, &config, device, dtype)?),
         "molmo" => Box::new(molmo::Molmo::load(dir, device, dtype)?),
         "qwen2_vl" | "qwen2_5_vl" => Box::new(qwen2_vl::QwenVl::load(dir, adapter, device, dtype)?),
-        "llava_next" | "llava_onevision" => Box::new(llava::Llava::load(dir, device, dtype)?),
+        "llava_next" | "llava_onevision" | "llava" => {
+            Box::new(llava::Llava::load(dir, device, dtype)?)
+        }
         "t5" | "mt5" => Box::new(t5::T5::load(dir, &config, device, dtype)?),
         "umt5" => {
             return Err(ModelError::Config {
