@@ -6,7 +6,7 @@
 //! exactly what a user runs.
 
 use std::io::{BufRead, BufReader};
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::sync::mpsc;
 use std::time::Duration;
@@ -273,4 +273,78 @@ pub fn safetensors_f32(path: &std::path::Path, name: &str) -> Vec<f32> {
         .chunks_exact(4)
         .map(|c| f32::from_le_bytes(c.try_into().expect("4 bytes")))
         .collect()
+}
+
+/// Copies the files of folder `from` (not its subfolders) into `to`.
+pub fn copy_dir(from: &Path, to: &Path) {
+    std::fs::create_dir_all(to).unwrap();
+    for entry in std::fs::read_dir(from).unwrap() {
+        let entry = entry.unwrap();
+        if entry.file_type().unwrap().is_file() {
+            std::fs::copy(entry.path(), to.join(entry.file_name())).unwrap();
+        }
+    }
+}
+
+/// Puts `model` into the Hugging Face cache under `home` (HF_HOME) as hub
+/// repo `repo_id` at `commit` on branch main, in the layout huggingface_hub
+/// writes: refs/<branch> holds the commit, snapshots/<commit>/ the files.
+pub fn put_in_hub_cache(home: &Path, repo_id: &str, model: &Path, commit: &str) {
+    let repo = home
+        .join("hub")
+        .join(format!("models--{}", repo_id.replace('/', "--")));
+    copy_dir(model, &repo.join("snapshots").join(commit));
+    std::fs::create_dir_all(repo.join("refs")).unwrap();
+    std::fs::write(repo.join("refs/main"), commit).unwrap();
+}
+
+/// Runs `cmd`, panicking with its stderr when it fails; returns its stdout.
+pub fn run_ok(cmd: &mut Command) -> String {
+    let out = cmd.output().expect("start");
+    assert!(
+        out.status.success(),
+        "{cmd:?} failed:\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8_lossy(&out.stdout).into_owned()
+}
+
+/// A small `reach` dataset from `promptlam-env collect` (32 px frames).
+pub fn collect_dataset(
+    out: &Path,
+    episodes: u32,
+    labeled: u32,
+    steps: u32,
+    distractors: &str,
+    seed: u32,
+) {
+    let n = |v: u32| v.to_string();
+    run_ok(
+        Command::new(bin_path("promptlam-env"))
+            .args(["collect", "--task", "reach", "--img-size", "32"])
+            .args(["--episodes", &n(episodes), "--labeled", &n(labeled)])
+            .args(["--episode-steps", &n(steps), "--distractors", distractors])
+            .args(["--seed", &n(seed), "--out"])
+            .arg(out),
+    );
+}
+
+/// Every trajectory's stored vectors under `key` in a dataset file, by
+/// split/name: (name, shape, values), one vector per frame.
+pub fn stored_embeddings(path: &Path, key: &str) -> Vec<(String, Vec<usize>, Vec<f32>)> {
+    let file = hdf5::File::open(path).unwrap();
+    let mut out = Vec::new();
+    for split in ["unlabeled", "labeled"] {
+        let mut names = file.group(split).unwrap().member_names().unwrap();
+        names.sort();
+        for name in names {
+            let at = format!("{split}/{name}");
+            let ds = file.dataset(&format!("{at}/embeddings/{key}")).unwrap();
+            let frames = file.dataset(&format!("{at}/obs")).unwrap().shape()[0];
+            let shape = ds.shape();
+            assert_eq!(shape[0], frames, "{at}: one vector per frame");
+            out.push((at, shape, ds.read_raw().unwrap()));
+        }
+    }
+    out
 }

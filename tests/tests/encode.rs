@@ -9,17 +9,10 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::time::Duration;
 
-use promptlam_tests::{ChildGuard, Server, bin_path, tiny_models};
-
-fn run(cmd: &mut Command) -> String {
-    let out = cmd.output().expect("start");
-    assert!(
-        out.status.success(),
-        "{cmd:?} failed:\n{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    String::from_utf8_lossy(&out.stdout).into_owned()
-}
+use promptlam_tests::{
+    ChildGuard, Server, bin_path, collect_dataset as collect, run_ok as run,
+    stored_embeddings as embeddings, tiny_models,
+};
 
 fn json(text: &str) -> serde_json::Value {
     serde_json::from_str(text).unwrap_or_else(|e| panic!("{e}: {text}"))
@@ -48,36 +41,6 @@ fn encode_with(
 fn encode_cmd(data: &Path, server: &str, batch: usize, concurrency: usize) -> Command {
     let paper_best = ["--layer", "-2", "--source", "prompt", "--reduce", "mean"];
     encode_with(data, server, batch, concurrency, &paper_best)
-}
-
-/// A small dataset of `task` from `promptlam-env collect` (32 px frames).
-fn collect(out: &Path, episodes: u32, labeled: u32, steps: u32, distractors: &str, seed: u32) {
-    let n = |v: u32| v.to_string();
-    run(Command::new(bin_path("promptlam-env"))
-        .args(["collect", "--task", "reach", "--img-size", "32"])
-        .args(["--episodes", &n(episodes), "--labeled", &n(labeled)])
-        .args(["--episode-steps", &n(steps), "--distractors", distractors])
-        .args(["--seed", &n(seed), "--out"])
-        .arg(out));
-}
-
-/// Every trajectory's stored vectors under `key`, by split/name.
-fn embeddings(path: &Path, key: &str) -> Vec<(String, Vec<usize>, Vec<f32>)> {
-    let file = hdf5::File::open(path).unwrap();
-    let mut out = Vec::new();
-    for split in ["unlabeled", "labeled"] {
-        let mut names = file.group(split).unwrap().member_names().unwrap();
-        names.sort();
-        for name in names {
-            let at = format!("{split}/{name}");
-            let ds = file.dataset(&format!("{at}/embeddings/{key}")).unwrap();
-            let frames = file.dataset(&format!("{at}/obs")).unwrap().shape()[0];
-            let shape = ds.shape();
-            assert_eq!(shape[0], frames, "{at}: one vector per frame");
-            out.push((at, shape, ds.read_raw().unwrap()));
-        }
-    }
-    out
 }
 
 #[test]

@@ -1,9 +1,7 @@
 //! How the server is configured: the API key guard, and models resolved
 //! through a Hugging Face cache (HF_HOME, HF_HUB_OFFLINE, --revision).
 
-use std::path::Path;
-
-use promptlam_tests::{Server, bin_path, png_b64, tiny_models};
+use promptlam_tests::{Server, bin_path, png_b64, put_in_hub_cache, tiny_models};
 use serde_json::{Value, json};
 
 #[test]
@@ -54,14 +52,6 @@ fn api_key_guards_everything_but_health_and_metrics() {
     }
 }
 
-fn copy_dir(from: &Path, to: &Path) {
-    std::fs::create_dir_all(to).unwrap();
-    for entry in std::fs::read_dir(from).unwrap() {
-        let entry = entry.unwrap();
-        std::fs::copy(entry.path(), to.join(entry.file_name())).unwrap();
-    }
-}
-
 #[test]
 fn hub_ids_load_from_the_cache_offline_at_a_branch_or_a_commit() {
     let models = tiny_models();
@@ -70,10 +60,12 @@ fn hub_ids_load_from_the_cache_offline_at_a_branch_or_a_commit() {
     // The layout huggingface_hub writes: refs/<branch> holds the commit,
     // snapshots/<commit>/ holds the files.
     let commit = "0123456789abcdef0123456789abcdef01234567";
-    let repo = home.join("hub/models--promptlam--tiny-dinov2");
-    copy_dir(&models.join("dinov2"), &repo.join("snapshots").join(commit));
-    std::fs::create_dir_all(repo.join("refs")).unwrap();
-    std::fs::write(repo.join("refs/main"), commit).unwrap();
+    put_in_hub_cache(
+        &home,
+        "promptlam/tiny-dinov2",
+        &models.join("dinov2"),
+        commit,
+    );
     let env = [("HF_HOME", home.to_str().unwrap()), ("HF_HUB_OFFLINE", "1")];
 
     let client = reqwest::blocking::Client::new();
