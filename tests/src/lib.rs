@@ -48,6 +48,12 @@ pub fn qwen_vl_models() -> PathBuf {
     made_by_script("make_qwen_vl.py", "refs/cases.json")
 }
 
+/// The tiny LLaVA-NeXT and LLaVA-OneVision checkpoints and reference outputs
+/// made by `tests/parity/make_llava.py` (llava_next-mistral/, ..., refs/).
+pub fn llava_models() -> PathBuf {
+    made_by_script("make_llava.py", "refs/cases.json")
+}
+
 /// The output folder of `tests/parity/SCRIPT`, built once per version of the
 /// script and shared by the test binaries: made in a temporary folder, then
 /// renamed into place once `marker` exists in it.

@@ -5,34 +5,15 @@
 //! prompt positions and over a greedy answer's positions, and a batch of two
 //! image sizes equals the items one by one.
 
-use std::path::{Path, PathBuf};
-use std::process::Command;
+use std::path::Path;
 
 use base64::Engine;
 use promptlam_tests::json_vector as vector;
-use promptlam_tests::{Server, safetensors_f32, workspace_root};
+use promptlam_tests::{Server, llava_models, safetensors_f32};
 use serde_json::{Value, json};
 
 const ATOL: f64 = 1e-4;
 const RTOL: f64 = 1e-4;
-
-fn fixtures() -> PathBuf {
-    let dir = Path::new(env!("CARGO_TARGET_TMPDIR")).join("llava_api");
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    let python = workspace_root().join(".venv/bin/python");
-    let out = Command::new(&python)
-        .arg(workspace_root().join("tests/parity/make_llava.py"))
-        .arg(&dir)
-        .output()
-        .unwrap_or_else(|e| panic!("running {}: {e}", python.display()));
-    assert!(
-        out.status.success(),
-        "make_llava.py failed:\n{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    dir
-}
 
 /// Mean over the rows of `[T, width]` `name` in a reference file.
 fn mean_rows(path: &Path, name: &str, width: usize) -> Vec<f64> {
@@ -60,7 +41,7 @@ fn png_b64(path: &Path) -> String {
 
 #[test]
 fn llava_models_serve_transformers_hidden_states() {
-    let dir = fixtures();
+    let dir = llava_models();
     let cases: Value =
         serde_json::from_slice(&std::fs::read(dir.join("refs/cases.json")).unwrap()).unwrap();
     let max_new_tokens = cases["max_new_tokens"].as_u64().unwrap();
