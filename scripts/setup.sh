@@ -22,7 +22,13 @@ CUDA_RUNTIME="nvidia-cuda-runtime==13.0.96.*"
 CUDA_CUPTI="nvidia-cuda-cupti==13.0.85.*"
 MUJOCO_VERSION="3.17.0"
 METAWORLD_VERSION="3.1.1"
-APT_PACKAGES=(libegl1 libegl-mesa0 libgl1-mesa-dri libhdf5-dev pkg-config fonts-dejavu-core unzip curl)
+# The CUDA 13.0 compiler for `make build-cuda` (DESIGN §7): the component
+# versions of cuda-toolkit==13.0.2, the CUDA that torch 2.11.0 is built with.
+CUDA_TOOLKIT_WHEELS=(
+  "nvidia-cuda-nvcc==13.0.88.*" "nvidia-nvvm==13.0.88.*" "nvidia-cuda-crt==13.0.88.*"
+  "nvidia-cuda-runtime==13.0.96.*" "nvidia-cuda-cccl==13.0.85.*"
+)
+APT_PACKAGES=(libegl1 libegl-mesa0 libgl1-mesa-dri libhdf5-dev pkg-config fonts-dejavu-core unzip curl debootstrap)
 
 log() { printf '[setup] %s\n' "$*"; }
 
@@ -139,6 +145,53 @@ setup_family_refs() {
   stamp_write venv-families "$spec"
 }
 
+# The CUDA 13.0 toolkit candle's `cuda` feature compiles with, in one folder
+# (.deps/cuda: bin/nvcc, nvvm/, include/, lib/), on a machine with no GPU.
+# candle links cudarc dynamically, so the link needs libcuda, libnvrtc,
+# libcurand, libcublas(Lt) and libcudart: the CUDA 13 libraries of .venv's
+# torch, linked in by name, and a link stub for libcuda (which only an NVIDIA
+# driver provides) in lib/stubs, where cudarc's build script looks.
+make_libcuda_stub() {
+  local include="$1" out="$2"
+  mkdir -p "$out"
+  # Every driver entry point cuda.h declares, under the names its macros
+  # give them (cuCtxCreate -> cuCtxCreate_v2, as bindgen saw them for
+  # cudarc); each returns CUDA_ERROR_STUB_LIBRARY (34), as NVIDIA's stubs do.
+  gcc -E -P -I "$include" "$include/cuda.h" \
+    | grep -oE '\<cu[A-Z][A-Za-z0-9_]*[[:space:]]*\(' | tr -d ' (' | sort -u \
+    | awk '{ printf "int %s(void) { return 34; }\n", $1 }' >"$out/libcuda-stub.c"
+  gcc -shared -fPIC -Wl,-soname,libcuda.so.1 -o "$out/libcuda.so.1" "$out/libcuda-stub.c"
+  ln -s libcuda.so.1 "$out/libcuda.so"
+}
+
+setup_cuda() {
+  local spec
+  spec="${CUDA_TOOLKIT_WHEELS[*]} stub=$(declare -f make_libcuda_stub | sha256sum | cut -c1-16) venv=$(cat "$STAMPS/venv" 2>/dev/null)"
+  stamp_ok cuda "$spec" && return
+  log "installing the CUDA 13.0 compiler into .deps/cuda"
+  local tmp="$DEPS/cuda.tmp" site
+  rm -rf "$tmp"
+  pip_quiet "$PYTHON" -m pip install --no-deps --target "$tmp/wheels" "${CUDA_TOOLKIT_WHEELS[@]}"
+  mv "$tmp/wheels/nvidia/cu13" "$tmp/root"
+  rm -rf "$tmp/wheels"
+  # The wheels drop the executables' mode bits.
+  chmod +x "$tmp/root/bin"/* "$tmp/root/nvvm/bin"/*
+  ln -s libcudart.so.13 "$tmp/root/lib/libcudart.so"
+  # torch's CUDA libraries, by a link relative to the repository root (from
+  # .deps/cuda/lib), which holds wherever the checkout is.
+  site="$("$VENV/bin/python" -c 'import os, sys, sysconfig; print(os.path.relpath(sysconfig.get_paths()["purelib"], sys.prefix))')/nvidia/cu13/lib"
+  local lib
+  for lib in libcublas.so.13 libcublasLt.so.13 libcurand.so.10 libnvrtc.so.13; do
+    [[ -e "$VENV/$site/$lib" ]] || { echo "setup: $VENV/$site/$lib is missing (torch's CUDA libraries)" >&2; exit 1; }
+    ln -s "../../../.venv/$site/$lib" "$tmp/root/lib/${lib%%.so.*}.so"
+  done
+  make_libcuda_stub "$tmp/root/include" "$tmp/root/lib/stubs"
+  rm -rf "$DEPS/cuda"
+  mv "$tmp/root" "$DEPS/cuda"
+  rm -rf "$tmp"
+  stamp_write cuda "$spec"
+}
+
 main() {
   mkdir -p "$DEPS"
   setup_apt
@@ -148,6 +201,7 @@ main() {
   setup_venv
   setup_clients
   setup_family_refs
+  setup_cuda
   log "ready (.deps, .venv)"
 }
 

@@ -74,9 +74,15 @@ struct Args {
 fn device(name: &str) -> anyhow::Result<Device> {
     match name {
         "cpu" => Ok(Device::Cpu),
-        "cuda" if candle_core::utils::cuda_is_available() => Ok(Device::new_cuda(0)?),
+        // A CUDA build starts only where libcuda.so.1 (the driver's) loads;
+        // with the driver but no usable GPU, the driver says why here.
+        "cuda" if candle_core::utils::cuda_is_available() => Device::new_cuda(0).map_err(|e| {
+            anyhow::anyhow!(
+                "--device cuda: no usable NVIDIA GPU or driver on this machine ({e}); check `nvidia-smi`, or use --device cpu"
+            )
+        }),
         "cuda" => anyhow::bail!(
-            "--device cuda: this build has no CUDA backend; rebuild with `cargo build --release -p embed-server --features cuda` (needs nvcc)"
+            "--device cuda: this build has no CUDA backend; build one with `make build-cuda` (README: GPU builds)"
         ),
         other => anyhow::bail!("--device {other}: expected cpu or cuda"),
     }
@@ -87,6 +93,7 @@ fn start_service(
     args: &Args,
     metrics: Arc<Metrics>,
 ) -> anyhow::Result<Option<Arc<EmbeddingService>>> {
+    let device = device(&args.device)?;
     let Some(spec) = &args.model else {
         tracing::warn!("no --model given: serving health and info only");
         return Ok(None);
@@ -97,7 +104,6 @@ fn start_service(
         "bf16" => DType::BF16,
         other => anyhow::bail!("--dtype {other}: expected f32, f16 or bf16"),
     };
-    let device = device(&args.device)?;
     let source = embed_server::hub::resolve(spec, args.revision.as_deref())?;
     let adapter = source
         .adapter
