@@ -63,7 +63,7 @@ run_bundle() {
   local bundle="$1" device="$2"
   shift 2
   mkdir -p "$OUT_DIR"
-  LD_LIBRARY_PATH="$bundle/lib:$(torch_library_path)${LD_LIBRARY_PATH:+:$LD_LIBRARY_PATH}" \
+  LD_LIBRARY_PATH="$(torch_library_path)${LD_LIBRARY_PATH:+:$LD_LIBRARY_PATH}" \
     "${PYTHON:-python3}" "$ROOT/scripts/gpu_check.py" run --bundle "$bundle" --device "$device" \
     --out "$OUT_DIR" "$@"
 }

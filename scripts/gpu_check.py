@@ -2,7 +2,8 @@
 
 `scripts/gpu-check.sh` drives it (see README "GPU builds"). It runs from a
 bundle made on the development machine (`prepare`): the CUDA build of
-embed-server, the trainer, libmujoco, the tiny random-weight models of every
+embed-server, the trainer, the libraries they load that the GPU machine may
+lack (libmujoco, HDF5 and its dependencies), the tiny random-weight models of every
 served family (made by tests/parity/*.py and the Molmo fixtures), MetaWorld
 frames and the real Qwen2 tokenizer. libtorch and the CUDA libraries are the
 GPU machine's own PyTorch install's (LD_LIBRARY_PATH, set by the shell
@@ -82,6 +83,26 @@ def sh(cmd, **kw):
 # ---------------------------------------------------------------- prepare
 
 
+# Libraries the GPU machine has already: glibc and the C++ runtime, and what
+# its torch install brings (libtorch, the CUDA libraries) or its driver.
+PRESENT_THERE = (
+    "linux-vdso", "ld-linux", "libc.so", "libm.so", "libdl.so", "libpthread.so", "librt.so",
+    "libresolv.so", "libutil.so", "libgcc_s.so", "libstdc++.so", "libtorch", "libc10",
+    "libgomp", "libcudart", "libcupti", "libcublas", "libcurand", "libnvrtc", "libcuda.so",
+)
+
+
+def travelling_libs(binary):
+    """(soname, path) of the shared libraries `binary` loads here that the GPU
+    machine may lack: libmujoco, and HDF5 with its dependencies."""
+    out = subprocess.run(["ldd", binary], capture_output=True, text=True, check=True).stdout
+    for line in out.splitlines():
+        parts = line.split()
+        if len(parts) >= 3 and parts[1] == "=>" and parts[2].startswith("/"):
+            if not parts[0].startswith(PRESENT_THERE):
+                yield parts[0], parts[2]
+
+
 def reused_outputs():
     """Outputs of the parity scripts made already (by the test suite), as
     PROMPTLAM_PARITY_OUTPUTS=SCRIPT=DIR,...: {SCRIPT: DIR}."""
@@ -98,11 +119,9 @@ def prepare(args):
     (bundle / "lib").mkdir()
     for binary in (args.embed_server, args.trainer):
         shutil.copy2(binary, bundle / "bin" / Path(binary).name)
-    # libmujoco is the one project library the trainer needs that torch does not bring.
-    for line in subprocess.run(["ldd", args.trainer], capture_output=True, text=True, check=True).stdout.splitlines():
-        parts = line.split()
-        if len(parts) >= 3 and parts[0].startswith("libmujoco"):
-            shutil.copy2(os.path.realpath(parts[2]), bundle / "lib" / parts[0])
+    for binary in (args.embed_server, args.trainer):
+        for name, path in travelling_libs(binary):
+            shutil.copy2(os.path.realpath(path), bundle / "lib" / name)
     models = bundle / "models"
     models.mkdir()
     with tempfile.TemporaryDirectory(prefix="gpu-check-models-") as tmp:
@@ -355,9 +374,20 @@ class Context:
         self.quick = args.quick
         self.molmo_stand_in = args.molmo_stand_in
         self.scratch = Path(tempfile.mkdtemp(prefix="gpu-check-"))
+        # Each binary behind a wrapper that puts the bundle's libraries first,
+        # for it alone: Python's processes keep the machine's own.
+        (self.scratch / "bin").mkdir()
+        for name in ("trainer", "embed-server"):
+            wrapper = self.scratch / "bin" / name
+            wrapper.write_text(
+                "#!/bin/sh\n"
+                f'LD_LIBRARY_PATH="{self.bundle}/lib${{LD_LIBRARY_PATH:+:$LD_LIBRARY_PATH}}" '
+                f'exec "{self.bundle}/bin/{name}" "$@"\n'
+            )
+            wrapper.chmod(0o755)
 
     def bin(self, name):
-        return self.bundle / "bin" / name
+        return self.scratch / "bin" / name
 
 
 STEPS = (("doctor", step_doctor), ("lam_step", step_lam), ("parity", step_parity), ("molmo_7b", step_molmo))
