@@ -6,35 +6,15 @@
 //! prompt positions and over a greedy answer's positions, and a batch of two
 //! image sizes equals the items one by one.
 
-use std::path::{Path, PathBuf};
-use std::process::Command;
+use std::path::Path;
 
 use base64::Engine;
 use promptlam_tests::json_vector as vector;
-use promptlam_tests::{Server, safetensors_f32, workspace_root};
+use promptlam_tests::{Server, llava_models, pixtral_models, safetensors_f32};
 use serde_json::{Value, json};
 
 const ATOL: f64 = 1e-4;
 const RTOL: f64 = 1e-4;
-
-/// Runs `tests/parity/SCRIPT` into `CARGO_TARGET_TMPDIR/NAME`.
-fn fixtures(script: &str, name: &str) -> PathBuf {
-    let dir = Path::new(env!("CARGO_TARGET_TMPDIR")).join(name);
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    let python = workspace_root().join(".venv/bin/python");
-    let out = Command::new(&python)
-        .arg(workspace_root().join("tests/parity").join(script))
-        .arg(&dir)
-        .output()
-        .unwrap_or_else(|e| panic!("running {}: {e}", python.display()));
-    assert!(
-        out.status.success(),
-        "{script} failed:\n{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    dir
-}
 
 /// Mean over the rows of `[T, width]` `name` in a reference file.
 fn mean_rows(path: &Path, name: &str, width: usize) -> Vec<f64> {
@@ -63,7 +43,7 @@ fn png_b64(path: &Path) -> String {
 #[test]
 fn llava_models_serve_transformers_hidden_states() {
     serve_and_compare(
-        &fixtures("make_llava.py", "llava_api"),
+        &llava_models(),
         &["llava_next-mistral", "llava_onevision"],
     );
 }
@@ -71,7 +51,7 @@ fn llava_models_serve_transformers_hidden_states() {
 #[test]
 fn pixtral_serves_transformers_hidden_states() {
     serve_and_compare(
-        &fixtures("make_pixtral.py", "pixtral_api"),
+        &pixtral_models(),
         &["pixtral-hub"],
     );
 }
