@@ -42,18 +42,12 @@ fn png_b64(path: &Path) -> String {
 
 #[test]
 fn llava_models_serve_transformers_hidden_states() {
-    serve_and_compare(
-        &llava_models(),
-        &["llava_next-mistral", "llava_onevision"],
-    );
+    serve_and_compare(&llava_models(), &["llava_next-mistral", "llava_onevision"]);
 }
 
 #[test]
 fn pixtral_serves_transformers_hidden_states() {
-    serve_and_compare(
-        &pixtral_models(),
-        &["pixtral-hub"],
-    );
+    serve_and_compare(&pixtral_models(), &["pixtral-hub"]);
 }
 
 /// Each of `models` (folders of `dir`) served: its wide and tall cases, as

@@ -807,6 +807,7 @@ mod tests {
             promptable: false,
             can_generate: false,
             otter: otter.map(|projection_dim| client::OtterFeatures { projection_dim }),
+            text: None,
         }
     }
 

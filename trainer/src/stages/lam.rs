@@ -22,7 +22,8 @@ use crate::TrainerError;
 use crate::config::{Config, FdmTarget, LamArchitecture};
 use crate::data::{Batch, Trajectories, frames_to_tensor};
 use crate::nets::{
-    ActionProbe, FrameSize, Idm, LatentFdm, PixelFdm, TokenFdm, TokenIdm, TokenInputs, VitFdm, VitIdm,
+    ActionProbe, FrameSize, Idm, LatentFdm, PixelFdm, TokenFdm, TokenIdm, TokenInputs, VitFdm,
+    VitIdm,
 };
 use crate::optim::AdamW;
 
