@@ -22,7 +22,7 @@ spec:
       restartPolicy: Never
       containers:
         - name: trainer
-          image: promptlam-trainer:latest
+          image: promptlam/trainer:latest  # `make docker` builds it; push it to your registry and name that here
           env:
             - name: CHUNK
               value: "1"
