@@ -53,7 +53,35 @@ pub(crate) struct BodySpec {
 }
 
 impl BodySpec {
-    pub(crate) fn check(&self, net: &'static str, prefix: &str) -> Result<(), NetError> {
+    /// The IDM's transformer, from the `idm_*` keys, checked.
+    pub(crate) fn idm(net: &'static str, cfg: &Lam) -> Result<Self, NetError> {
+        let spec = BodySpec {
+            dim: cfg.idm_hidden_dim,
+            layers: cfg.idm_num_layers,
+            heads: cfg.idm_num_heads,
+            pre_norm: cfg.pre_norm,
+            normalize_qk: cfg.normalize_qk,
+            cross_attn: false,
+        };
+        spec.check(net, "idm")?;
+        Ok(spec)
+    }
+
+    /// The FDM's transformer, from the `fdm_*` keys, checked.
+    pub(crate) fn fdm(net: &'static str, cfg: &Lam) -> Result<Self, NetError> {
+        let spec = BodySpec {
+            dim: cfg.fdm_hidden_dim,
+            layers: cfg.fdm_num_layers,
+            heads: cfg.fdm_num_heads,
+            pre_norm: cfg.pre_norm,
+            normalize_qk: cfg.normalize_qk,
+            cross_attn: cfg.fdm_use_cross_attn,
+        };
+        spec.check(net, "fdm")?;
+        Ok(spec)
+    }
+
+    fn check(&self, net: &'static str, prefix: &str) -> Result<(), NetError> {
         check_min(net, &format!("{prefix}_hidden_dim"), self.dim, 1)?;
         check_min(net, &format!("{prefix}_num_layers"), self.layers, 1)?;
         check_min(net, &format!("{prefix}_num_heads"), self.heads, 1)?;
@@ -306,15 +334,7 @@ impl VitIdm {
         let (cfg, frame_stack) = (&c.lam, c.general.frame_stack as i64);
         let (gh, gw) = check_common(NET, cfg, frame)?;
         check_min(NET, "frame_stack", frame_stack, 1)?;
-        let spec = BodySpec {
-            dim: cfg.idm_hidden_dim,
-            layers: cfg.idm_num_layers,
-            heads: cfg.idm_num_heads,
-            pre_norm: cfg.pre_norm,
-            normalize_qk: cfg.normalize_qk,
-            cross_attn: false,
-        };
-        spec.check(NET, "idm")?;
+        let spec = BodySpec::idm(NET, cfg)?;
         let d = spec.dim;
         let channels = RGB * (frame_stack + 1);
         Ok(VitIdm {
@@ -378,15 +398,7 @@ impl VitFdm {
         let cfg = &c.lam;
         let grid = check_common(NET, cfg, frame)?;
         check_min(NET, "input_frames", input_frames, 1)?;
-        let spec = BodySpec {
-            dim: cfg.fdm_hidden_dim,
-            layers: cfg.fdm_num_layers,
-            heads: cfg.fdm_num_heads,
-            pre_norm: cfg.pre_norm,
-            normalize_qk: cfg.normalize_qk,
-            cross_attn: cfg.fdm_use_cross_attn,
-        };
-        spec.check(NET, "fdm")?;
+        let spec = BodySpec::fdm(NET, cfg)?;
         let (d, patch) = (spec.dim, cfg.patch_size);
         let input = frame.stacked(input_frames);
         let action_tokens = if cfg.fdm_use_cross_attn {

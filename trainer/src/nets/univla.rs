@@ -100,15 +100,7 @@ impl TokenIdm {
         let (cfg, frame_stack) = (&c.lam, c.general.frame_stack as i64);
         check_inputs(NET, cfg, inputs)?;
         check_min(NET, "frame_stack", frame_stack, 1)?;
-        let spec = BodySpec {
-            dim: cfg.idm_hidden_dim,
-            layers: cfg.idm_num_layers,
-            heads: cfg.idm_num_heads,
-            pre_norm: cfg.pre_norm,
-            normalize_qk: cfg.normalize_qk,
-            cross_attn: false,
-        };
-        spec.check(NET, "idm")?;
+        let spec = BodySpec::idm(NET, cfg)?;
         let (d, frames) = (spec.dim, frame_stack + 1);
         Ok(TokenIdm {
             input: init::linear(p / "input", inputs.feature_dim, d),
@@ -174,15 +166,8 @@ impl TokenFdm {
         let cfg = &c.lam;
         check_inputs(NET, cfg, inputs)?;
         check_min(NET, "latents", latents as i64, 1)?;
-        let spec = BodySpec {
-            dim: cfg.fdm_hidden_dim,
-            layers: cfg.fdm_num_layers,
-            heads: cfg.fdm_num_heads,
-            pre_norm: cfg.pre_norm,
-            normalize_qk: cfg.normalize_qk,
-            cross_attn: false,
-        };
-        spec.check(NET, "fdm")?;
+        // `check_inputs` refused cross-attention: one token sequence here.
+        let spec = BodySpec::fdm(NET, cfg)?;
         let d = spec.dim;
         Ok(TokenFdm {
             input: init::linear(p / "input", inputs.feature_dim, d),
