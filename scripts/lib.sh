@@ -1,16 +1,22 @@
 # Shared by the scripts that serve embeddings (demo.sh, science_check.sh):
 # source it after setting ROOT and BIN, and defining log().
 
-# tiny_models DIR: the tiny random-weight test models of
-# tests/parity/make_tiny_models.py (dinov2/, clip/, ...) in DIR, made once.
-tiny_models() {
-  local dir="$1"
-  if [[ ! -f "$dir/dinov2/config.json" ]]; then
+# made_by SCRIPT DIR MARKER: the output of tests/parity/SCRIPT in DIR, made
+# once (DIR/MARKER tells it is whole).
+made_by() {
+  local script="$1" dir="$2" marker="$3"
+  if [[ ! -f "$dir/$marker" ]]; then
     log "    making tiny random-weight models in $dir"
     rm -rf "$dir.tmp"
-    "$ROOT/.venv/bin/python" "$ROOT/tests/parity/make_tiny_models.py" "$dir.tmp" >/dev/null
+    "$ROOT/.venv/bin/python" "$ROOT/tests/parity/$script" "$dir.tmp" >/dev/null
     rm -rf "$dir" && mv "$dir.tmp" "$dir"
   fi
+}
+
+# tiny_models DIR: the tiny random-weight test models of
+# tests/parity/make_tiny_models.py (dinov2/, clip/, ...) in DIR.
+tiny_models() {
+  made_by make_tiny_models.py "$1" dinov2/config.json
 }
 
 # start_server MODEL LOG: starts embed-server on a free port in the

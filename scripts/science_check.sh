@@ -7,8 +7,8 @@
 #            should close most of that gap. Results in docs/science/.
 #   success  (`make science-success`): success rates. LAPO with and without
 #            distractors, LAPO-Twin, and the baselines UniVLA and LAPO+VLM
-#            (on tiny RANDOM-WEIGHT models: DINOv2 features, a CLIP text
-#            tower for the instruction; labelled as such) through the whole
+#            (on tiny RANDOM-WEIGHT models: DINOv2 features, a T5 encoder
+#            for the instruction; labelled as such) through the whole
 #            pipeline (LAM, latent BC, decoder, evaluation) over SEEDS; IQM
 #            success with 95% stratified-bootstrap CIs, tables and plots in
 #            docs/science/success/. Sized for about two hours on 2 cores.
@@ -97,7 +97,7 @@ success_check() {
 
   # The baselines' inputs, from tiny random-weight models: per-frame DINOv2
   # features (UniVLA's inputs and target; LAPO+VLM's target) and the task
-  # instruction through CLIP's text tower (standing in for T5).
+  # instruction through a tiny random T5 encoder, as UniVLA embeds it.
   local features="" instruction=""
   if [[ "$BASELINES" == 1 ]]; then
     tiny_models "$OUT/models"
@@ -106,12 +106,11 @@ success_check() {
     start_server "$OUT/models/dinov2" "$OUT/embed-server-dinov2.log"
     features=$("$BIN/trainer" encode --dataset "$noisy" --server "$server_url" --layer -1 --reduce mean | json_field key)
     stop_server
-    log "encoding the task instruction with the tiny random CLIP text tower"
-    start_server "$OUT/models/clip" "$OUT/embed-server-clip.log"
-    # The tiny CLIP takes 16 tokens: the task's object stands in for the
-    # whole instruction.
+    log "encoding the task instruction with the tiny random T5 encoder"
+    made_by make_t5.py "$OUT/models-t5" t5_gated/config.json
+    start_server "$OUT/models-t5/t5_gated" "$OUT/embed-server-t5.log"
     instruction=$("$BIN/trainer" encode --instruction --dataset "$noisy" --server "$server_url" \
-      --prompt "${INSTRUCTION:-[task-obj]}" --layer -1 --reduce mean | json_field key)
+      --prompt "${INSTRUCTION:-[task]}" --layer -1 --reduce mean | json_field key)
     stop_server
     trap - EXIT
     [[ -n "$features" && -n "$instruction" ]] || { log "encoding gave no keys"; exit 1; }
@@ -162,8 +161,8 @@ success_check() {
     echo
     if [[ "$BASELINES" == 1 ]]; then
       echo "**UniVLA and LAPO+VLM ran on tiny RANDOM-WEIGHT models** (DINOv2 features"
-      echo "\`$features\`, instruction \`$instruction\` through a CLIP text tower standing in"
-      echo "for T5): their rows show that the methods run end to end, not how they perform."
+      echo "\`$features\`, instruction \`$instruction\` through a tiny T5 encoder): their"
+      echo "rows show that the methods run end to end, not how they perform."
       echo
     fi
     echo "Success rate per method (IQM and mean over seeds with 95% stratified-bootstrap"

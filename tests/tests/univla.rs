@@ -1,19 +1,19 @@
 //! The UniVLA baseline end to end with the real binaries: per-frame
 //! features from embed-server on the tiny random DINOv2 (`trainer
-//! encode`), the task instruction through the tiny random CLIP's text
-//! tower (`trainer encode --instruction`, standing in for T5 until a T5
-//! family is served: `INSTRUCTION_MODEL` names the folder), then `trainer
+//! encode`), the task instruction through a tiny random T5 encoder served
+//! by embed-server, as UniVLA embeds it (`trainer encode --instruction`),
+//! then `trainer
 //! pipeline --preset univla` through every stage to success rates and its
 //! report, and `trainer sweep` with UniVLA beside LAPO.
 
 use std::path::Path;
 use std::process::Command;
 
-use promptlam_tests::{Server, bin_path, tiny_models};
+use promptlam_tests::{Server, bin_path, t5_models, tiny_models};
 
-/// The tiny text encoder the instruction goes through, under
-/// `tiny_models()`.
-const INSTRUCTION_MODEL: &str = "clip";
+/// The tiny T5 the instruction goes through, under `t5_models()`: a whole
+/// `T5ForConditionalGeneration`, as the released T5 checkpoints are.
+const INSTRUCTION_MODEL: &str = "t5_gated";
 
 fn run(cmd: &mut Command) -> String {
     let out = cmd.output().expect("start");
@@ -83,23 +83,20 @@ fn univla_runs_through_pipeline_and_sweep() {
         .args(["--server", &image.base_url, "--layer", "-1"])));
     let features = features["key"].as_str().unwrap().to_string();
 
-    let text_model = tiny_models().join(INSTRUCTION_MODEL);
+    let text_model = t5_models().join(INSTRUCTION_MODEL);
     let text = Server::start(&["--model", text_model.to_str().unwrap()]);
     let encode_instruction = || {
         json(&run(Command::new(bin_path("trainer"))
             .args(["encode", "--instruction", "--dataset"])
             .arg(&data)
-            .args(["--server", &text.base_url, "--layer", "-1"])
-            // The tiny CLIP takes 16 tokens: the task's object, not the
-            // whole instruction ("reach the goal position").
-            .args(["--prompt", "[task-obj]"])))
+            .args(["--server", &text.base_url, "--layer", "-1"])))
     };
     let instruction = encode_instruction();
-    assert_eq!(instruction["text"], "goal position");
+    assert_eq!(instruction["text"], "reach the goal position");
     assert_eq!(instruction["encoded"], true);
     let key = instruction["key"].as_str().unwrap().to_string();
     assert!(
-        key.contains("__custom-goal-position__layer-1-prompt-mean-text__"),
+        key.contains("__instruction__layer-1-prompt-mean-text__"),
         "{key}"
     );
     let again = encode_instruction();
