@@ -1,9 +1,11 @@
 //! A blocking client for embed-server's `GET /info` and `POST /v1/embed`:
 //! several replicas (least-loaded first), and bounded retries with
-//! exponential backoff for what a restart or a full queue causes.
+//! exponential backoff for what a restart or a full queue causes. A replica
+//! that just failed sits out its backoff while the others take its work, so
+//! a killed replica costs one failed try, not a backoff per request.
 
-use std::sync::atomic::{AtomicUsize, Ordering};
-use std::time::Duration;
+use std::sync::atomic::{AtomicU32, AtomicU64, AtomicUsize, Ordering};
+use std::time::{Duration, Instant};
 
 use base64::Engine;
 use serde::Deserialize;
@@ -64,8 +66,14 @@ impl RetryPolicy {
         if let Some(after) = retry_after {
             return Some(after.min(MAX_RETRY_AFTER));
         }
+        Some(self.backoff(failures))
+    }
+
+    /// The backoff after `failures` in a row: `base_delay` doubled per
+    /// further failure, at most `max_delay`.
+    fn backoff(&self, failures: u32) -> Duration {
         let doubling = 2u32.saturating_pow(failures.saturating_sub(1));
-        Some(self.base_delay.saturating_mul(doubling).min(self.max_delay))
+        self.base_delay.saturating_mul(doubling).min(self.max_delay)
     }
 }
 
@@ -107,6 +115,12 @@ pub fn classify(status: u16, retry_after: Option<&str>, body: &str) -> Failure {
 struct Replica {
     url: String,
     in_flight: AtomicUsize,
+    /// Until when (milliseconds since the client was made) its last failure
+    /// keeps it out of the rotation; 0 when it is healthy.
+    sick_until_ms: AtomicU64,
+    /// Its failures since its last success: the longer it stays down, the
+    /// longer it sits out.
+    failures: AtomicU32,
 }
 
 /// The model a server has loaded, as `GET /info` describes it.
@@ -186,6 +200,8 @@ pub struct Client {
     /// Rotates the start of the least-loaded search, so ties go round robin.
     turn: AtomicUsize,
     policy: RetryPolicy,
+    /// The clock of the replicas' `sick_until_ms`.
+    started: Instant,
     /// The fewest items any replica takes in one request, once
     /// [`Client::model`] has read their `/info` (`usize::MAX` until then).
     max_items: AtomicUsize,
@@ -216,21 +232,38 @@ impl Client {
                 .map(|u| Replica {
                     url: u.trim_end_matches('/').to_string(),
                     in_flight: AtomicUsize::new(0),
+                    sick_until_ms: AtomicU64::new(0),
+                    failures: AtomicU32::new(0),
                 })
                 .collect(),
             turn: AtomicUsize::new(0),
             policy,
+            started: Instant::now(),
             max_items: AtomicUsize::new(usize::MAX),
         })
     }
 
-    /// The replica with the fewest of our requests in flight.
+    fn now_ms(&self) -> u64 {
+        self.started.elapsed().as_millis() as u64
+    }
+
+    fn is_sick(&self, replica: &Replica) -> bool {
+        replica.sick_until_ms.load(Ordering::SeqCst) > self.now_ms()
+    }
+
+    /// Whether some replica is out of its backoff.
+    fn any_healthy(&self) -> bool {
+        self.replicas.iter().any(|r| !self.is_sick(r))
+    }
+
+    /// The healthy replica with the fewest of our requests in flight (a
+    /// sick one only when all are).
     fn lease(&self) -> Lease<'_> {
         let start = self.turn.fetch_add(1, Ordering::Relaxed);
         let n = self.replicas.len();
         let replica = (0..n)
             .map(|i| &self.replicas[(start + i) % n])
-            .min_by_key(|r| r.in_flight.load(Ordering::SeqCst))
+            .min_by_key(|r| (self.is_sick(r), r.in_flight.load(Ordering::SeqCst)))
             .unwrap_or(&self.replicas[0]);
         replica.in_flight.fetch_add(1, Ordering::SeqCst);
         Lease(replica)
@@ -246,11 +279,16 @@ impl Client {
         let mut failures = 0;
         loop {
             let lease = self.lease();
-            let url = lease.0.url.clone();
+            let replica = lease.0;
+            let url = replica.url.clone();
             let result = attempt(&url);
             drop(lease);
             match result {
-                Ok(value) => return Ok(value),
+                Ok(value) => {
+                    replica.failures.store(0, Ordering::SeqCst);
+                    replica.sick_until_ms.store(0, Ordering::SeqCst);
+                    return Ok(value);
+                }
                 Err(Failure::Fatal(message)) => return Err(ClientError::Rejected { url, message }),
                 Err(Failure::Retry {
                     reason,
@@ -265,7 +303,15 @@ impl Client {
                         });
                     };
                     tracing::warn!(%url, what, failures, ?wait, %reason, "retrying");
-                    std::thread::sleep(wait);
+                    let down = replica.failures.fetch_add(1, Ordering::SeqCst) + 1;
+                    let sits_out = wait.max(self.policy.backoff(down));
+                    let until = self.now_ms() + sits_out.as_millis() as u64;
+                    replica.sick_until_ms.fetch_max(until, Ordering::SeqCst);
+                    // Another replica can take the request now; with none,
+                    // wait out the backoff.
+                    if !self.any_healthy() {
+                        std::thread::sleep(wait);
+                    }
                 }
             }
         }
@@ -526,5 +572,56 @@ mod tests {
         // `a` or `b` is busy: the next lease goes to the other.
         let third = client.lease();
         assert_ne!(third.0.url, first.0.url);
+    }
+
+    #[test]
+    fn a_failed_replica_sits_out_while_another_takes_the_work() {
+        let policy = RetryPolicy {
+            max_attempts: 4,
+            ..RetryPolicy::default()
+        };
+        let client = Client::new(&["http://dead".into(), "http://live".into()], policy).unwrap();
+        let tries = std::sync::Mutex::new(Vec::new());
+        let started = Instant::now();
+        for _ in 0..4 {
+            let got = client.with_retries("embed", |url| {
+                tries.lock().unwrap().push(url.to_string());
+                if url.ends_with("dead") {
+                    Err(Failure::Retry {
+                        reason: "connection refused".into(),
+                        retry_after: None,
+                    })
+                } else {
+                    Ok(url.to_string())
+                }
+            });
+            assert_eq!(got.unwrap(), "http://live");
+        }
+        // The dead replica was tried once, then left alone during its
+        // backoff; nobody slept through it.
+        let tries = tries.into_inner().unwrap();
+        assert_eq!(
+            tries.iter().filter(|u| u.ends_with("dead")).count(),
+            1,
+            "{tries:?}"
+        );
+        assert_eq!(tries.len(), 5, "{tries:?}");
+        assert!(
+            started.elapsed() < policy.delay(1, None).unwrap(),
+            "{:?}",
+            started.elapsed()
+        );
+        // With every replica sick, the client still tries (and waits).
+        let alone = Client::new(&["http://dead".into()], policy).unwrap();
+        let mut n = 0;
+        let err = alone.with_retries("embed", |_| -> Result<(), Failure> {
+            n += 1;
+            Err(Failure::Retry {
+                reason: "connection refused".into(),
+                retry_after: Some(Duration::from_millis(1)),
+            })
+        });
+        assert!(err.is_err());
+        assert_eq!(n, 4);
     }
 }
