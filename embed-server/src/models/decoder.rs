@@ -589,6 +589,11 @@ impl Decoder {
         self.layers.len()
     }
 
+    /// Width of the hidden states.
+    pub fn hidden_size(&self) -> usize {
+        self.embed_tokens.dims()[1]
+    }
+
     pub fn vocab_size(&self) -> usize {
         self.embed_tokens.dims()[0]
     }

@@ -51,8 +51,9 @@ pub use processor::{AnyresProcessor, Tiles, select_best_resolution};
 
 use super::causal_lm::generation_eos;
 use super::chat::ImagePrompter;
-use super::decoder::{Decoder, KvCache, RopeAngles, SeqIndex};
-use super::greedy::{self, GreedyDecoder};
+use super::chat_vlm::{ChatVlm, Greedy};
+use super::decoder::{Decoder, RopeAngles};
+use super::greedy;
 use super::towers::VisionTower;
 use super::weights::LazySafetensors;
 use super::{
@@ -377,7 +378,17 @@ impl Llava {
     }
 
     pub fn num_hidden_states(&self) -> usize {
-        self.decoder.num_layers() + 1
+        ChatVlm::num_hidden_states(self)
+    }
+
+    /// The tapped decoder hidden states of a batch (see
+    /// [`ChatVlm::tapped_hidden_states`]).
+    pub fn tapped_hidden_states(
+        &self,
+        batch: &[&LlavaInput],
+        taps: &Taps,
+    ) -> Result<BatchHiddenStates> {
+        ChatVlm::tapped_hidden_states(self, batch, taps)
     }
 
     /// Where the tile features of an image of `(height, width)` go, as
@@ -667,28 +678,13 @@ impl Llava {
         Ok((x, rope, lengths))
     }
 
-    /// The tapped decoder hidden states of a batch of any image sizes and
-    /// lengths, right-padded; row `b` equals the item run alone on its real
-    /// positions (`mask`).
-    pub fn tapped_hidden_states(
-        &self,
-        batch: &[&LlavaInput],
-        taps: &Taps,
-    ) -> Result<BatchHiddenStates> {
-        taps.check(self.num_hidden_states())?;
-        let (x, rope, lengths) = self.embed_batch(batch)?;
-        let index = SeqIndex::prompt(&lengths, x.dim(1)?);
-        let (layers, _) = self.decoder.forward(x, &rope, &index, None, taps)?;
-        BatchHiddenStates::right_padded(taps.clone(), layers, &lengths)
-    }
-
     /// Greedy answers with every tapped state (see [`greedy::generate`]).
     pub fn generate_batch(
         &self,
         batch: &[Answer<'_, LlavaInput>],
         taps: &Taps,
     ) -> Result<Vec<Result<greedy::Generated>>> {
-        greedy::generate(self, batch, taps)
+        greedy::generate(&Greedy(self), batch, taps)
     }
 }
 
@@ -726,9 +722,12 @@ fn bilinear(x: &Tensor, (oh, ow): (usize, usize)) -> candle_core::Result<Tensor>
     y.transpose(1, 2)?.contiguous()
 }
 
-impl GreedyDecoder for Llava {
+impl ChatVlm for Llava {
     type Input = LlavaInput;
-    type Cache = KvCache;
+
+    fn decoder(&self) -> &Decoder {
+        &self.decoder
+    }
 
     fn device(&self) -> &Device {
         &self.device
@@ -738,65 +737,31 @@ impl GreedyDecoder for Llava {
         self.dtype
     }
 
-    fn hidden_size(&self) -> usize {
-        self.config.text.decoder.hidden_size
-    }
-
-    fn logits_size(&self) -> usize {
-        self.decoder.logits_size()
-    }
-
-    fn num_hidden_states(&self) -> usize {
-        Llava::num_hidden_states(self)
-    }
-
     fn max_positions(&self) -> usize {
         self.config.text.max_position_embeddings
     }
 
-    fn prompt_len(&self, input: &LlavaInput) -> usize {
+    fn eos(&self) -> &[u32] {
+        &self.eos
+    }
+
+    fn seq_len(input: &LlavaInput) -> usize {
         input.seq_len()
     }
 
-    fn is_eos(&self, token: u32) -> bool {
-        self.eos.contains(&token)
+    fn embed_prompts(&self, batch: &[&LlavaInput]) -> Result<(Tensor, RopeAngles, Vec<usize>)> {
+        self.embed_batch(batch)
     }
 
-    fn prefill(&self, batch: &[&LlavaInput], cache: &mut KvCache) -> Result<Tensor> {
-        let (x, rope, lengths) = self.embed_batch(batch)?;
-        let index = SeqIndex::prompt(&lengths, x.dim(1)?);
-        let (_, last) = self
-            .decoder
-            .forward(x, &rope, &index, Some(cache), &Taps::default())?;
-        last.ok_or_else(|| ModelError::InvalidInput("no final state".into()))
-    }
-
-    fn step(
-        &self,
-        rows: &[&LlavaInput],
-        tokens: &[u32],
-        step: usize,
-        padded: usize,
-        cache: &mut KvCache,
-        taps: &Taps,
-    ) -> Result<(Vec<Tensor>, Tensor)> {
-        let b = rows.len();
-        let x = self
-            .decoder
-            .embed(tokens)?
-            .to_dtype(self.dtype)?
-            .reshape((b, 1, ()))?;
-        let lengths: Vec<usize> = rows.iter().map(|r| r.seq_len()).collect();
-        let positions: Vec<u32> = lengths.iter().map(|&l| (l + step) as u32).collect();
-        let rope = RopeAngles::from_positions(&self.inv_freq, &positions, b, 1, &self.device)?;
-        let index = SeqIndex::step(&lengths, padded, step);
-        let (tapped, last) = self.decoder.forward(x, &rope, &index, Some(cache), taps)?;
-        let last = last.ok_or_else(|| ModelError::InvalidInput("no final state".into()))?;
-        Ok((tapped, last))
-    }
-
-    fn logits(&self, h: &Tensor) -> Result<Tensor> {
-        Ok(self.decoder.logits(h)?)
+    fn step_angles(&self, rows: &[&LlavaInput], step: usize) -> Result<RopeAngles> {
+        let positions: Vec<u32> = rows.iter().map(|r| (r.seq_len() + step) as u32).collect();
+        Ok(RopeAngles::from_positions(
+            &self.inv_freq,
+            &positions,
+            rows.len(),
+            1,
+            &self.device,
+        )?)
     }
 }
 

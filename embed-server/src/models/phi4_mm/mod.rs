@@ -39,8 +39,9 @@ pub use processor::{HdImage, HdProcessor};
 
 use super::causal_lm::generation_eos;
 use super::chat::ImagePrompter;
-use super::decoder::{Decoder, KvCache, SeqIndex};
-use super::greedy::{self, GreedyDecoder};
+use super::chat_vlm::{ChatVlm, Greedy};
+use super::decoder::{Decoder, RopeAngles};
+use super::greedy;
 use super::lora::{Adapter, LoraInfo};
 use super::weights::LazySafetensors;
 use super::{
@@ -231,7 +232,17 @@ impl Phi4Mm {
     }
 
     pub fn num_hidden_states(&self) -> usize {
-        self.decoder.num_layers() + 1
+        ChatVlm::num_hidden_states(self)
+    }
+
+    /// The tapped decoder hidden states of a batch (see
+    /// [`ChatVlm::tapped_hidden_states`]).
+    pub fn tapped_hidden_states(
+        &self,
+        batch: &[&Phi4MmInput],
+        taps: &Taps,
+    ) -> Result<BatchHiddenStates> {
+        ChatVlm::tapped_hidden_states(self, batch, taps)
     }
 
     /// The processor's outputs for one image and prompt (CPU only).
@@ -320,33 +331,12 @@ impl Phi4Mm {
 
     /// Positions `0..t` of every row, each row's rotary frequencies chosen
     /// by its own length.
-    fn prompt_rope(
-        &self,
-        lengths: &[usize],
-        t: usize,
-    ) -> candle_core::Result<super::decoder::RopeAngles> {
+    fn prompt_rope(&self, lengths: &[usize], t: usize) -> candle_core::Result<RopeAngles> {
         let positions: Vec<u32> = lengths.iter().flat_map(|_| 0..t as u32).collect();
         self.config
             .text
             .rope
             .angles(&positions, lengths, t, &self.device)
-    }
-
-    /// The tapped decoder hidden states of a batch of any image sizes and
-    /// lengths, right-padded; row `b` equals the item run alone on its real
-    /// positions (`mask`).
-    pub fn tapped_hidden_states(
-        &self,
-        batch: &[&Phi4MmInput],
-        taps: &Taps,
-    ) -> Result<BatchHiddenStates> {
-        taps.check(self.num_hidden_states())?;
-        let (x, lengths) = self.embed_batch(batch)?;
-        let t = x.dim(1)?;
-        let rope = self.prompt_rope(&lengths, t)?;
-        let index = SeqIndex::prompt(&lengths, t);
-        let (layers, _) = self.decoder.forward(x, &rope, &index, None, taps)?;
-        BatchHiddenStates::right_padded(taps.clone(), layers, &lengths)
     }
 
     /// Greedy answers with every tapped state (see [`greedy::generate`]);
@@ -374,7 +364,7 @@ impl Phi4Mm {
                 keep_going: a.keep_going,
             })
             .collect();
-        let mut answers = greedy::generate(self, &runnable, taps)?.into_iter();
+        let mut answers = greedy::generate(&Greedy(self), &runnable, taps)?.into_iter();
         let switch = rope.original_max_position_embeddings;
         Ok(batch
             .iter()
@@ -397,9 +387,12 @@ impl Phi4Mm {
     }
 }
 
-impl GreedyDecoder for Phi4Mm {
+impl ChatVlm for Phi4Mm {
     type Input = Phi4MmInput;
-    type Cache = KvCache;
+
+    fn decoder(&self) -> &Decoder {
+        &self.decoder
+    }
 
     fn device(&self) -> &Device {
         &self.device
@@ -409,72 +402,34 @@ impl GreedyDecoder for Phi4Mm {
         self.dtype
     }
 
-    fn hidden_size(&self) -> usize {
-        self.config.text.decoder.hidden_size
-    }
-
-    fn logits_size(&self) -> usize {
-        self.decoder.logits_size()
-    }
-
-    fn num_hidden_states(&self) -> usize {
-        Phi4Mm::num_hidden_states(self)
-    }
-
     fn max_positions(&self) -> usize {
         self.config.text.max_position_embeddings
     }
 
-    fn prompt_len(&self, input: &Phi4MmInput) -> usize {
+    fn eos(&self) -> &[u32] {
+        &self.eos
+    }
+
+    fn seq_len(input: &Phi4MmInput) -> usize {
         input.seq_len()
     }
 
-    fn is_eos(&self, token: u32) -> bool {
-        self.eos.contains(&token)
-    }
-
-    fn prefill(&self, batch: &[&Phi4MmInput], cache: &mut KvCache) -> Result<Tensor> {
+    fn embed_prompts(&self, batch: &[&Phi4MmInput]) -> Result<(Tensor, RopeAngles, Vec<usize>)> {
         let (x, lengths) = self.embed_batch(batch)?;
-        let t = x.dim(1)?;
-        let rope = self.prompt_rope(&lengths, t)?;
-        let index = SeqIndex::prompt(&lengths, t);
-        let (_, last) = self
-            .decoder
-            .forward(x, &rope, &index, Some(cache), &Taps::default())?;
-        last.ok_or_else(|| ModelError::InvalidInput("no final state".into()))
+        let rope = self.prompt_rope(&lengths, x.dim(1)?)?;
+        Ok((x, rope, lengths))
     }
 
-    fn step(
-        &self,
-        rows: &[&Phi4MmInput],
-        tokens: &[u32],
-        step: usize,
-        padded: usize,
-        cache: &mut KvCache,
-        taps: &Taps,
-    ) -> Result<(Vec<Tensor>, Tensor)> {
-        let b = rows.len();
-        let x = self
-            .decoder
-            .embed(tokens)?
-            .to_dtype(self.dtype)?
-            .reshape((b, 1, ()))?;
+    /// Each row's rotary frequencies chosen by its length so far.
+    fn step_angles(&self, rows: &[&Phi4MmInput], step: usize) -> Result<RopeAngles> {
         let lengths: Vec<usize> = rows.iter().map(|r| r.seq_len()).collect();
         let positions: Vec<u32> = lengths.iter().map(|&l| (l + step) as u32).collect();
         let sequence: Vec<usize> = lengths.iter().map(|&l| l + step + 1).collect();
-        let rope = self
+        Ok(self
             .config
             .text
             .rope
-            .angles(&positions, &sequence, 1, &self.device)?;
-        let index = SeqIndex::step(&lengths, padded, step);
-        let (tapped, last) = self.decoder.forward(x, &rope, &index, Some(cache), taps)?;
-        let last = last.ok_or_else(|| ModelError::InvalidInput("no final state".into()))?;
-        Ok((tapped, last))
-    }
-
-    fn logits(&self, h: &Tensor) -> Result<Tensor> {
-        Ok(self.decoder.logits(h)?)
+            .angles(&positions, &sequence, 1, &self.device)?)
     }
 }
 

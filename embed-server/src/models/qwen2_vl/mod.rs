@@ -27,8 +27,9 @@ pub use processor::{ImagePatches, QwenImageProcessor, smart_resize};
 
 use super::causal_lm::generation_eos;
 use super::chat::ImagePrompter;
-use super::decoder::{Decoder, KvCache, RopeAngles, SeqIndex, inverse_frequencies};
-use super::greedy::{self, GreedyDecoder};
+use super::chat_vlm::{ChatVlm, Greedy};
+use super::decoder::{Decoder, RopeAngles, inverse_frequencies};
+use super::greedy;
 use super::lora::{Adapter, LoraInfo};
 use super::weights::LazySafetensors;
 use super::{
@@ -202,7 +203,17 @@ impl QwenVl {
     }
 
     pub fn num_hidden_states(&self) -> usize {
-        self.decoder.num_layers() + 1
+        ChatVlm::num_hidden_states(self)
+    }
+
+    /// The tapped decoder hidden states of a batch (see
+    /// [`ChatVlm::tapped_hidden_states`]).
+    pub fn tapped_hidden_states(
+        &self,
+        batch: &[&QwenVlInput],
+        taps: &Taps,
+    ) -> Result<BatchHiddenStates> {
+        ChatVlm::tapped_hidden_states(self, batch, taps)
     }
 
     /// The processor's outputs for one image and prompt (CPU only).
@@ -311,35 +322,22 @@ impl QwenVl {
         Ok((x, rope, lengths))
     }
 
-    /// The tapped decoder hidden states of a batch of any image sizes and
-    /// lengths, right-padded; row `b` equals the item run alone on its real
-    /// positions (`mask`).
-    pub fn tapped_hidden_states(
-        &self,
-        batch: &[&QwenVlInput],
-        taps: &Taps,
-    ) -> Result<BatchHiddenStates> {
-        taps.check(self.num_hidden_states())?;
-        let (x, rope, lengths) = self.embed_batch(batch)?;
-        let s = x.dim(1)?;
-        let index = SeqIndex::prompt(&lengths, s);
-        let (layers, _) = self.decoder.forward(x, &rope, &index, None, taps)?;
-        BatchHiddenStates::right_padded(taps.clone(), layers, &lengths)
-    }
-
     /// Greedy answers with every tapped state (see [`greedy::generate`]).
     pub fn generate_batch(
         &self,
         batch: &[Answer<'_, QwenVlInput>],
         taps: &Taps,
     ) -> Result<Vec<Result<greedy::Generated>>> {
-        greedy::generate(self, batch, taps)
+        greedy::generate(&Greedy(self), batch, taps)
     }
 }
 
-impl GreedyDecoder for QwenVl {
+impl ChatVlm for QwenVl {
     type Input = QwenVlInput;
-    type Cache = KvCache;
+
+    fn decoder(&self) -> &Decoder {
+        &self.decoder
+    }
 
     fn device(&self) -> &Device {
         &self.device
@@ -349,69 +347,29 @@ impl GreedyDecoder for QwenVl {
         self.dtype
     }
 
-    fn hidden_size(&self) -> usize {
-        self.config.decoder.hidden_size
-    }
-
-    fn logits_size(&self) -> usize {
-        self.decoder.logits_size()
-    }
-
-    fn num_hidden_states(&self) -> usize {
-        QwenVl::num_hidden_states(self)
-    }
-
     fn max_positions(&self) -> usize {
         self.config.max_position_embeddings
     }
 
-    fn prompt_len(&self, input: &QwenVlInput) -> usize {
+    fn eos(&self) -> &[u32] {
+        &self.eos
+    }
+
+    fn seq_len(input: &QwenVlInput) -> usize {
         input.seq_len()
     }
 
-    fn is_eos(&self, token: u32) -> bool {
-        self.eos.contains(&token)
+    fn embed_prompts(&self, batch: &[&QwenVlInput]) -> Result<(Tensor, RopeAngles, Vec<usize>)> {
+        self.embed_batch(batch)
     }
 
-    fn prefill(&self, batch: &[&QwenVlInput], cache: &mut KvCache) -> Result<Tensor> {
-        let (x, rope, lengths) = self.embed_batch(batch)?;
-        let index = SeqIndex::prompt(&lengths, x.dim(1)?);
-        let (_, last) = self
-            .decoder
-            .forward(x, &rope, &index, Some(cache), &Taps::default())?;
-        last.ok_or_else(|| ModelError::InvalidInput("no final state".into()))
-    }
-
-    fn step(
-        &self,
-        rows: &[&QwenVlInput],
-        tokens: &[u32],
-        step: usize,
-        padded: usize,
-        cache: &mut KvCache,
-        taps: &Taps,
-    ) -> Result<(Vec<Tensor>, Tensor)> {
-        let b = rows.len();
-        let x = self
-            .decoder
-            .embed(tokens)?
-            .to_dtype(self.dtype)?
-            .reshape((b, 1, ()))?;
+    fn step_angles(&self, rows: &[&QwenVlInput], step: usize) -> Result<RopeAngles> {
         // After the prompt every axis advances together.
         let positions: Vec<[u32; 3]> = rows
             .iter()
             .map(|r| [r.next_position + step as u32; 3])
             .collect();
-        let rope = self.mrope(&positions, b, 1)?;
-        let lengths: Vec<usize> = rows.iter().map(|r| r.seq_len()).collect();
-        let index = SeqIndex::step(&lengths, padded, step);
-        let (tapped, last) = self.decoder.forward(x, &rope, &index, Some(cache), taps)?;
-        let last = last.ok_or_else(|| ModelError::InvalidInput("no final state".into()))?;
-        Ok((tapped, last))
-    }
-
-    fn logits(&self, h: &Tensor) -> Result<Tensor> {
-        Ok(self.decoder.logits(h)?)
+        self.mrope(&positions, rows.len(), 1)
     }
 }
 
