@@ -305,6 +305,57 @@ pub fn safetensors_f32(path: &std::path::Path, name: &str) -> Vec<f32> {
         .collect()
 }
 
+/// The mean over the rows of `[T, width]` tensor `name` of a reference file.
+pub fn mean_rows(path: &Path, name: &str, width: usize) -> Vec<f64> {
+    let v = safetensors_f32(path, name);
+    let rows = v.len() / width;
+    (0..width)
+        .map(|d| (0..rows).map(|r| f64::from(v[r * width + d])).sum::<f64>() / rows as f64)
+        .collect()
+}
+
+/// Asserts `|got - want| <= atol + rtol·|want|` everywhere (and equal
+/// widths); returns the largest `|got - want|`.
+pub fn assert_close<W: Copy + Into<f64>>(
+    got: &[f64],
+    want: &[W],
+    atol: f64,
+    rtol: f64,
+    what: &str,
+) -> f64 {
+    assert_eq!(got.len(), want.len(), "{what}: width");
+    let mut worst = 0f64;
+    for (i, (a, b)) in got.iter().zip(want).enumerate() {
+        let b: f64 = (*b).into();
+        let d = (a - b).abs();
+        assert!(d <= atol + rtol * b.abs(), "{what}[{i}]: {a} vs {b}");
+        worst = worst.max(d);
+    }
+    worst
+}
+
+/// POSTs `body` as JSON to `url`: the status and the JSON reply.
+pub fn post_json(
+    client: &reqwest::blocking::Client,
+    url: &str,
+    body: &serde_json::Value,
+) -> (u16, serde_json::Value) {
+    let response = client
+        .post(url)
+        .json(body)
+        .send()
+        .expect("send the request");
+    let status = response.status().as_u16();
+    (status, response.json().expect("a JSON reply"))
+}
+
+/// The file at `path`, base64-encoded (an image for a request).
+pub fn file_b64(path: &Path) -> String {
+    use base64::Engine;
+    let bytes = std::fs::read(path).unwrap_or_else(|e| panic!("read {}: {e}", path.display()));
+    base64::engine::general_purpose::STANDARD.encode(bytes)
+}
+
 /// Copies the files of folder `from` (not its subfolders) into `to`.
 pub fn copy_dir(from: &Path, to: &Path) {
     std::fs::create_dir_all(to).unwrap();

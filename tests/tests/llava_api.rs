@@ -8,36 +8,16 @@
 
 use std::path::Path;
 
-use base64::Engine;
 use promptlam_tests::json_vector as vector;
-use promptlam_tests::{Server, llava_models, pixtral_models, safetensors_f32};
+use promptlam_tests::{Server, assert_close, file_b64, llava_models, mean_rows, pixtral_models};
 use serde_json::{Value, json};
 
 const ATOL: f64 = 1e-4;
 const RTOL: f64 = 1e-4;
 
-/// Mean over the rows of `[T, width]` `name` in a reference file.
-fn mean_rows(path: &Path, name: &str, width: usize) -> Vec<f64> {
-    let v = safetensors_f32(path, name);
-    let rows = v.len() / width;
-    (0..width)
-        .map(|d| (0..rows).map(|r| v[r * width + d] as f64).sum::<f64>() / rows as f64)
-        .collect()
-}
-
-fn assert_close(got: &[f64], want: &[f64], what: &str) -> f64 {
-    assert_eq!(got.len(), want.len(), "{what}: width");
-    let mut worst = 0f64;
-    for (i, (a, b)) in got.iter().zip(want).enumerate() {
-        let d = (a - b).abs();
-        assert!(d <= ATOL + RTOL * b.abs(), "{what}[{i}]: {a} vs {b}");
-        worst = worst.max(d);
-    }
-    worst
-}
-
-fn png_b64(path: &Path) -> String {
-    base64::engine::general_purpose::STANDARD.encode(std::fs::read(path).unwrap())
+/// Max `|got - want|`, asserting the tolerance everywhere.
+fn close(got: &[f64], want: &[f64], what: &str) -> f64 {
+    assert_close(got, want, ATOL, RTOL, what)
 }
 
 #[test]
@@ -77,7 +57,7 @@ fn serve_and_compare(dir: &Path, models: &[&str]) {
                 case["case"].as_str().unwrap()
             ));
             let item = json!({
-                "image": png_b64(&dir.join(format!("{}.png", case["image"].as_str().unwrap()))),
+                "image": file_b64(&dir.join(format!("{}.png", case["image"].as_str().unwrap()))),
                 "prompt": case["prompt"],
             });
             let body = json!({"items": [item.clone()], "layer": -2});
@@ -90,7 +70,7 @@ fn serve_and_compare(dir: &Path, models: &[&str]) {
                 .unwrap();
             let got = vector(&r["data"][0]["embedding"]);
             let want = mean_rows(&refs, &format!("hidden_states.{}", layers - 2), width);
-            worst = worst.max(assert_close(&got, &want, &format!("{model} prompt")));
+            worst = worst.max(close(&got, &want, &format!("{model} prompt")));
             singles.push((item, got));
             if case["generated"] == true {
                 let body = json!({"items": [singles.last().unwrap().0], "layer": -2,
@@ -104,7 +84,7 @@ fn serve_and_compare(dir: &Path, models: &[&str]) {
                     .unwrap();
                 let got = vector(&r["data"][0]["embedding"]);
                 let want = mean_rows(&refs, &format!("generated.{}", layers - 2), width);
-                worst = worst.max(assert_close(&got, &want, &format!("{model} generated")));
+                worst = worst.max(close(&got, &want, &format!("{model} generated")));
             }
         }
         assert_eq!(singles.len(), 4, "{model}");

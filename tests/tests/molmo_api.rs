@@ -6,7 +6,7 @@
 
 use base64::Engine;
 use promptlam_tests::json_vector as vector;
-use promptlam_tests::{Server, molmo_fixtures, safetensors_f32};
+use promptlam_tests::{Server, assert_close, molmo_fixtures, post_json, safetensors_f32};
 use serde_json::{Value, json};
 
 /// The fixture README's float32 tolerance (`|a - b| <= 1e-4 + 1e-4·|b|`).
@@ -16,22 +16,9 @@ use serde_json::{Value, json};
 const ATOL: f64 = 1e-4;
 const RTOL: f64 = 1e-4;
 
-fn post(client: &reqwest::blocking::Client, url: &str, body: &Value) -> (u16, Value) {
-    let r = client.post(url).json(body).send().unwrap();
-    let status = r.status().as_u16();
-    (status, r.json().unwrap())
-}
-
 /// Max `|got - want|`, asserting the fixture tolerance everywhere.
-fn assert_close(got: &[f64], want: &[f32], what: &str) -> f64 {
-    assert_eq!(got.len(), want.len(), "{what}: width");
-    let mut worst = 0f64;
-    for (i, (a, b)) in got.iter().zip(want).enumerate() {
-        let (b, d) = (*b as f64, (a - *b as f64).abs());
-        assert!(d <= ATOL + RTOL * b.abs(), "{what}[{i}]: {a} vs {b}");
-        worst = worst.max(d);
-    }
-    worst
+fn close(got: &[f64], want: &[f32], what: &str) -> f64 {
+    assert_close(got, want, ATOL, RTOL, what)
 }
 
 struct Case {
@@ -94,14 +81,14 @@ fn molmo_serves_the_fixture_vectors_through_both_apis() {
     let mut singles = Vec::new();
     for case in &cases {
         let item = json!([{"image": case.image_b64, "prompt": case.prompt}]);
-        let (status, mean) = post(&client, &url, &json!({"items": item, "layer": -2}));
+        let (status, mean) = post_json(&client, &url, &json!({"items": item, "layer": -2}));
         assert_eq!(status, 200, "{}: {mean}", case.id);
         let got = vector(&mean["data"][0]["embedding"]);
         let want = safetensors_f32(&case.expected, "pooled.prompt.mean.L-2");
-        worst = worst.max(assert_close(&got, &want, &format!("{} mean L-2", case.id)));
+        worst = worst.max(close(&got, &want, &format!("{} mean L-2", case.id)));
         singles.push(got);
 
-        let (status, last) = post(
+        let (status, last) = post_json(
             &client,
             &url,
             &json!({"items": item, "layer": -1, "reduce": "last"}),
@@ -109,7 +96,7 @@ fn molmo_serves_the_fixture_vectors_through_both_apis() {
         assert_eq!(status, 200, "{}: {last}", case.id);
         let want = safetensors_f32(&case.expected, "pooled.prompt.last.L-1");
         let got = vector(&last["data"][0]["embedding"]);
-        worst = worst.max(assert_close(&got, &want, &format!("{} last L-1", case.id)));
+        worst = worst.max(close(&got, &want, &format!("{} last L-1", case.id)));
     }
     println!("prompt source: max |diff| {worst:e} over 9 cases x 2");
 
@@ -119,7 +106,7 @@ fn molmo_serves_the_fixture_vectors_through_both_apis() {
         .iter()
         .map(|c| json!({"image": c.image_b64, "prompt": c.prompt}))
         .collect();
-    let (status, batch) = post(&client, &url, &json!({"items": items, "layer": -2}));
+    let (status, batch) = post_json(&client, &url, &json!({"items": items, "layer": -2}));
     assert_eq!(status, 200, "{batch}");
     let mut batch_worst = 0f64;
     for (i, single) in singles.iter().enumerate() {
@@ -140,7 +127,7 @@ fn molmo_serves_the_fixture_vectors_through_both_apis() {
             (-1, "mean", "pooled.generated.mean.L-1"),
             (-2, "last", "pooled.generated.last.L-2"),
         ] {
-            let (status, answer) = post(
+            let (status, answer) = post_json(
                 &client,
                 &url,
                 &json!({"items": item, "layer": layer, "reduce": reduce,
@@ -150,14 +137,14 @@ fn molmo_serves_the_fixture_vectors_through_both_apis() {
             assert_eq!(answer["data"][0]["n_tokens"], 8);
             let got = vector(&answer["data"][0]["embedding"]);
             let want = safetensors_f32(&case.expected, key);
-            gen_worst = gen_worst.max(assert_close(&got, &want, &format!("{} {key}", case.id)));
+            gen_worst = gen_worst.max(close(&got, &want, &format!("{} {key}", case.id)));
         }
     }
     println!("generated source: max |diff| {gen_worst:e}");
 
     // vLLM-style chat messages give the /v1/embed vector.
     let case = &cases[3];
-    let (status, chat) = post(
+    let (status, chat) = post_json(
         &client,
         &server.url("/v1/embeddings"),
         &json!({
@@ -212,7 +199,7 @@ fn molmo_serves_the_fixture_vectors_through_both_apis() {
         body.as_object_mut()
             .unwrap()
             .extend(extra.as_object().unwrap().clone());
-        let (status, err) = post(&client, &url, &body);
+        let (status, err) = post_json(&client, &url, &body);
         assert_eq!(status, status_want, "{err}");
         assert_eq!(err["error"]["param"], param, "{err}");
     }

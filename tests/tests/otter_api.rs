@@ -4,34 +4,23 @@
 //! with an image and text), against the script's reference vectors, and the
 //! requests that cannot have them refused with the field at fault.
 
-use base64::Engine;
-use promptlam_tests::{Server, json_vector, otter_models, safetensors_f32, tiny_models};
+use promptlam_tests::{
+    Server, assert_close, file_b64, json_vector, otter_models, post_json, safetensors_f32,
+    tiny_models,
+};
 use serde_json::{Value, json};
 
 fn post(url: &str, body: &Value) -> (u16, Value) {
-    let response = reqwest::blocking::Client::new()
-        .post(url)
-        .json(body)
-        .send()
-        .unwrap();
-    (response.status().as_u16(), response.json().unwrap())
+    post_json(&reqwest::blocking::Client::new(), url, body)
 }
 
 fn image_b64(name: &str) -> String {
-    let bytes = std::fs::read(otter_models().join(format!("{name}.png"))).unwrap();
-    base64::engine::general_purpose::STANDARD.encode(bytes)
+    file_b64(&otter_models().join(format!("{name}.png")))
 }
 
-/// `|a - b| <= tol + tol * |b|` everywhere.
-fn assert_close(a: &[f64], b: &[f32], tol: f64, what: &str) {
-    assert_eq!(a.len(), b.len(), "{what}");
-    for (x, y) in a.iter().zip(b) {
-        let y = f64::from(*y);
-        assert!(
-            (x - y).abs() <= tol + tol * y.abs(),
-            "{what}: {a:?} vs {b:?}"
-        );
-    }
+/// `|a - b| <= tol + tol·|b|` everywhere.
+fn close(a: &[f64], b: &[f32], tol: f64, what: &str) {
+    assert_close(a, b, tol, tol, what);
 }
 
 const TASK: &str = "Focus on the robot arm and the drawer handle.";
@@ -59,13 +48,13 @@ fn otter_features_come_back_through_both_endpoints() {
     assert_eq!(status, 200, "{out}");
     assert_eq!(out["hidden_size"], 16);
     assert_eq!(out["data"][0]["n_tokens"], 15);
-    assert_close(
+    close(
         &json_vector(&out["data"][0]["embedding"]),
         &refs("wide__task"),
         1e-4,
         "wide",
     );
-    assert_close(
+    close(
         &json_vector(&out["data"][1]["embedding"]),
         &refs("tall__short"),
         1e-4,
@@ -101,7 +90,7 @@ fn otter_features_come_back_through_both_endpoints() {
         }),
     );
     assert_eq!(status, 200, "{chat}");
-    assert_close(
+    close(
         &json_vector(&chat["data"][0]["embedding"]),
         &refs("gray__task"),
         1e-4,

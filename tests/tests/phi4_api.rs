@@ -5,9 +5,10 @@
 //! vectors, a batch of mixed image sizes equals the items one by one, and
 //! `/v1/embeddings` with chat messages equals `/v1/embed`.
 
-use base64::Engine;
 use promptlam_tests::json_vector as vector;
-use promptlam_tests::{Server, phi4_mm_models, safetensors_f32};
+use promptlam_tests::{
+    Server, assert_close, file_b64, mean_rows, phi4_mm_models, post_json, safetensors_f32,
+};
 use serde_json::{Value, json};
 
 const ATOL: f64 = 1e-4;
@@ -16,41 +17,24 @@ const FOCUS: &str =
     "Do not describe background features. Focus on the robot arm and the drawer handle.";
 const DOING: &str = "What is the robot doing?";
 
-fn post(client: &reqwest::blocking::Client, url: &str, body: &Value) -> (u16, Value) {
-    let r = client.post(url).json(body).send().unwrap();
-    let status = r.status().as_u16();
-    (status, r.json().unwrap())
-}
-
-fn assert_close(got: &[f64], want: &[f32], what: &str) {
-    assert_eq!(got.len(), want.len(), "{what}: width");
-    for (i, (a, b)) in got.iter().zip(want).enumerate() {
-        let b = f64::from(*b);
-        assert!(
-            (a - b).abs() <= ATOL + RTOL * b.abs(),
-            "{what}[{i}]: {a} vs {b}"
-        );
-    }
+/// `|got - want| <= ATOL + RTOL·|want|` everywhere.
+fn close<W: Copy + Into<f64>>(got: &[f64], want: &[W], what: &str) {
+    assert_close(got, want, ATOL, RTOL, what);
 }
 
 fn image_b64(name: &str) -> String {
-    let png = std::fs::read(phi4_mm_models().join(format!("{name}.png"))).unwrap();
-    base64::engine::general_purpose::STANDARD.encode(png)
+    file_b64(&phi4_mm_models().join(format!("{name}.png")))
+}
+
+/// Mean over the generated positions of a reference `generated.<layer>`.
+fn generated_mean(case: &str, layer: usize, width: usize) -> Vec<f64> {
+    mean_rows(&refs(case), &format!("generated.{layer}"), width)
 }
 
 fn refs(case: &str) -> std::path::PathBuf {
     phi4_mm_models()
         .join("refs")
         .join(format!("{case}.safetensors"))
-}
-
-/// Mean over the generated positions of a reference `generated.<layer>`.
-fn generated_mean(case: &str, layer: usize, width: usize) -> Vec<f32> {
-    let rows = safetensors_f32(&refs(case), &format!("generated.{layer}"));
-    let n = rows.len() / width;
-    (0..width)
-        .map(|j| (0..n).map(|i| rows[i * width + j]).sum::<f32>() / n as f32)
-        .collect()
 }
 
 /// Prompt means of layer -2 of the test images, checked against the
@@ -63,10 +47,10 @@ fn check_means(server: &Server, images: &[&str]) -> Vec<Vec<f64>> {
         .map(|image| {
             let item = json!([{"image": image_b64(image), "prompt": FOCUS}]);
             let case = format!("{image}__focus");
-            let (status, mean) = post(&client, &url, &json!({"items": item, "layer": -2}));
+            let (status, mean) = post_json(&client, &url, &json!({"items": item, "layer": -2}));
             assert_eq!(status, 200, "{case}: {mean}");
             let got = vector(&mean["data"][0]["embedding"]);
-            assert_close(
+            close(
                 &got,
                 &safetensors_f32(&refs(&case), "mean"),
                 &format!("{case} mean"),
@@ -99,13 +83,13 @@ fn phi4_multimodal_serves_transformers_vectors_in_both_layouts() {
 
     // The last position of layer -2.
     let item = json!([{"image": image_b64("grid"), "prompt": FOCUS}]);
-    let (status, last) = post(
+    let (status, last) = post_json(
         &client,
         &url,
         &json!({"items": item, "layer": -2, "reduce": "last"}),
     );
     assert_eq!(status, 200, "{last}");
-    assert_close(
+    close(
         &vector(&last["data"][0]["embedding"]),
         &safetensors_f32(&refs("grid__focus"), "last"),
         "grid last",
@@ -116,7 +100,7 @@ fn phi4_multimodal_serves_transformers_vectors_in_both_layouts() {
         .iter()
         .map(|i| json!({"image": image_b64(i), "prompt": FOCUS}))
         .collect();
-    let (status, batch) = post(&client, &url, &json!({"items": items, "layer": -2}));
+    let (status, batch) = post_json(&client, &url, &json!({"items": items, "layer": -2}));
     assert_eq!(status, 200, "{batch}");
     for (i, single) in singles.iter().enumerate() {
         let got = vector(&batch["data"][i]["embedding"]);
@@ -127,7 +111,7 @@ fn phi4_multimodal_serves_transformers_vectors_in_both_layouts() {
 
     // The greedy answer (EOS or the limit).
     let item = json!([{"image": image_b64("frame"), "prompt": DOING}]);
-    let (status, answer) = post(
+    let (status, answer) = post_json(
         &client,
         &url,
         &json!({"items": item, "layer": -1, "source": "generated", "max_new_tokens": 6}),
@@ -135,14 +119,14 @@ fn phi4_multimodal_serves_transformers_vectors_in_both_layouts() {
     assert_eq!(status, 200, "{answer}");
     let generated_ids = safetensors_f32(&refs("frame__doing"), "generated.0").len() / width;
     assert_eq!(answer["data"][0]["n_tokens"], generated_ids);
-    assert_close(
+    close(
         &vector(&answer["data"][0]["embedding"]),
         &generated_mean("frame__doing", 3, width),
         "generated mean L-1",
     );
 
     // Chat messages on the OpenAI-style route give the /v1/embed vector.
-    let (status, chat) = post(
+    let (status, chat) = post_json(
         &client,
         &server.url("/v1/embeddings"),
         &json!({
@@ -165,7 +149,7 @@ fn phi4_multimodal_serves_transformers_vectors_in_both_layouts() {
 
     // An extreme aspect ratio is a 400, not a panic.
     let thin = promptlam_tests::png_b64(2000, 4, 3);
-    let (status, err) = post(
+    let (status, err) = post_json(
         &client,
         &url,
         &json!({"items": [{"image": thin, "prompt": FOCUS}]}),

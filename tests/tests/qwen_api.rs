@@ -6,9 +6,10 @@
 //! equals `/v1/embed`, and a LoRA adapter folder serves its merged model and
 //! says so in `/info`.
 
-use base64::Engine;
 use promptlam_tests::json_vector as vector;
-use promptlam_tests::{Server, qwen_vl_models, safetensors_f32};
+use promptlam_tests::{
+    Server, assert_close, file_b64, mean_rows, post_json, qwen_vl_models, safetensors_f32,
+};
 use serde_json::{Value, json};
 
 const ATOL: f64 = 1e-4;
@@ -17,41 +18,24 @@ const FOCUS: &str =
     "Do not describe background features. Focus on the robot arm and the drawer handle.";
 const DOING: &str = "What is the robot doing?";
 
-fn post(client: &reqwest::blocking::Client, url: &str, body: &Value) -> (u16, Value) {
-    let r = client.post(url).json(body).send().unwrap();
-    let status = r.status().as_u16();
-    (status, r.json().unwrap())
-}
-
-fn assert_close(got: &[f64], want: &[f32], what: &str) {
-    assert_eq!(got.len(), want.len(), "{what}: width");
-    for (i, (a, b)) in got.iter().zip(want).enumerate() {
-        let b = f64::from(*b);
-        assert!(
-            (a - b).abs() <= ATOL + RTOL * b.abs(),
-            "{what}[{i}]: {a} vs {b}"
-        );
-    }
+/// `|got - want| <= ATOL + RTOL·|want|` everywhere.
+fn close<W: Copy + Into<f64>>(got: &[f64], want: &[W], what: &str) {
+    assert_close(got, want, ATOL, RTOL, what);
 }
 
 fn image_b64(name: &str) -> String {
-    let png = std::fs::read(qwen_vl_models().join(format!("{name}.png"))).unwrap();
-    base64::engine::general_purpose::STANDARD.encode(png)
+    file_b64(&qwen_vl_models().join(format!("{name}.png")))
+}
+
+/// Mean over the generated positions of a reference `generated.<layer>`.
+fn generated_mean(case: &str, layer: usize, width: usize) -> Vec<f64> {
+    mean_rows(&refs(case), &format!("generated.{layer}"), width)
 }
 
 fn refs(case: &str) -> std::path::PathBuf {
     qwen_vl_models()
         .join("refs")
         .join(format!("{case}.safetensors"))
-}
-
-/// Mean over the generated positions of a reference `generated.<layer>`.
-fn generated_mean(case: &str, layer: usize, width: usize) -> Vec<f32> {
-    let rows = safetensors_f32(&refs(case), &format!("generated.{layer}"));
-    let n = rows.len() / width;
-    (0..width)
-        .map(|j| (0..n).map(|i| rows[i * width + j]).sum::<f32>() / n as f32)
-        .collect()
 }
 
 #[test]
@@ -76,23 +60,23 @@ fn qwen2_5_vl_serves_transformers_vectors_through_both_apis() {
     for image in ["frame", "wide", "big"] {
         let item = json!([{"image": image_b64(image), "prompt": FOCUS}]);
         let case = format!("qwen2_5_vl__{image}__focus");
-        let (status, mean) = post(&client, &url, &json!({"items": item, "layer": -2}));
+        let (status, mean) = post_json(&client, &url, &json!({"items": item, "layer": -2}));
         assert_eq!(status, 200, "{case}: {mean}");
         let got = vector(&mean["data"][0]["embedding"]);
-        assert_close(
+        close(
             &got,
             &safetensors_f32(&refs(&case), "mean"),
             &format!("{case} mean"),
         );
         singles.push(got);
-        let (status, last) = post(
+        let (status, last) = post_json(
             &client,
             &url,
             &json!({"items": item, "layer": -2, "reduce": "last"}),
         );
         assert_eq!(status, 200, "{case}: {last}");
         let got = vector(&last["data"][0]["embedding"]);
-        assert_close(
+        close(
             &got,
             &safetensors_f32(&refs(&case), "last"),
             &format!("{case} last"),
@@ -104,7 +88,7 @@ fn qwen2_5_vl_serves_transformers_vectors_through_both_apis() {
         .iter()
         .map(|i| json!({"image": image_b64(i), "prompt": FOCUS}))
         .collect();
-    let (status, batch) = post(&client, &url, &json!({"items": items, "layer": -2}));
+    let (status, batch) = post_json(&client, &url, &json!({"items": items, "layer": -2}));
     assert_eq!(status, 200, "{batch}");
     for (i, single) in singles.iter().enumerate() {
         let got = vector(&batch["data"][i]["embedding"]);
@@ -116,7 +100,7 @@ fn qwen2_5_vl_serves_transformers_vectors_through_both_apis() {
     // The greedy answer, and both sources from one request.
     let item = json!([{"image": image_b64("frame"), "prompt": DOING}]);
     let case = "qwen2_5_vl__frame__doing";
-    let (status, answer) = post(
+    let (status, answer) = post_json(
         &client,
         &url,
         &json!({"items": item, "layer": -1, "source": "generated", "max_new_tokens": 6}),
@@ -124,12 +108,12 @@ fn qwen2_5_vl_serves_transformers_vectors_through_both_apis() {
     assert_eq!(status, 200, "{answer}");
     assert_eq!(answer["data"][0]["n_tokens"], 6);
     let generated = vector(&answer["data"][0]["embedding"]);
-    assert_close(
+    close(
         &generated,
         &generated_mean(case, 3, width),
         "generated mean L-1",
     );
-    let (status, both) = post(
+    let (status, both) = post_json(
         &client,
         &url,
         &json!({"items": item, "max_new_tokens": 6, "outputs": [
@@ -139,7 +123,7 @@ fn qwen2_5_vl_serves_transformers_vectors_through_both_apis() {
     );
     assert_eq!(status, 200, "{both}");
     let prompt_mean = vector(&both["data"][0]["embeddings"][0]);
-    assert_close(
+    close(
         &prompt_mean,
         &safetensors_f32(&refs(case), "mean"),
         "outputs[0]",
@@ -153,7 +137,7 @@ fn qwen2_5_vl_serves_transformers_vectors_through_both_apis() {
     }
 
     // Chat messages on the OpenAI-style route give the /v1/embed vector.
-    let (status, chat) = post(
+    let (status, chat) = post_json(
         &client,
         &server.url("/v1/embeddings"),
         &json!({
@@ -175,14 +159,14 @@ fn qwen2_5_vl_serves_transformers_vectors_through_both_apis() {
     }
 
     // An image alone is refused; a too-thin image is a 400, not a panic.
-    let (status, err) = post(
+    let (status, err) = post_json(
         &client,
         &url,
         &json!({"items": [{"image": image_b64("frame")}]}),
     );
     assert_eq!(status, 422, "{err}");
     let thin = promptlam_tests::png_b64(1, 400, 3);
-    let (status, err) = post(
+    let (status, err) = post_json(
         &client,
         &url,
         &json!({"items": [{"image": thin, "prompt": FOCUS}]}),
@@ -204,7 +188,7 @@ fn a_lora_adapter_folder_serves_the_merged_model() {
     assert_eq!(info["model"]["lora"]["merged_modules"], 14);
     let client = reqwest::blocking::Client::new();
     for image in ["frame", "wide"] {
-        let (status, body) = post(
+        let (status, body) = post_json(
             &client,
             &server.url("/v1/embed"),
             &json!({"items": [{"image": image_b64(image), "prompt": FOCUS}], "layer": -2}),
@@ -212,6 +196,6 @@ fn a_lora_adapter_folder_serves_the_merged_model() {
         assert_eq!(status, 200, "{body}");
         let case = format!("lora__{image}__focus");
         let got = vector(&body["data"][0]["embedding"]);
-        assert_close(&got, &safetensors_f32(&refs(&case), "mean"), &case);
+        close(&got, &safetensors_f32(&refs(&case), "mean"), &case);
     }
 }

@@ -3,17 +3,10 @@
 //! `/v1/embeddings` (`input` strings), pooled from transformers' hidden
 //! states (the script's references) by us here; images refused.
 
-use promptlam_tests::{Server, json_vector, png_b64, safetensors_f32, t5_models};
+use promptlam_tests::{
+    Server, assert_close, json_vector, png_b64, post_json, safetensors_f32, t5_models,
+};
 use serde_json::{Value, json};
-
-fn post(url: &str, body: &Value) -> (u16, Value) {
-    let response = reqwest::blocking::Client::new()
-        .post(url)
-        .json(body)
-        .send()
-        .unwrap();
-    (response.status().as_u16(), response.json().unwrap())
-}
 
 /// The mean and the last position of `hidden_states.<layer>` of case
 /// `case`, a batch row without padding, and its length.
@@ -31,14 +24,12 @@ fn reference(case: &str, layer: usize, width: usize) -> (Vec<f64>, Vec<f64>, usi
     (mean, rows[n - 1].clone(), n)
 }
 
-fn assert_close(a: &[f64], b: &[f64], what: &str) {
-    assert_eq!(a.len(), b.len(), "{what}");
-    for (x, y) in a.iter().zip(b) {
-        assert!(
-            (x - y).abs() <= 1e-4 + 1e-4 * y.abs(),
-            "{what}: {a:?} vs {b:?}"
-        );
-    }
+fn post(url: &str, body: &Value) -> (u16, Value) {
+    post_json(&reqwest::blocking::Client::new(), url, body)
+}
+
+fn close(a: &[f64], b: &[f64], what: &str) {
+    assert_close(a, b, 1e-4, 1e-4, what);
 }
 
 #[test]
@@ -70,12 +61,12 @@ fn t5_prompts_are_embedded_through_both_endpoints() {
         );
         assert_eq!(status, 200, "{out}");
         assert_eq!(out["data"][0]["n_tokens"], n, "{out}");
-        assert_close(
+        close(
             &json_vector(&out["data"][0]["embeddings"][0]),
             &mean,
             "mean",
         );
-        assert_close(
+        close(
             &json_vector(&out["data"][0]["embeddings"][1]),
             &last,
             "last",
@@ -97,7 +88,7 @@ fn t5_prompts_are_embedded_through_both_endpoints() {
     for i in 0..2 {
         let a = json_vector(&native["data"][i]["embedding"]);
         let b = json_vector(&openai["data"][i]["embedding"]);
-        assert_close(&a, &b, "openai vs native");
+        close(&a, &b, "openai vs native");
     }
     assert!(
         openai["usage"]["prompt_tokens"].as_u64().unwrap() > 0,
