@@ -12,7 +12,7 @@ use serde::Serialize;
 use tch::Device;
 
 use crate::TrainerError;
-use crate::config::{Config, FdmTarget, LamArchitecture};
+use crate::config::{Config, FdmTarget, Lam, LamArchitecture};
 use crate::data::Batch;
 use crate::stages::StageProgress;
 use crate::stages::lam::{BatchTensors, InputDims, LamLearner, ParameterCounts};
@@ -31,25 +31,16 @@ pub struct BenchOptions {
     pub steps: usize,
 }
 
-/// The model a benchmark timed: what the PyTorch side must rebuild.
+/// The model a benchmark timed: what the PyTorch side must rebuild, as
+/// the run's config names it (the `lam` keys) plus what they leave out.
 #[derive(Debug, Clone, Serialize)]
 pub struct BenchModel {
-    pub target: FdmTarget,
+    #[serde(flatten)]
+    pub lam: Lam,
     pub frame_stack: usize,
     pub img_size: usize,
-    pub batch_size: usize,
     pub action_dim: usize,
-    pub latent_action_dim: i64,
-    pub idm_encoder_scale: i64,
-    pub idm_encoder_num_res_blocks: i64,
-    pub idm_encoder_channels: Vec<i64>,
-    pub fdm_encoder_scale: i64,
-    pub fdm_encoder_num_res_blocks: i64,
-    pub fdm_encoder_channels: Vec<i64>,
-    pub learning_rate: f64,
-    pub weight_decay: f64,
     pub probe_learning_rate: f64,
-    pub grad_norm: Option<f64>,
 }
 
 /// What `bench-lam` prints and writes.
@@ -183,22 +174,11 @@ pub fn bench_lam(
         device: format!("{device:?}"),
         threads: tch::get_num_threads(),
         model: BenchModel {
-            target: lam.target.clone(),
+            lam: lam.clone(),
             frame_stack: config.general.frame_stack,
             img_size: options.img_size,
-            batch_size: lam.batch_size,
             action_dim: ACTION_DIM,
-            latent_action_dim: lam.latent_action_dim,
-            idm_encoder_scale: lam.idm_encoder_scale,
-            idm_encoder_num_res_blocks: lam.idm_encoder_num_res_blocks,
-            idm_encoder_channels: lam.idm_encoder_channels.clone(),
-            fdm_encoder_scale: lam.fdm_encoder_scale,
-            fdm_encoder_num_res_blocks: lam.fdm_encoder_num_res_blocks,
-            fdm_encoder_channels: lam.fdm_encoder_channels.clone(),
-            learning_rate: lam.learning_rate,
-            weight_decay: lam.weight_decay,
             probe_learning_rate: config.general.probe_learning_rate,
-            grad_norm: lam.grad_norm,
         },
         parameters,
         warmup: options.warmup,
