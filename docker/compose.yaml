@@ -4,7 +4,7 @@
 #   docker compose -f docker/compose.yaml up -d                    one CPU server on 127.0.0.1:8080
 #   docker compose -f docker/compose.yaml --profile gpu up -d embed-server-cuda
 #   docker compose -f docker/compose.yaml --profile replicas up -d --scale embed-replica=4 embed-replica
-#   docker compose -f docker/compose.yaml --profile replicas run --rm trainer encode --data /data/work/x.h5 \
+#   docker compose -f docker/compose.yaml --profile replicas run --rm trainer encode --data x.h5 \
 #       --server http://embed-replica:8080 ...      (or each replica by name, PROJECT-embed-replica-N)
 #
 # Set EMBED_SERVER_MODEL to a hub id (cached in the `hf-cache` volume; with
@@ -49,10 +49,12 @@ services:
       - "127.0.0.1::8080"
 
   # The trainer beside the replicas; PROMPTLAM_WORK (default ./work beside
-  # this file) is mounted at /data/work.
+  # this file) is mounted at /data/work, its working directory, so datasets
+  # are named relative to that folder.
   trainer:
     image: promptlam/trainer:latest
     profiles: ["replicas"]
+    working_dir: /data/work
     volumes:
       - ${PROMPTLAM_WORK:-./work}:/data/work
 
