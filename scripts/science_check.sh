@@ -6,9 +6,10 @@
 #            than without, and LAPO-Twin (clean next frame as the FDM target)
 #            should close most of that gap. Results in docs/science/.
 #   success  (`make science-success`): success rates. LAPO with and without
-#            distractors, LAPO-Twin, and the baselines UniVLA and LAPO+VLM
-#            (on tiny RANDOM-WEIGHT models: DINOv2 features, a T5 encoder
-#            for the instruction; labelled as such) through the whole
+#            distractors, LAPO-Twin, and the baselines UniVLA, OTTER and
+#            LAPO+VLM (on tiny RANDOM-WEIGHT models: DINOv2 features, a T5
+#            encoder for the instruction, CLIP's text-aware features for
+#            OTTER; labelled as such) through the whole
 #            pipeline (LAM, latent BC, decoder, evaluation) over SEEDS; IQM
 #            success with 95% stratified-bootstrap CIs, tables and plots in
 #            docs/science/success/. Sized for about two hours on 2 cores.
@@ -96,9 +97,10 @@ success_check() {
   noisy="$OUT/$noisy.h5"; clean="$OUT/$clean.h5"
 
   # The baselines' inputs, from tiny random-weight models: per-frame DINOv2
-  # features (UniVLA's inputs and target; LAPO+VLM's target) and the task
-  # instruction through a tiny random T5 encoder, as UniVLA embeds it.
-  local features="" instruction=""
+  # features (UniVLA's inputs and target; LAPO+VLM's target), the task
+  # instruction through a tiny random T5 encoder, as UniVLA embeds it, and
+  # OTTER's text-aware CLIP features weighted by the instruction.
+  local features="" instruction="" otter=""
   if [[ "$BASELINES" == 1 ]]; then
     tiny_models "$OUT/models"
     trap 'kill "$server_pid" 2>/dev/null || true' EXIT
@@ -112,8 +114,17 @@ success_check() {
     instruction=$("$BIN/trainer" encode --instruction --dataset "$noisy" --server "$server_url" \
       --prompt "${INSTRUCTION:-[task]}" --layer -1 --reduce mean | json_field key)
     stop_server
+    log "encoding OTTER's text-aware features with the tiny random CLIP"
+    made_by make_otter.py "$OUT/models-otter" refs/cases.json
+    start_server "$OUT/models-otter/clip" "$OUT/embed-server-clip.log"
+    # The tiny CLIP's text tower takes 16 tokens: too few for some whole
+    # instructions in its tokenizer ("reach the goal position" is 17), so
+    # OTTER weighs the patches by the task's object phrase by default.
+    otter=$("$BIN/trainer" encode --dataset "$noisy" --server "$server_url" --source otter \
+      --prompt "${OTTER_PROMPT:-[task-obj]}" --layer -1 --reduce mean | json_field key)
+    stop_server
     trap - EXIT
-    [[ -n "$features" && -n "$instruction" ]] || { log "encoding gave no keys"; exit 1; }
+    [[ -n "$features" && -n "$instruction" && -n "$otter" ]] || { log "encoding gave no keys"; exit 1; }
   fi
 
   local RUNS="$OUT/success-$EPISODES-$LABELED-$STEPS-$IMG-e$EPOCHS"
@@ -146,6 +157,8 @@ success_check() {
         --set "lam.target=embedding:$features" --set "lam.instruction=$instruction"
       pipeline lapo-vlm-random "$seed" "$noisy" --preset lapo-vlm \
         --set "lam.target=embedding:$features" --set lam.fdm_num_layers=2
+      pipeline otter-random "$seed" "$noisy" --preset lapo-vlm \
+        --set "lam.target=embedding:$otter" --set lam.fdm_num_layers=2
     fi
   done
   log "runs took $(( SECONDS - started )) s"
@@ -160,9 +173,10 @@ success_check() {
     echo "CHANNELS=\"$CHANNELS\" BASELINES=$BASELINES; runs in $(basename "$RUNS")/."
     echo
     if [[ "$BASELINES" == 1 ]]; then
-      echo "**UniVLA and LAPO+VLM ran on tiny RANDOM-WEIGHT models** (DINOv2 features"
-      echo "\`$features\`, instruction \`$instruction\` through a tiny T5 encoder): their"
-      echo "rows show that the methods run end to end, not how they perform."
+      echo "**UniVLA, OTTER and LAPO+VLM ran on tiny RANDOM-WEIGHT models** (DINOv2"
+      echo "features \`$features\`, instruction \`$instruction\` through a tiny T5"
+      echo "encoder, OTTER features \`$otter\` from a tiny CLIP): their rows show that"
+      echo "the methods run end to end, not how they perform."
       echo
     fi
     echo "Success rate per method (IQM and mean over seeds with 95% stratified-bootstrap"

@@ -160,6 +160,16 @@ impl std::str::FromStr for PromptSpec {
 }
 
 impl PromptSpec {
+    /// The task instruction itself, MetaWorld's description ("open the
+    /// drawer"), named `instruction`: what UniVLA embeds with its text
+    /// encoder and what OTTER weighs the patches by.
+    pub fn instruction() -> Self {
+        PromptSpec {
+            name: "instruction".into(),
+            template: "[task]".into(),
+        }
+    }
+
     /// The template with `task`'s phrases in place.
     pub fn fill(&self, task: Task) -> String {
         fill(&self.template, task)

@@ -388,6 +388,15 @@ struct SweepArgs {
     /// The models behind the UniVLA keys have random weights.
     #[arg(long)]
     univla_random_weights: bool,
+    /// Add the OTTER baseline: the served CLIP's text-aware features
+    /// (`--source otter`, weighted by each task's instruction) as the
+    /// target of a run of --preset.
+    #[arg(long)]
+    otter: bool,
+    /// What OTTER weighs the patches by instead of the instruction (`[task]`),
+    /// e.g. a shorter text for a text tower with few positions.
+    #[arg(long, requires = "otter")]
+    otter_prompt: Option<PromptSpec>,
 }
 
 /// `trainer latent-size`'s options.
@@ -477,6 +486,11 @@ impl SweepArgs {
                     instruction,
                     random_weights: self.univla_random_weights,
                 }),
+            otter: self.otter.then(|| {
+                self.otter_prompt
+                    .clone()
+                    .unwrap_or_else(PromptSpec::instruction)
+            }),
         })
     }
 }

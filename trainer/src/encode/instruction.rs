@@ -19,10 +19,6 @@ use super::{Client, EncodeError, Reduce, Source, data_err, dataset_task};
 use crate::data::INSTRUCTIONS_GROUP;
 use crate::prompts::PromptSpec;
 
-/// The instruction template when `--prompt` is not given: MetaWorld's task
-/// description ("open the drawer"), as `trainer prompts` fills `[task]`.
-pub const DEFAULT_INSTRUCTION: &str = "[task]";
-
 /// What to embed and how.
 #[derive(Debug, Clone)]
 pub struct InstructionOptions {
@@ -33,13 +29,10 @@ pub struct InstructionOptions {
 }
 
 impl InstructionOptions {
-    /// `prompt`, or [`DEFAULT_INSTRUCTION`] named `instruction`.
+    /// `prompt`, or the task instruction itself.
     pub fn new(prompt: Option<PromptSpec>, layer: i64, reduce: Reduce) -> Self {
         Self {
-            prompt: prompt.unwrap_or_else(|| PromptSpec {
-                name: "instruction".into(),
-                template: DEFAULT_INSTRUCTION.into(),
-            }),
+            prompt: prompt.unwrap_or_else(PromptSpec::instruction),
             layer,
             reduce,
         }

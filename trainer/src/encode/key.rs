@@ -101,6 +101,19 @@ impl KeySpec {
     }
 }
 
+/// The source part (`prompt`, `generated`, `otter`) of a key that
+/// [`KeySpec::key`] made, so a report can name a run by what its target is
+/// (OTTER's features are a method of their own); `None` for any other text.
+pub fn key_source(key: &str) -> Option<&str> {
+    let mut parts = key.split("__");
+    let (_model, _prompt, recipe) = (parts.next()?, parts.next()?, parts.next()?);
+    let layer = recipe.strip_prefix("layer")?;
+    let layer = layer.strip_prefix('-').unwrap_or(layer);
+    let digits = layer.find(|c: char| !c.is_ascii_digit())?;
+    let rest = layer[digits..].strip_prefix('-').filter(|_| digits > 0)?;
+    rest.split('-').next().filter(|s| !s.is_empty())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -206,6 +219,24 @@ mod tests {
             "{}",
             s.key()
         );
+    }
+
+    #[test]
+    fn the_source_reads_back_from_any_key() {
+        for layer in [-12, -1, 0, 7] {
+            for source in ["prompt", "generated", "otter"] {
+                for image_size in [Some((336, 336)), None] {
+                    let mut s = spec();
+                    s.layer = layer;
+                    s.source = source.into();
+                    s.image_size = image_size;
+                    assert_eq!(key_source(&s.key()), Some(source), "{}", s.key());
+                }
+            }
+        }
+        for not_a_key in ["vlm", "dinov2", "a__b__layer-x-prompt", "a__b__layer-1", ""] {
+            assert_eq!(key_source(not_a_key), None, "{not_a_key}");
+        }
     }
 
     #[test]

@@ -15,6 +15,8 @@ use serde::Serialize;
 
 use super::ReportError;
 use crate::config::{FdmTarget, LamArchitecture};
+use crate::encode::Source;
+use crate::encode::key::key_source;
 use crate::run_folder::{self, Curves, RunFolder};
 
 /// One policy evaluation: success rate over episodes of one task.
@@ -73,7 +75,9 @@ impl RunResult {
 /// The paper's name for a LAM configuration: LAPO (ResNet IDM/FDM
 /// predicting the next frame), `-Trans` for the ViT backbones, `-Twin` for
 /// the clean-twin target, `+VLM(KEY)` for an embedding target; UniVLA for
-/// its baseline (whose features are its inputs as well as its target).
+/// its baseline (whose features are its inputs as well as its target), and
+/// OTTER for the baseline whose target is OTTER's text-aware CLIP features
+/// (`trainer encode --source otter`).
 pub fn method_name(architecture: LamArchitecture, target: &FdmTarget) -> String {
     let base = match architecture {
         LamArchitecture::Resnet => "LAPO",
@@ -81,6 +85,9 @@ pub fn method_name(architecture: LamArchitecture, target: &FdmTarget) -> String 
         LamArchitecture::Univla => return "UniVLA".to_string(),
     };
     match target {
+        FdmTarget::Embedding(key) if key_source(key) == Some(Source::Otter.as_str()) => {
+            "OTTER".to_string()
+        }
         FdmTarget::Next => base.to_string(),
         FdmTarget::Twin => format!("{base}-Twin"),
         FdmTarget::Embedding(key) => format!("{base}+VLM({key})"),
@@ -283,6 +290,15 @@ mod tests {
             "LAPO-Trans+VLM(clip)"
         );
         assert_eq!(method_name(Univla, &Embedding("dinov2".into())), "UniVLA");
+        let otter = "clip__instruction__layer-1-otter-mean-224x224__0123456789";
+        for architecture in [Resnet, Trans] {
+            assert_eq!(method_name(architecture, &Embedding(otter.into())), "OTTER");
+        }
+        let prompted = otter.replace("-otter-", "-prompt-");
+        assert_eq!(
+            method_name(Resnet, &Embedding(prompted.clone())),
+            format!("LAPO+VLM({prompted})")
+        );
 
         let tmp = TempDir::new("config");
         let path = tmp.0.join("config.toml");

@@ -10,7 +10,9 @@ use serde::{Deserialize, Serialize};
 
 use super::{Combination, GridSpec, RowKind, SweepError, expand};
 use crate::config::{Config, FdmTarget, Preset};
-use crate::encode::{self, Client, EncodeOptions, Representation, RetryPolicy};
+use crate::encode::{
+    self, Client, EncodeOptions, Reduce, Representation, RetryPolicy, ServedModel, Source,
+};
 use crate::io::write_atomic;
 use crate::prompts::PromptSpec;
 
@@ -43,6 +45,11 @@ pub struct PlanOptions {
     pub random_weights: bool,
     /// The UniVLA baseline's stored keys; `None` leaves it out.
     pub univla: Option<UnivlaKeys>,
+    /// Add the OTTER baseline: LAPO+VLM (`preset`) trained on OTTER's
+    /// text-aware features of the served CLIP, weighted by this prompt
+    /// (each task's instruction, [`PromptSpec::instruction`], as OTTER
+    /// does); `None` leaves it out.
+    pub otter: Option<PromptSpec>,
 }
 
 /// What a UniVLA run trains on, stored in every dataset beforehand by
@@ -236,6 +243,15 @@ pub fn plan(options: &PlanOptions) -> Result<SweepPlan, SweepError> {
         }
         None => None,
     };
+    let otter_row = if let Some(prompt) = &options.otter {
+        notes.push(otter_note(&model, prompt)?);
+        rows.push(RowKind::Baseline {
+            name: "OTTER".into(),
+        });
+        Some(rows.len() - 1)
+    } else {
+        None
+    };
 
     let mut runs = Vec::new();
     let mut add = |task: &str, dataset: &Path, row, name: &str, encode, config: Config| {
@@ -253,25 +269,45 @@ pub fn plan(options: &PlanOptions) -> Result<SweepPlan, SweepError> {
     };
     for (task, dataset, clean) in &tasks {
         let task_id = task.parse()?;
-        for (row, c) in grid.combinations.iter().enumerate() {
+        // A LAPO+VLM run on one representation, encoded in a pass that
+        // stores `pass` (all that share its prompt and source).
+        let vlm_run = |prompt: &Option<PromptSpec>, representation, pass| {
             let single = EncodeOptions {
-                prompt: c.prompt.clone(),
-                representations: vec![c.representation()],
+                prompt: prompt.clone(),
+                representations: vec![representation],
                 batch_size: options.batch_size,
                 concurrency: options.concurrency,
                 limit_trajectories: Some(options.limit_trajectories),
             };
             let key = encode::plan(&client, &single, task_id)?.key().to_string();
+            let mut config = vlm_config.clone();
+            config.lam.target = FdmTarget::Embedding(key.clone());
             let encode = PlannedEncode {
-                key: key.clone(),
-                prompt: c.prompt.clone(),
-                representations: shared_pass(&grid.combinations, c),
+                key,
+                prompt: prompt.clone(),
+                representations: pass,
                 batch_size: options.batch_size,
                 concurrency: options.concurrency,
             };
-            let mut config = vlm_config.clone();
-            config.lam.target = FdmTarget::Embedding(key.clone());
-            add(task, dataset, row, &key, Some(encode), config);
+            Ok::<_, SweepError>((encode, config))
+        };
+        for (row, c) in grid.combinations.iter().enumerate() {
+            let (encode, config) = vlm_run(
+                &c.prompt,
+                c.representation(),
+                shared_pass(&grid.combinations, c),
+            )?;
+            let name = encode.key.clone();
+            add(task, dataset, row, &name, Some(encode), config);
+        }
+        if let (Some(row), Some(prompt)) = (otter_row, &options.otter) {
+            let features = Representation {
+                layer: -1,
+                source: Source::Otter,
+                reduce: Reduce::Mean,
+            };
+            let (encode, config) = vlm_run(&Some(prompt.clone()), features, vec![features])?;
+            add(task, dataset, row, "otter", Some(encode), config);
         }
         add(task, dataset, lapo_row, "lapo", None, lapo_config.clone());
         if let (Some(clean), Some(row)) = (clean, clean_row) {
@@ -295,6 +331,21 @@ pub fn plan(options: &PlanOptions) -> Result<SweepPlan, SweepError> {
     };
     write(&options.out, &plan)?;
     Ok(plan)
+}
+
+/// The table's note on the OTTER row, or why the served model has no OTTER
+/// features.
+fn otter_note(model: &ServedModel, prompt: &PromptSpec) -> Result<String, SweepError> {
+    if model.otter.is_none() {
+        return Err(SweepError::Options(format!(
+            "--otter needs a server with OTTER features (a CLIP checkpoint with both towers); it serves `{}` ({})",
+            model.name, model.model_type
+        )));
+    }
+    Ok(format!(
+        "OTTER: `{}`'s text-aware patch features (`source: otter`), weighted by `{}` filled for each task, as the LAPO+VLM target.",
+        model.name, prompt.template
+    ))
 }
 
 /// The representations one encode pass stores for `c`: those of every

@@ -1,15 +1,20 @@
-//! The UniVLA baseline end to end with the real binaries: per-frame
-//! features from embed-server on the tiny random DINOv2 (`trainer
-//! encode`), the task instruction through a tiny random T5 encoder served
-//! by embed-server, as UniVLA embeds it (`trainer encode --instruction`),
-//! then `trainer
-//! pipeline --preset univla` through every stage to success rates and its
-//! report, and `trainer sweep` with UniVLA beside LAPO.
+//! The baselines end to end with the real binaries.
+//!
+//! UniVLA: per-frame features from embed-server on the tiny random DINOv2
+//! (`trainer encode`), the task instruction through a tiny random T5
+//! encoder served by embed-server, as UniVLA embeds it (`trainer encode
+//! --instruction`), then `trainer pipeline --preset univla` through every
+//! stage to success rates and its report, and `trainer sweep` with UniVLA
+//! beside LAPO.
+//!
+//! OTTER: `trainer pipeline` encoding a tiny random CLIP's text-aware
+//! features (`--source otter`, weighted by the task instruction) as the
+//! LAPO+VLM target, named OTTER in its report, and `trainer sweep --otter`.
 
 use std::path::Path;
 use std::process::Command;
 
-use promptlam_tests::{Server, bin_path, t5_models, tiny_models};
+use promptlam_tests::{Server, bin_path, otter_models, t5_models, tiny_models};
 
 /// The tiny T5 the instruction goes through, under `t5_models()`: a whole
 /// `T5ForConditionalGeneration`, as the released T5 checkpoints are.
@@ -190,5 +195,135 @@ fn univla_runs_through_pipeline_and_sweep() {
     assert_eq!(univla[6], "baseline", "{csv}");
     let md = std::fs::read_to_string(out.join("sweep.md")).unwrap();
     assert!(md.contains("from random-weight models"), "{md}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// What OTTER weighs the patches by here: the tiny CLIP's text tower takes
+/// 16 tokens, one too few for reach's whole instruction in its tokenizer.
+const TINY_INSTRUCTION: &str = "[task-obj]";
+
+/// Tiny LAPO+VLM nets (the OTTER runs) on top of [`SETS`].
+const VLM_SETS: [&str; 2] = ["lam.fdm_num_layers=1", "lam.fdm_expand=1"];
+
+#[test]
+fn otter_runs_through_pipeline_and_sweep() {
+    let dir = std::env::temp_dir().join(format!("otter-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let data = dir.join("reach.h5");
+    collect(&data);
+    // make_otter.py's CLIP: its text tower takes the instruction's tokens.
+    let clip = otter_models().join("clip");
+    let server = Server::start(&["--model", clip.to_str().unwrap(), "--max-batch-size", "8"]);
+    let otter_sets = |cmd: &mut Command| {
+        with_sets(cmd);
+        for set in VLM_SETS {
+            cmd.args(["--set", set]);
+        }
+    };
+
+    // The pipeline encodes the missing features itself, then trains on them.
+    let run_dir = dir.join("runs/otter");
+    let mut pipeline = Command::new(bin_path("trainer"));
+    pipeline
+        .args(["pipeline", "--device", "cpu", "--preset", "lapo-vlm"])
+        .args(["--target", "embedding:auto", "--server", &server.base_url])
+        .args([
+            "--source",
+            "otter",
+            "--prompt",
+            TINY_INSTRUCTION,
+            "--layer",
+            "-1",
+        ])
+        .arg("--dataset")
+        .arg(&data)
+        .arg("--run-dir")
+        .arg(&run_dir)
+        .args(["--set", "decoder.num_labeled_trajectories=[1]"])
+        .args(["--set", "decoder.total_updates=20"]);
+    otter_sets(&mut pipeline);
+    run(&mut pipeline);
+    let config = std::fs::read_to_string(run_dir.join("config.toml")).unwrap();
+    let target = config
+        .lines()
+        .find_map(|l| l.strip_prefix("target = \"embedding:"))
+        .unwrap_or_else(|| panic!("{config}"))
+        .trim_end_matches('"');
+    assert!(
+        target.contains("__custom-goal-position__layer-1-otter-mean-"),
+        "{target}"
+    );
+    // One OTTER vector per frame, as wide as CLIP's joint space. (The file
+    // is closed before the sweep writes to it: HDF5 locks it.)
+    let vectors = hdf5::File::open(&data)
+        .and_then(|f| f.dataset(&format!("unlabeled/traj_00000/embeddings/{target}")))
+        .and_then(|d| d.read_2d::<f32>())
+        .unwrap_or_else(|e| panic!("{target}: {e}"));
+    let width = server.get_json("/info")["model"]["otter"]["projection_dim"]
+        .as_u64()
+        .unwrap() as usize;
+    assert_eq!(vectors.dim(), (21, width));
+    assert!(vectors.iter().all(|v| v.is_finite()));
+    assert_ne!(vectors.row(0), vectors.row(20), "frames differ");
+    let eval = json(&std::fs::read_to_string(run_dir.join("eval.json")).unwrap());
+    assert!(
+        (0.0..=1.0).contains(&eval[0]["success_rate"].as_f64().unwrap()),
+        "{eval}"
+    );
+    let report = std::fs::read_to_string(run_dir.join("report/report.md")).unwrap();
+    assert!(report.contains("| .. | OTTER | reach |"), "{report}");
+
+    // The sweep: the CLIP combination (its image features), LAPO and OTTER.
+    let sweep = |server: &str, out: &Path| {
+        let mut cmd = Command::new(bin_path("trainer"));
+        cmd.args(["sweep", "--device", "cpu", "--server", server])
+            .args([
+                "--random-weights",
+                "--otter",
+                "--otter-prompt",
+                TINY_INSTRUCTION,
+            ])
+            .args(["--layers", "-1"])
+            .args(["--reduces", "mean", "--limit-trajectories", "2"])
+            .arg("--dataset")
+            .arg(&data)
+            .arg("--out")
+            .arg(out);
+        otter_sets(&mut cmd);
+        cmd
+    };
+    let out = dir.join("sweep");
+    let swept = run(&mut sweep(&server.base_url, &out));
+    assert!(swept.contains("3 runs: 3 trained, 0 skipped"), "{swept}");
+    let csv = std::fs::read_to_string(out.join("sweep.csv")).unwrap();
+    let otter: Vec<&str> = csv
+        .lines()
+        .find(|l| l.contains(",OTTER,"))
+        .unwrap_or_else(|| panic!("{csv}"))
+        .split(',')
+        .collect();
+    assert_eq!(otter[6], "baseline", "{csv}");
+    assert!(otter[7].parse::<f64>().unwrap().is_finite(), "{csv}");
+    let md = std::fs::read_to_string(out.join("sweep.md")).unwrap();
+    assert!(
+        md.contains(
+            "`clip`'s text-aware patch features (`source: otter`), weighted by `[task-obj]`"
+        ),
+        "{md}"
+    );
+
+    // A model without OTTER features is refused before anything runs.
+    let dinov2 = tiny_models().join("dinov2");
+    let image = Server::start(&["--model", dinov2.to_str().unwrap()]);
+    let refused = sweep(&image.base_url, &dir.join("refused"))
+        .output()
+        .unwrap();
+    assert!(!refused.status.success());
+    let stderr = String::from_utf8_lossy(&refused.stderr);
+    assert!(
+        stderr.contains("--otter needs a server with OTTER features"),
+        "{stderr}"
+    );
     std::fs::remove_dir_all(&dir).unwrap();
 }
