@@ -9,6 +9,12 @@
 //! `pixtral` tower + Mistral without a sliding window, two vision layers'
 //! features), made by `tests/parity/make_pixtral.py`: images at their own
 //! size in several patch rows, square, wide, tall and smaller than the fit.
+//! And Aya-Vision (`aya_vision`: SigLIP + the pixel-shuffle projector +
+//! Cohere2), made by `tests/parity/make_aya_vision.py`: downsample 2 with
+//! alternating sliding/global layers whose window is shorter than every
+//! prompt and GQA, and downsample 3 with explicit `layer_types`, attention
+//! biases and no GQA; GotOcr2 tiles of one to six per image plus the
+//! thumbnail, square and non-square grids.
 //!
 //! Checked at float32: pixel values (every tile) exactly, image sizes and
 //! ids identical, every decoder hidden state within 1e-4 + 1e-4 relative,
@@ -36,10 +42,17 @@ fn pixtral() -> &'static Fixture {
     FIXTURE.get_or_init(|| Fixture::make("make_pixtral.py", "pixtral_parity"))
 }
 
+fn aya() -> &'static Fixture {
+    static FIXTURE: OnceLock<Fixture> = OnceLock::new();
+    FIXTURE.get_or_init(|| Fixture::make("make_aya_vision.py", "aya_vision_parity"))
+}
+
 /// The fixture that holds a model.
 fn fixture_of(name: &str) -> &'static Fixture {
     if name.starts_with("pixtral") {
         pixtral()
+    } else if name.starts_with("aya_vision") {
+        aya()
     } else {
         anyres()
     }
@@ -62,9 +75,12 @@ fn check_case(model: &Llava, f: &Fixture, case: &Case) -> f32 {
     );
     let d = excess(&input.tiles.pixel_values, &r["pixel_values"], 0.0);
     assert!(d <= 0.0, "{name}: pixel values differ by {d}");
-    let size = r["image_sizes"].to_vec1::<i64>().unwrap();
-    let (h, w) = input.tiles.image_size;
-    assert_eq!(size, vec![h as i64, w as i64], "{name}: image_sizes");
+    // Aya-Vision's processor gives no image sizes.
+    if let Some(size) = r.get("image_sizes") {
+        let (h, w) = input.tiles.image_size;
+        let size = size.to_vec1::<i64>().unwrap();
+        assert_eq!(size, vec![h as i64, w as i64], "{name}: image_sizes");
+    }
     assert_eq!(input.input_ids, ids(&r["input_ids"]), "{name}: input_ids");
     let n = model.num_hidden_states();
     let states = model
@@ -133,6 +149,30 @@ fn pixtral_matches_transformers_in_both_layouts() {
 }
 
 #[test]
+fn aya_vision_matches_transformers_in_both_layouts() {
+    check_layouts("aya_vision", &["", "-hub"]);
+    check_layouts("aya_vision-ds3", &[""]);
+}
+
+#[test]
+fn aya_vision_images_give_several_tiles_in_non_square_grids_and_prompts_outslide_the_window() {
+    let f = aya();
+    for (kind, window) in [("aya_vision", 12), ("aya_vision-ds3", 20)] {
+        let model = load(kind);
+        let mut tiles = std::collections::BTreeSet::new();
+        for name in ["frame", "small", "wide", "tall", "big"] {
+            let input = model.process(&f.image(name), "Hi").unwrap();
+            tiles.insert(input.tiles.pixel_values.dim(0).unwrap());
+            assert!(input.seq_len() > window, "{kind} {name}: the window covers the prompt");
+        }
+        // Square and non-square grids of several tiles (+ the thumbnail).
+        let square = |n: usize| (1..=n).any(|k| k * k == n);
+        assert!(tiles.iter().any(|&n| n > 1 && square(n - 1)), "{kind}: {tiles:?}");
+        assert!(tiles.iter().any(|&n| n > 1 && !square(n - 1)), "{kind}: {tiles:?}");
+    }
+}
+
+#[test]
 fn pixtral_images_span_several_patch_rows_of_their_own_shape() {
     let model = load("pixtral");
     let mut shapes = std::collections::BTreeSet::new();
@@ -179,7 +219,10 @@ fn the_images_cover_both_unpad_branches_several_tiles_and_the_scaling() {
 
 #[test]
 fn mixed_image_sizes_in_a_batch_equal_one_by_one() {
-    for kind in MODELS.into_iter().chain(["pixtral"]) {
+    for kind in MODELS
+        .into_iter()
+        .chain(["pixtral", "aya_vision", "aya_vision-ds3"])
+    {
         let model = load(kind);
         let f = fixture_of(kind);
         let n = model.num_hidden_states();
@@ -239,7 +282,10 @@ fn mixed_image_sizes_in_a_batch_equal_one_by_one() {
 
 #[test]
 fn parameter_counts_are_the_checkpoints_tensors() {
-    for kind in MODELS.into_iter().chain(["pixtral"]) {
+    for kind in MODELS
+        .into_iter()
+        .chain(["pixtral", "aya_vision", "aya_vision-ds3"])
+    {
         let model = load(kind);
         let path = fixture_of(kind).dir.join(kind).join("model.safetensors");
         let stored: usize = candle_core::safetensors::load(&path, &Device::Cpu)

@@ -1,7 +1,8 @@
 //! The `text_config` of the causal language models the composed VLMs put
-//! after their vision tower (`llama`, `mistral`, `qwen2`), resolved to a
-//! [`DecoderConfig`] and its rotary frequencies with transformers' defaults
-//! (`LlamaConfig`, `MistralConfig`, `Qwen2Config`). Both spellings of the
+//! after their vision tower (`llama`, `mistral`, `qwen2`, `cohere2`),
+//! resolved to a [`DecoderConfig`] and its rotary frequencies with
+//! transformers' defaults (`LlamaConfig`, `MistralConfig`, `Qwen2Config`,
+//! `Cohere2Config`). Both spellings of the
 //! rotary keys are read: transformers 5's `rope_parameters` and the hub's
 //! `rope_theta` + `rope_scaling`.
 
@@ -9,11 +10,11 @@ use std::path::Path;
 
 use serde::Deserialize;
 
-use super::decoder::{DecoderConfig, RopeScaling, scaled_inverse_frequencies};
+use super::decoder::{DecoderConfig, DecoderKind, RopeScaling, scaled_inverse_frequencies};
 use super::{Activation, Result, read_json};
 
 /// The `text_config` model types this module reads.
-pub const CAUSAL_LM_TYPES: &[&str] = &["llama", "mistral", "qwen2"];
+pub const CAUSAL_LM_TYPES: &[&str] = &["llama", "mistral", "qwen2", "cohere2"];
 
 /// An int, or a list of ints (`eos_token_id`).
 #[derive(Debug, Clone, Deserialize, PartialEq)]
@@ -44,7 +45,7 @@ struct RawRope {
     original_max_position_embeddings: Option<f32>,
 }
 
-/// Every key of the three configs; `None` takes the model type's default.
+/// Every key of the four configs; `None` takes the model type's default.
 #[derive(Debug, Clone, Default, Deserialize)]
 struct RawText {
     model_type: Option<String>,
@@ -58,6 +59,9 @@ struct RawText {
     hidden_act: Option<Activation>,
     max_position_embeddings: Option<usize>,
     rms_norm_eps: Option<f64>,
+    layer_norm_eps: Option<f64>,
+    logit_scale: Option<f64>,
+    sliding_window_pattern: Option<usize>,
     attention_bias: Option<bool>,
     mlp_bias: Option<bool>,
     sliding_window: Option<usize>,
@@ -98,6 +102,7 @@ impl CausalLmConfig {
             "llama" => (32000, 4096, 11008, 32, None, 2048),
             "mistral" => (32000, 4096, 14336, 32, Some(8), 4096 * 32),
             "qwen2" => (151936, 4096, 22016, 32, Some(32), 32768),
+            "cohere2" => (256000, 8192, 22528, 40, None, 8192),
             other => {
                 return Err(format!(
                     "text_config model_type `{other}` is not implemented (supported: {})",
@@ -106,11 +111,18 @@ impl CausalLmConfig {
             }
         };
         let hidden_size = t.hidden_size.unwrap_or(hidden);
-        let heads = t.num_attention_heads.unwrap_or(32);
+        let cohere2 = model_type == "cohere2";
+        let heads = t
+            .num_attention_heads
+            .unwrap_or(if cohere2 { 64 } else { 32 });
         if heads == 0 {
             return Err("num_attention_heads is 0".into());
         }
-        let head_dim = t.head_dim.unwrap_or(hidden_size / heads);
+        // Cohere2Config sets `head_dim` from the widths, whatever it reads.
+        let head_dim = match t.head_dim {
+            Some(h) if !cohere2 => h,
+            _ => hidden_size / heads,
+        };
         let kv_heads = t.num_key_value_heads.or(kv).unwrap_or(heads);
         if kv_heads == 0 || !heads.is_multiple_of(kv_heads) || !head_dim.is_multiple_of(2) {
             return Err(format!(
@@ -140,24 +152,51 @@ impl CausalLmConfig {
                     t.layer_types.as_deref(),
                 )?
             }
+            "cohere2" => {
+                // transformers builds the sliding mask even when no layer
+                // slides, and cannot without a window.
+                let window = match value.get("sliding_window") {
+                    Some(serde_json::Value::Null) => {
+                        return Err("cohere2 needs a sliding_window (transformers cannot build its masks without one)".into());
+                    }
+                    _ => t.sliding_window.unwrap_or(4096),
+                };
+                cohere2_sliding_windows(
+                    n,
+                    window,
+                    t.sliding_window_pattern.unwrap_or(4),
+                    t.layer_types.as_deref(),
+                )?
+            }
             _ => vec![None; n],
         };
         let attention_bias = t.attention_bias.unwrap_or(false);
         let decoder = DecoderConfig {
+            kind: if cohere2 {
+                DecoderKind::Cohere2 {
+                    logit_scale: t.logit_scale.unwrap_or(0.0625),
+                }
+            } else {
+                DecoderKind::Llama
+            },
             hidden_size,
             intermediate_size: t.intermediate_size.unwrap_or(inter),
             num_attention_heads: heads,
             num_key_value_heads: kv_heads,
             head_dim,
-            rms_norm_eps: t.rms_norm_eps.unwrap_or(1e-6),
+            rms_norm_eps: if cohere2 {
+                t.layer_norm_eps.unwrap_or(1e-5)
+            } else {
+                t.rms_norm_eps.unwrap_or(1e-6)
+            },
             hidden_act: t.hidden_act.unwrap_or(Activation::Silu),
             qkv_bias: model_type == "qwen2" || attention_bias,
-            o_bias: model_type == "llama" && attention_bias,
+            o_bias: (model_type == "llama" || cohere2) && attention_bias,
             mlp_bias: model_type == "llama" && t.mlp_bias.unwrap_or(false),
             fused_projections: false,
             sliding_windows,
             vocab_size: t.vocab_size.unwrap_or(vocab),
-            tie_word_embeddings: t.tie_word_embeddings.or(top_tie).unwrap_or(false),
+            tie_word_embeddings: t.tie_word_embeddings.or(top_tie).unwrap_or(cohere2),
         };
         let rope = t
             .rope_parameters
@@ -169,6 +208,7 @@ impl CausalLmConfig {
         let rope_scaling = rope_scaling(&rope, max_position_embeddings)?;
         let eos_default = match model_type.as_str() {
             "qwen2" => None,
+            "cohere2" => Some(OneOrMany::One(255001)),
             _ => Some(OneOrMany::One(2)),
         };
         Ok(Self {
@@ -231,6 +271,25 @@ fn rope_scaling(rope: &RawRope, max_positions: usize) -> std::result::Result<Rop
             ));
         }
     })
+}
+
+/// Cohere2's per-layer windows: `layer_types` when given, else every
+/// `pattern`-th layer (1-based) is global and the others slide.
+fn cohere2_sliding_windows(
+    n: usize,
+    window: usize,
+    pattern: usize,
+    layer_types: Option<&[String]>,
+) -> std::result::Result<Vec<Option<usize>>, String> {
+    if layer_types.is_some() {
+        return qwen2_sliding_windows(n, Some(window), 0, layer_types);
+    }
+    if pattern == 0 {
+        return Err("sliding_window_pattern is 0".into());
+    }
+    Ok((0..n)
+        .map(|i| ((i + 1) % pattern != 0).then_some(window))
+        .collect())
 }
 
 /// Qwen2's per-layer windows: `layer_types` when given, else the layers from
@@ -311,6 +370,22 @@ mod tests {
                 .unwrap_err()
                 .contains("yarn")
         );
+        let c = CausalLmConfig::from_value(
+            &serde_json::json!({"model_type": "cohere2", "num_hidden_layers": 5, "sliding_window_pattern": 2,
+                "hidden_size": 64, "num_attention_heads": 4, "head_dim": 99, "attention_bias": true}),
+            "llama",
+            None,
+        )
+        .unwrap();
+        let w = Some(4096);
+        assert_eq!(c.decoder.sliding_windows, vec![w, None, w, None, w]);
+        assert_eq!(c.decoder.head_dim, 16);
+        assert!(c.decoder.qkv_bias && c.decoder.o_bias && !c.decoder.mlp_bias);
+        assert!(c.decoder.tie_word_embeddings);
+        assert_eq!(c.decoder.kind, DecoderKind::Cohere2 { logit_scale: 0.0625 });
+        assert_eq!((c.decoder.rms_norm_eps, c.eos_token_ids.clone()), (1e-5, vec![255001]));
+        let null = serde_json::json!({"model_type": "cohere2", "sliding_window": null});
+        assert!(CausalLmConfig::from_value(&null, "llama", None).is_err());
         let gemma = serde_json::json!({"model_type": "gemma"});
         assert!(CausalLmConfig::from_value(&gemma, "llama", None).is_err());
     }

@@ -280,6 +280,40 @@ impl ImagePrompter {
     /// `text_image` stands for the image token (as the family's processor
     /// replaces it).
     pub fn load_with(dir: &Path, image_token_id: u32, text_image: Option<&str>) -> Result<Self> {
+        let prompter = Self::open(dir, image_token_id, text_image)?;
+        // The template must place the image, or no prompt could carry it.
+        let probe = prompter.ids("Describe the image.", 1)?;
+        if !probe.contains(&image_token_id) {
+            return Err(ModelError::Config {
+                path: dir.to_path_buf(),
+                message: format!(
+                    "the chat template renders no image token (id {}) for an image turn",
+                    image_token_id
+                ),
+            });
+        }
+        Ok(prompter)
+    }
+
+    /// As [`Self::load`], for a processor that replaces the template's
+    /// image `marker` with text of its own before tokenising (Aya-Vision's
+    /// `<image>`): the template must render the marker.
+    pub fn load_expanding(dir: &Path, image_token_id: u32, marker: &str) -> Result<Self> {
+        let prompter = Self::open(dir, image_token_id, None)?;
+        if !prompter
+            .template
+            .render_user_turn("Describe the image.")?
+            .contains(marker)
+        {
+            return Err(ModelError::Config {
+                path: dir.to_path_buf(),
+                message: format!("the chat template renders no `{marker}` for an image turn"),
+            });
+        }
+        Ok(prompter)
+    }
+
+    fn open(dir: &Path, image_token_id: u32, text_image: Option<&str>) -> Result<Self> {
         let template = ChatTemplate::load_with(dir, text_image)?.ok_or_else(|| ModelError::Config {
             path: dir.to_path_buf(),
             message: "no chat template (chat_template.jinja, chat_template.json or tokenizer_config.json's chat_template): a chat VLM checkpoint ships one".into(),
@@ -299,24 +333,12 @@ impl ImagePrompter {
                         "the image token id {image_token_id} is not in the vocabulary"
                     ),
                 })?;
-        let prompter = Self {
+        Ok(Self {
             template,
             tokenizer,
             image_token_id,
             image_token,
-        };
-        // The template must place the image, or no prompt could carry it.
-        let probe = prompter.ids("Describe the image.", 1)?;
-        if !probe.contains(&image_token_id) {
-            return Err(ModelError::Config {
-                path: dir.to_path_buf(),
-                message: format!(
-                    "the chat template renders no image token (id {}) for an image turn",
-                    image_token_id
-                ),
-            });
-        }
-        Ok(prompter)
+        })
     }
 
     /// The ids of one user turn (image, then `prompt`), each image token
@@ -338,13 +360,7 @@ impl ImagePrompter {
         if let Some(marker) = self.template.text_image() {
             text = text.replace(marker, &self.image_token);
         }
-        let encoding =
-            self.tokenizer
-                .encode(text.as_str(), true)
-                .map_err(|e| ModelError::Tokenizer {
-                    dir: Default::default(),
-                    message: e.to_string(),
-                })?;
+        let encoding = self.encode(&text)?;
         let mut ids = Vec::with_capacity(encoding.len() + placeholder.len());
         for &id in encoding.get_ids() {
             if id == self.image_token_id {
@@ -354,6 +370,25 @@ impl ImagePrompter {
             }
         }
         Ok(ids)
+    }
+
+    /// The ids of one user turn (image, then `prompt`) with the template's
+    /// image `marker` replaced by `image_text`, tokenised with the rest.
+    pub fn ids_expanded(&self, prompt: &str, marker: &str, image_text: &str) -> Result<Vec<u32>> {
+        let text = self
+            .template
+            .render_user_turn(prompt)?
+            .replace(marker, image_text);
+        Ok(self.encode(&text)?.get_ids().to_vec())
+    }
+
+    fn encode(&self, text: &str) -> Result<tokenizers::Encoding> {
+        self.tokenizer
+            .encode(text, true)
+            .map_err(|e| ModelError::Tokenizer {
+                dir: Default::default(),
+                message: e.to_string(),
+            })
     }
 }
 

@@ -4,6 +4,10 @@
 //! as angles per position (plain RoPE with default, linear or llama3
 //! frequencies, Qwen-VL's M-RoPE, ...), a KV cache
 //! for greedy decoding, and the `hidden_states` tuple tapped layer by layer.
+//! Cohere2 ([`DecoderKind::Cohere2`]) is the same blocks arranged its way:
+//! one bias-free LayerNorm feeding attention and MLP in parallel, RoPE in
+//! the interleaved layout on the sliding-window layers only (its global
+//! layers see no positions), and scaled logits.
 //!
 //! Weight names are those of transformers' Llama/Mistral/Qwen2 modules under
 //! a prefix: `embed_tokens`, `layers.{i}.{input_layernorm,
@@ -18,14 +22,29 @@ use candle_nn::{Linear, VarBuilder};
 
 use super::{Activation, Taps};
 
+/// How a decoder's blocks are arranged.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum DecoderKind {
+    /// Llama, Mistral, Qwen2, Phi-3: RMSNorm before attention and before
+    /// the MLP, one after the other; rotate-half RoPE on every layer.
+    Llama,
+    /// Cohere2 (`Cohere2DecoderLayer`): `x + attn(ln(x)) + mlp(ln(x))` with
+    /// one LayerNorm without bias (`input_layernorm`, and `norm`);
+    /// interleaved RoPE where a layer slides, none on full-attention layers;
+    /// logits times `logit_scale`.
+    Cohere2 { logit_scale: f64 },
+}
+
 /// The shape of a decoder, mapped from each family's own config.
 #[derive(Debug, Clone, PartialEq)]
 pub struct DecoderConfig {
+    pub kind: DecoderKind,
     pub hidden_size: usize,
     pub intermediate_size: usize,
     pub num_attention_heads: usize,
     pub num_key_value_heads: usize,
     pub head_dim: usize,
+    /// The norms' epsilon (`rms_norm_eps`; Cohere2's `layer_norm_eps`).
     pub rms_norm_eps: f64,
     /// The MLP's gate activation (`hidden_act`; SiLU in every family so far).
     pub hidden_act: Activation,
@@ -60,7 +79,11 @@ impl DecoderConfig {
         let mlp = 3 * d * i + bias(self.mlp_bias, 2 * i + d);
         let embed = self.vocab_size * d;
         let head = if self.tie_word_embeddings { 0 } else { embed };
-        embed + self.sliding_windows.len() * (2 * d + attention + mlp) + d + head
+        let norms = match self.kind {
+            DecoderKind::Llama => 2 * d,
+            DecoderKind::Cohere2 { .. } => d,
+        };
+        embed + self.sliding_windows.len() * (norms + attention + mlp) + d + head
     }
 }
 
@@ -87,6 +110,56 @@ impl RmsNorm {
             .broadcast_div(&(var + self.eps)?.sqrt()?)?
             .to_dtype(dtype)?;
         x.broadcast_mul(&self.weight)
+    }
+}
+
+/// Cohere's LayerNorm: mean and variance in `f32`, scaled by the weight in
+/// `f32`, no bias, cast back.
+pub(crate) struct BiasFreeLayerNorm {
+    weight: Tensor,
+    eps: f64,
+}
+
+impl BiasFreeLayerNorm {
+    pub fn load(size: usize, eps: f64, vb: VarBuilder) -> candle_core::Result<Self> {
+        Ok(Self {
+            weight: vb.get(size, "weight")?,
+            eps,
+        })
+    }
+
+    pub fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        let dtype = x.dtype();
+        let x = x.to_dtype(DType::F32)?;
+        let x = x.broadcast_sub(&x.mean_keepdim(D::Minus1)?)?;
+        let var = x.sqr()?.mean_keepdim(D::Minus1)?;
+        x.broadcast_div(&(var + self.eps)?.sqrt()?)?
+            .broadcast_mul(&self.weight.to_dtype(DType::F32)?)?
+            .to_dtype(dtype)
+    }
+}
+
+/// A decoder's norm, by [`DecoderKind`].
+pub(crate) enum Norm {
+    Rms(RmsNorm),
+    Layer(BiasFreeLayerNorm),
+}
+
+impl Norm {
+    fn load(c: &DecoderConfig, vb: VarBuilder) -> candle_core::Result<Self> {
+        Ok(match c.kind {
+            DecoderKind::Llama => Self::Rms(RmsNorm::load(c.hidden_size, c.rms_norm_eps, vb)?),
+            DecoderKind::Cohere2 { .. } => {
+                Self::Layer(BiasFreeLayerNorm::load(c.hidden_size, c.rms_norm_eps, vb)?)
+            }
+        })
+    }
+
+    pub fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        match self {
+            Self::Rms(n) => n.forward(x),
+            Self::Layer(n) => n.forward(x),
+        }
     }
 }
 
@@ -128,17 +201,29 @@ impl RopeAngles {
     /// `x` `[B, heads, T, hd]`, rotated in `f32` and cast back; dims past
     /// `rot` pass through.
     pub fn apply(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        self.apply_layout(x, false)
+    }
+
+    /// As [`Self::apply`], rotating pairs of adjacent dims (`2i`, `2i + 1`)
+    /// by angle `i` when `interleaved` (Cohere's `rotate_half`) instead of
+    /// dims `i` and `i + rot/2`.
+    pub fn apply_layout(&self, x: &Tensor, interleaved: bool) -> candle_core::Result<Tensor> {
+        let rope = if interleaved {
+            candle_nn::rotary_emb::rope_i
+        } else {
+            candle_nn::rotary_emb::rope
+        };
         let dtype = x.dtype();
         let hd = x.dim(D::Minus1)?;
         let rot = 2 * self.cos.dim(D::Minus1)?;
         let x = x.to_dtype(DType::F32)?;
         let rotated = if rot < hd {
             let head = x.narrow(D::Minus1, 0, rot)?.contiguous()?;
-            let head = candle_nn::rotary_emb::rope(&head, &self.cos, &self.sin)?;
+            let head = rope(&head, &self.cos, &self.sin)?;
             let pass = x.narrow(D::Minus1, rot, hd - rot)?.contiguous()?;
             Tensor::cat(&[&head, &pass], D::Minus1)?.contiguous()?
         } else {
-            candle_nn::rotary_emb::rope(&x.contiguous()?, &self.cos, &self.sin)?
+            rope(&x.contiguous()?, &self.cos, &self.sin)?
         };
         rotated.to_dtype(dtype)
     }
@@ -344,7 +429,7 @@ pub(crate) fn run_layers<L>(
     x: Tensor,
     cache: Option<&mut KvCache>,
     taps: &Taps,
-    final_norm: &RmsNorm,
+    final_norm: impl Fn(&Tensor) -> candle_core::Result<Tensor>,
     mut layer: impl FnMut(
         usize,
         &L,
@@ -379,7 +464,7 @@ pub(crate) fn run_layers<L>(
         }
         return Ok((kept, None));
     }
-    let last = final_norm.forward(&x)?;
+    let last = final_norm(&x)?;
     if taps.contains(n) {
         kept.push(last.clone());
     }
@@ -431,10 +516,23 @@ struct Attention {
     heads: usize,
     kv_heads: usize,
     head_dim: usize,
+    /// Whether q and k are rotated, and in which layout.
+    rope: Option<RopeLayout>,
+}
+
+/// Which dims RoPE pairs.
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum RopeLayout {
+    RotateHalf,
+    Interleaved,
 }
 
 impl Attention {
-    fn load(c: &DecoderConfig, vb: VarBuilder) -> candle_core::Result<Self> {
+    fn load(
+        c: &DecoderConfig,
+        window: Option<usize>,
+        vb: VarBuilder,
+    ) -> candle_core::Result<Self> {
         let (d, hd) = (c.hidden_size, c.head_dim);
         let (q, kv) = (c.num_attention_heads * hd, c.num_key_value_heads * hd);
         let (q_proj, k_proj, v_proj) = if c.fused_projections {
@@ -457,6 +555,10 @@ impl Attention {
             heads: c.num_attention_heads,
             kv_heads: c.num_key_value_heads,
             head_dim: hd,
+            rope: match c.kind {
+                DecoderKind::Llama => Some(RopeLayout::RotateHalf),
+                DecoderKind::Cohere2 { .. } => window.map(|_| RopeLayout::Interleaved),
+            },
         })
     }
 
@@ -473,8 +575,12 @@ impl Attention {
                 .transpose(1, 2)?
                 .contiguous()
         };
-        let q = rope.apply(&split(self.q_proj.forward(x)?, self.heads)?)?;
-        let mut k = rope.apply(&split(self.k_proj.forward(x)?, self.kv_heads)?)?;
+        let rotate = |y: Tensor| match self.rope {
+            Some(layout) => rope.apply_layout(&y, layout == RopeLayout::Interleaved),
+            None => Ok(y),
+        };
+        let q = rotate(split(self.q_proj.forward(x)?, self.heads)?)?;
+        let mut k = rotate(split(self.k_proj.forward(x)?, self.kv_heads)?)?;
         let mut v = split(self.v_proj.forward(x)?, self.kv_heads)?;
         if let Some((pk, pv)) = past {
             k = Tensor::cat(&[pk, &k], 2)?;
@@ -493,9 +599,10 @@ impl Attention {
 }
 
 struct Layer {
-    input_layernorm: RmsNorm,
+    input_layernorm: Norm,
     self_attn: Attention,
-    post_attention_layernorm: RmsNorm,
+    /// `None`: Cohere2's parallel block, whose MLP reads `input_layernorm`.
+    post_attention_layernorm: Option<Norm>,
     gate_proj: Linear,
     up_proj: Linear,
     down_proj: Linear,
@@ -519,14 +626,14 @@ impl Layer {
                 linear(d, i, c.mlp_bias, mlp.pp("up_proj"))?,
             )
         };
+        let post_attention_layernorm = match c.kind {
+            DecoderKind::Llama => Some(Norm::load(c, vb.pp("post_attention_layernorm"))?),
+            DecoderKind::Cohere2 { .. } => None,
+        };
         Ok(Self {
-            input_layernorm: RmsNorm::load(d, c.rms_norm_eps, vb.pp("input_layernorm"))?,
-            self_attn: Attention::load(c, vb.pp("self_attn"))?,
-            post_attention_layernorm: RmsNorm::load(
-                d,
-                c.rms_norm_eps,
-                vb.pp("post_attention_layernorm"),
-            )?,
+            input_layernorm: Norm::load(c, vb.pp("input_layernorm"))?,
+            self_attn: Attention::load(c, window, vb.pp("self_attn"))?,
+            post_attention_layernorm,
             gate_proj,
             up_proj,
             down_proj: linear(i, d, c.mlp_bias, mlp.pp("down_proj"))?,
@@ -542,22 +649,32 @@ impl Layer {
         mask: &Tensor,
         past: Option<&(Tensor, Tensor)>,
     ) -> candle_core::Result<(Tensor, (Tensor, Tensor))> {
-        let (att, present) =
-            self.self_attn
-                .forward(&self.input_layernorm.forward(x)?, rope, mask, past)?;
-        let h = (x + att)?;
-        let y = self.post_attention_layernorm.forward(&h)?;
-        let ff = (self.act.forward(&self.gate_proj.forward(&y)?)? * self.up_proj.forward(&y)?)?;
-        Ok(((h + self.down_proj.forward(&ff)?)?, present))
+        let normed = self.input_layernorm.forward(x)?;
+        let (att, present) = self.self_attn.forward(&normed, rope, mask, past)?;
+        let mlp = |y: &Tensor| {
+            let ff = (self.act.forward(&self.gate_proj.forward(y)?)? * self.up_proj.forward(y)?)?;
+            self.down_proj.forward(&ff)
+        };
+        let out = match &self.post_attention_layernorm {
+            Some(norm) => {
+                let h = (x + att)?;
+                let ff = mlp(&norm.forward(&h)?)?;
+                (h + ff)?
+            }
+            None => ((x + att)? + mlp(&normed)?)?,
+        };
+        Ok((out, present))
     }
 }
 
 pub(crate) struct Decoder {
     embed_tokens: Tensor,
     layers: Vec<Layer>,
-    norm: RmsNorm,
+    norm: Norm,
     /// `[vocab, D]`: `lm_head.weight`, or the embedding table when tied.
     lm_head: Tensor,
+    /// Cohere2's `logit_scale`.
+    logit_scale: Option<f64>,
 }
 
 impl Decoder {
@@ -580,8 +697,12 @@ impl Decoder {
         Ok(Self {
             embed_tokens,
             layers,
-            norm: RmsNorm::load(d, c.rms_norm_eps, vb.pp("norm"))?,
+            norm: Norm::load(c, vb.pp("norm"))?,
             lm_head,
+            logit_scale: match c.kind {
+                DecoderKind::Llama => None,
+                DecoderKind::Cohere2 { logit_scale } => Some(logit_scale),
+            },
         })
     }
 
@@ -624,7 +745,7 @@ impl Decoder {
             x,
             cache,
             taps,
-            &self.norm,
+            |x| self.norm.forward(x),
             |_, layer, x, past| {
                 let mask = match masks.iter().find(|(w, _)| *w == layer.window) {
                     Some((_, m)) => m.clone(),
@@ -646,7 +767,11 @@ impl Decoder {
 
     /// Logits `[N, vocab]` of final states `[N, D]` (after the norm).
     pub fn logits(&self, h: &Tensor) -> candle_core::Result<Tensor> {
-        h.matmul(&self.lm_head.t()?)
+        let logits = h.matmul(&self.lm_head.t()?)?;
+        match self.logit_scale {
+            Some(scale) => logits * scale,
+            None => Ok(logits),
+        }
     }
 }
 

@@ -66,6 +66,7 @@ pub const SUPPORTED_MODEL_TYPES: &[&str] = &[
     "phi4_multimodal",
     "phi4mm",
     "llava",
+    "aya_vision",
 ];
 
 /// The families that take a LoRA adapter (merged at load).
@@ -489,7 +490,7 @@ pub fn load(
         "dinov2" => Box::new(dinov2::Dinov2::load(dir, &config, device, dtype)?),
         "molmo" => Box::new(molmo::Molmo::load(dir, device, dtype)?),
         "qwen2_vl" | "qwen2_5_vl" => Box::new(qwen2_vl::QwenVl::load(dir, adapter, device, dtype)?),
-        "llava_next" | "llava_onevision" | "llava" => {
+        "llava_next" | "llava_onevision" | "llava" | "aya_vision" => {
             Box::new(llava::Llava::load(dir, device, dtype)?)
         }
         "t5" | "mt5" => Box::new(t5::T5::load(dir, &config, device, dtype)?),

@@ -14,7 +14,7 @@ use serde::Deserialize;
 
 use super::Activation;
 use super::causal_lm::OneOrMany;
-use super::decoder::{DecoderConfig, RopeAngles};
+use super::decoder::{DecoderConfig, DecoderKind, RopeAngles};
 
 #[derive(Debug, Clone, Default, Deserialize)]
 struct RawRope {
@@ -151,6 +151,7 @@ impl Phi3Config {
         }
         let n = t.num_hidden_layers.unwrap_or(32);
         let decoder = DecoderConfig {
+            kind: DecoderKind::Llama,
             hidden_size,
             intermediate_size: t.intermediate_size.unwrap_or(8192),
             num_attention_heads: heads,

@@ -1,9 +1,9 @@
-//! `config.json` of `llava_next`, `llava_onevision` and `llava` (Pixtral)
-//! checkpoints: a vision tower (`clip_vision_model`, `siglip_vision_model`
-//! or `pixtral`), a causal LM `text_config` (see
+//! `config.json` of `llava_next`, `llava_onevision`, `llava` (Pixtral) and
+//! `aya_vision` checkpoints: a vision tower (`clip_vision_model`,
+//! `siglip_vision_model` or `pixtral`), a causal LM `text_config` (see
 //! [`crate::models::causal_lm`]) and the keys that compose them, with
 //! transformers' defaults (`LlavaNextConfig`, `LlavaOnevisionConfig`,
-//! `LlavaConfig`). The hub and transformers 5 write the same nested layout;
+//! `LlavaConfig`, `AyaVisionConfig`). The hub and transformers 5 write the same nested layout;
 //! they differ in the rotary keys, which are read both ways.
 
 use serde::Deserialize;
@@ -93,6 +93,22 @@ struct RawTop {
     tie_word_embeddings: Option<bool>,
     image_grid_pinpoints: Option<Vec<[u32; 2]>>,
     vision_aspect_ratio: Option<String>,
+    downsample_factor: Option<usize>,
+    alignment_intermediate_size: Option<usize>,
+    adapter_layer_norm_eps: Option<f64>,
+}
+
+/// Aya-Vision's projector (`AyaVisionMultiModalProjector`): each
+/// `factor x factor` block of a tile's patch features concatenated
+/// ("pixel shuffle"), LayerNorm, `linear_1` to `intermediate` features
+/// split into value and gate halves (SwiGLU), `linear_2`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PixelShuffle {
+    pub factor: usize,
+    /// `alignment_intermediate_size` (the text width when absent).
+    pub intermediate: usize,
+    /// `adapter_layer_norm_eps`.
+    pub eps: f64,
 }
 
 /// A `llava_next` / `llava_onevision` / `llava` checkpoint, resolved.
@@ -118,6 +134,8 @@ pub struct LlavaConfig {
     /// SigLIP's `vision_use_head`: the checkpoint holds the attention
     /// pooling head (unused here: it pools `last_hidden_state` only).
     pub vision_head: bool,
+    /// `aya_vision`: the tiles' features are shuffled, not laid on a grid.
+    pub pixel_shuffle: Option<PixelShuffle>,
 }
 
 impl LlavaConfig {
@@ -165,8 +183,13 @@ impl LlavaConfig {
         };
         let d = self.text.decoder.hidden_size;
         let dv = self.vision.hidden_size() * self.feature_layers.len();
-        let bias = if self.projector_bias { 2 * d } else { 0 };
-        let projector = dv * d + d * d + bias;
+        let projector = match self.pixel_shuffle {
+            Some(p) => {
+                let f = dv * p.factor * p.factor;
+                2 * f + f * p.intermediate + p.intermediate + p.intermediate / 2 * d + d
+            }
+            None => dv * d + d * d + if self.projector_bias { 2 * d } else { 0 },
+        };
         let newline = if self.pinpoints.is_empty() { 0 } else { d };
         vision + projector + newline + self.text.decoder.parameter_count()
     }
@@ -176,16 +199,21 @@ impl LlavaConfig {
     /// Parses `config.json`; `Err` says what is unsupported or inconsistent.
     pub fn from_value(value: &serde_json::Value) -> Result<Self, String> {
         let top: RawTop = serde_json::from_value(value.clone()).map_err(|e| e.to_string())?;
-        let (onevision, plain) = match top.model_type.as_str() {
-            "llava_next" => (false, false),
-            "llava_onevision" => (true, false),
-            "llava" => (false, true),
+        let (onevision, plain, aya) = match top.model_type.as_str() {
+            "llava_next" => (false, false, false),
+            "llava_onevision" => (true, false, false),
+            "llava" => (false, true, false),
+            "aya_vision" => (false, false, true),
             other => return Err(format!("model_type `{other}` is not a LLaVA model")),
         };
-        let vision_value = top
-            .vision_config
-            .clone()
-            .ok_or("no vision_config: the vision tower is unknown")?;
+        let vision_value = match top.vision_config.clone() {
+            Some(v) => v,
+            // AyaVisionConfig's default tower.
+            None if aya => serde_json::json!({"model_type": "siglip_vision_model",
+                "hidden_size": 1152, "intermediate_size": 4304, "patch_size": 14, "image_size": 384,
+                "num_hidden_layers": 26, "num_attention_heads": 14, "vision_use_head": false}),
+            None => return Err("no vision_config: the vision tower is unknown".into()),
+        };
         let vision_value_head = vision_value
             .get("vision_use_head")
             .and_then(|v| v.as_bool());
@@ -204,11 +232,16 @@ impl LlavaConfig {
                         .into(),
                 );
             }
+            Some("clip_vision_model") if aya => {
+                return Err(
+                    "`aya_vision` is implemented with a `siglip_vision_model` tower".into(),
+                );
+            }
             Some("clip_vision_model") => VisionConfig::Clip(
                 serde_json::from_value(vision_value).map_err(|e| parse("clip") + &e.to_string())?,
             ),
             // transformers' sub-config default.
-            None if !onevision => VisionConfig::Clip(
+            None if !onevision && !aya => VisionConfig::Clip(
                 serde_json::from_value(vision_value).map_err(|e| parse("clip") + &e.to_string())?,
             ),
             None => VisionConfig::Siglip(
@@ -228,7 +261,11 @@ impl LlavaConfig {
                 "vision image_size {image} must hold at least one patch of {patch}"
             ));
         }
-        let default_text = if onevision { "qwen2" } else { "llama" };
+        let default_text = match (onevision, aya) {
+            (true, _) => "qwen2",
+            (_, true) => "cohere2",
+            _ => "llama",
+        };
         let text = CausalLmConfig::from_value(
             top.text_config.as_ref().unwrap_or(&serde_json::json!({})),
             default_text,
@@ -237,7 +274,7 @@ impl LlavaConfig {
         let strategy = top
             .vision_feature_select_strategy
             .clone()
-            .unwrap_or_else(|| if onevision { "full" } else { "default" }.into());
+            .unwrap_or_else(|| if onevision || aya { "full" } else { "default" }.into());
         let drop_cls = match strategy.as_str() {
             "default" => true,
             "full" => false,
@@ -255,7 +292,7 @@ impl LlavaConfig {
         let layers = match top
             .vision_feature_layer
             .clone()
-            .unwrap_or(OneOrManyLayers::One(if onevision { -1 } else { -2 }))
+            .unwrap_or(OneOrManyLayers::One(if onevision || aya { -1 } else { -2 }))
         {
             OneOrManyLayers::One(l) => vec![l],
             OneOrManyLayers::Many(v) => v,
@@ -285,7 +322,30 @@ impl LlavaConfig {
                 "vision_feature_select_strategy `{strategy}` leaves {per_tile} features per tile for a {g}x{g} patch grid"
             ));
         }
-        let pinpoints: Vec<(u32, u32)> = if plain {
+        let pixel_shuffle = if aya {
+            let factor = top.downsample_factor.unwrap_or(2);
+            if factor == 0 || !g.is_multiple_of(factor) {
+                return Err(format!(
+                    "downsample_factor {factor} must divide the {g}x{g} patch grid"
+                ));
+            }
+            let intermediate = top
+                .alignment_intermediate_size
+                .unwrap_or(text.decoder.hidden_size);
+            if intermediate == 0 || !intermediate.is_multiple_of(2) {
+                return Err(format!(
+                    "alignment_intermediate_size {intermediate} must be even (SwiGLU halves it)"
+                ));
+            }
+            Some(PixelShuffle {
+                factor,
+                intermediate,
+                eps: top.adapter_layer_norm_eps.unwrap_or(1e-6),
+            })
+        } else {
+            None
+        };
+        let pinpoints: Vec<(u32, u32)> = if plain || aya {
             Vec::new()
         } else {
             top.image_grid_pinpoints
@@ -295,6 +355,7 @@ impl LlavaConfig {
         };
         let side = vision.image_size() as u32;
         if !plain
+            && !aya
             && (pinpoints.is_empty()
                 || pinpoints
                     .iter()
@@ -328,16 +389,20 @@ impl LlavaConfig {
             model_type: top.model_type,
             vision,
             text,
-            image_token_id: top
-                .image_token_index
-                .or(top.image_token_id)
-                .unwrap_or(if onevision { 151646 } else { 32000 }),
+            image_token_id: top.image_token_index.or(top.image_token_id).unwrap_or(
+                match (onevision, aya) {
+                    (true, _) => 151646,
+                    (_, true) => 255036,
+                    _ => 32000,
+                },
+            ),
             projector_act: top.projector_hidden_act.unwrap_or(Activation::Gelu),
             projector_bias: top.multimodal_projector_bias.unwrap_or(true),
             feature_layers,
             drop_cls,
             pinpoints,
             max_tiles,
+            pixel_shuffle,
         })
     }
 }

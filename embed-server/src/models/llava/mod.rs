@@ -17,6 +17,12 @@
 //! [`crate::models::decoder`]) runs with 1-D rotary positions. The
 //! `hidden_states` are the decoder's, as transformers returns them.
 //!
+//! Aya-Vision (`aya_vision`, [`got_ocr2`]) tiles the image GotOcr2's way
+//! (the grid of tiles closest to its aspect, then a thumbnail) through a
+//! SigLIP tower; each tile's features are pixel-shuffled
+//! ([`PixelShuffle`]) and projected through a SwiGLU, one feature per
+//! `<|IMG_PATCH|>`, and the decoder is Cohere2.
+//!
 //! Pixtral ([`pixtral`]) instead takes the image at its own size (shrunk to
 //! fit `longest_edge`, in whole patches) through the Pixtral encoder
 //! ([`crate::models::pixtral`]); every patch's projected feature replaces
@@ -36,6 +42,7 @@
 //! writes (`vision_tower.*` without `vision_model.`).
 
 mod config;
+mod got_ocr2;
 mod pixtral;
 mod processor;
 
@@ -45,7 +52,8 @@ use candle_core::{D, DType, Device, IndexOp, Module, Tensor};
 use candle_nn::{Linear, VarBuilder};
 use image::DynamicImage;
 
-pub use config::{LlavaConfig, VisionConfig};
+pub use config::{LlavaConfig, PixelShuffle, VisionConfig};
+pub use got_ocr2::GotOcr2Processor;
 pub use pixtral::PixtralProcessor;
 pub use processor::{AnyresProcessor, Tiles, select_best_resolution};
 
@@ -95,6 +103,12 @@ enum ImagePath {
         processor: PixtralProcessor,
         tower: super::pixtral::Tower,
     },
+    /// Aya-Vision: GotOcr2 tiles through SigLIP, each tile's features
+    /// pixel-shuffled; the tiles' features one after the other.
+    Shuffled {
+        processor: GotOcr2Processor,
+        tower: siglip::Tower,
+    },
 }
 
 impl VisionEncoder {
@@ -106,17 +120,66 @@ impl VisionEncoder {
     }
 }
 
-struct Projector {
-    linear_1: Linear,
-    act: Activation,
-    linear_2: Linear,
+enum Projector {
+    /// LLaVA's `linear_2(act(linear_1(x)))`.
+    Mlp {
+        linear_1: Linear,
+        act: Activation,
+        linear_2: Linear,
+    },
+    /// Aya-Vision's (see [`PixelShuffle`]).
+    Shuffle {
+        factor: usize,
+        layernorm: candle_nn::LayerNorm,
+        linear_1: Linear,
+        linear_2: Linear,
+    },
 }
 
 impl Projector {
+    /// `x` `[N, tokens, C]` (Aya: a square grid of tokens per tile).
     fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
-        self.linear_2
-            .forward(&self.act.forward(&self.linear_1.forward(x)?)?)
+        match self {
+            Self::Mlp {
+                linear_1,
+                act,
+                linear_2,
+            } => linear_2.forward(&act.forward(&linear_1.forward(x)?)?),
+            Self::Shuffle {
+                factor,
+                layernorm,
+                linear_1,
+                linear_2,
+            } => {
+                let x = pixel_shuffle(x, *factor)?;
+                let h = linear_1.forward(&layernorm.forward(&x)?)?;
+                let half = h.dim(D::Minus1)? / 2;
+                let value = h.narrow(D::Minus1, 0, half)?;
+                let gate = h.narrow(D::Minus1, half, half)?;
+                linear_2.forward(&(candle_nn::ops::silu(&gate)? * value)?)
+            }
+        }
     }
+}
+
+/// `AyaVisionMultiModalProjector.pixel_shuffle`, flattened: `x`
+/// `[N, g*g, C]` (patches row-major) to `[N, (g/f)^2, f*f*C]`, the features
+/// of each `f x f` block of patches side by side — row offset major, then
+/// column offset, then channel — and the blocks row-major.
+fn pixel_shuffle(x: &Tensor, f: usize) -> candle_core::Result<Tensor> {
+    let (n, s, c) = x.dims3()?;
+    let g = (s as f64).sqrt() as usize;
+    if g * g != s || !g.is_multiple_of(f) {
+        candle_core::bail!("{s} features are no square grid divisible by {f}");
+    }
+    let b = g / f;
+    x.reshape((n, g, b, f * c))?
+        .transpose(1, 2)?
+        .contiguous()?
+        .reshape((n, b, b, f * f * c))?
+        .transpose(1, 2)?
+        .contiguous()?
+        .reshape((n, b * b, f * f * c))
 }
 
 /// Where an image's tile features go: the grid of tiles, the part of the
@@ -234,7 +297,14 @@ impl Llava {
                 message,
             }
         })?;
-        let prompter = ImagePrompter::load(dir, config.image_token_id)?;
+        let shuffle_processor = match config.pixel_shuffle {
+            Some(_) => Some(GotOcr2Processor::load(dir)?),
+            None => None,
+        };
+        let prompter = match &shuffle_processor {
+            Some(p) => ImagePrompter::load_expanding(dir, config.image_token_id, &p.image_marker)?,
+            None => ImagePrompter::load(dir, config.image_token_id)?,
+        };
         let lazy = LazySafetensors::open(dir)?;
         let vision_probe = match config.vision {
             VisionConfig::Pixtral(_) => "patch_conv.weight",
@@ -270,9 +340,16 @@ impl Llava {
                 }
             }
             VisionConfig::Clip(c) => anyres(VisionEncoder::Clip(clip::Tower::load(tower_vb, c)?))?,
-            VisionConfig::Siglip(c) => {
-                anyres(VisionEncoder::Siglip(siglip::Tower::load(tower_vb, c)?))?
-            }
+            VisionConfig::Siglip(c) => match shuffle_processor {
+                Some(processor) => {
+                    Self::check_shuffled(dir, &config, &processor, &prompter)?;
+                    ImagePath::Shuffled {
+                        processor,
+                        tower: siglip::Tower::load(tower_vb, c)?,
+                    }
+                }
+                None => anyres(VisionEncoder::Siglip(siglip::Tower::load(tower_vb, c)?))?,
+            },
         };
         let dv = config.vision.hidden_size() * config.feature_layers.len();
         let proj = vb.pp("model.multi_modal_projector");
@@ -283,10 +360,21 @@ impl Llava {
                 candle_nn::linear_no_bias(i, o, vb)
             }
         };
-        let projector = Projector {
-            linear_1: linear(dv, d, proj.pp("linear_1"))?,
-            act: config.projector_act,
-            linear_2: linear(d, d, proj.pp("linear_2"))?,
+        let projector = match config.pixel_shuffle {
+            Some(p) => {
+                let f = dv * p.factor * p.factor;
+                Projector::Shuffle {
+                    factor: p.factor,
+                    layernorm: candle_nn::layer_norm(f, p.eps, proj.pp("layernorm"))?,
+                    linear_1: candle_nn::linear(f, p.intermediate, proj.pp("linear_1"))?,
+                    linear_2: candle_nn::linear(p.intermediate / 2, d, proj.pp("linear_2"))?,
+                }
+            }
+            None => Projector::Mlp {
+                linear_1: linear(dv, d, proj.pp("linear_1"))?,
+                act: config.projector_act,
+                linear_2: linear(d, d, proj.pp("linear_2"))?,
+            },
         };
         let decoder = Decoder::load(
             &config.text.decoder,
@@ -311,6 +399,10 @@ impl Llava {
             ImagePath::Anyres { .. } => {
                 let (s, g) = (config.vision.image_size(), config.vision.grid());
                 ((s, s), g * g)
+            }
+            ImagePath::Shuffled { processor, .. } => {
+                let s = config.vision.image_size();
+                ((s, s), processor.tokens_per_tile)
             }
         };
         let info = ModelInfo {
@@ -341,6 +433,42 @@ impl Llava {
             info,
             device: device.clone(),
             dtype,
+        })
+    }
+
+    /// Aya-Vision's processor must cut the tower's tiles and place one
+    /// `img_patch_token` (the model's image token) per shuffled feature.
+    fn check_shuffled(
+        dir: &Path,
+        config: &LlavaConfig,
+        processor: &GotOcr2Processor,
+        prompter: &ImagePrompter,
+    ) -> Result<()> {
+        let side = config.vision.image_size();
+        let factor = config.pixel_shuffle.map_or(1, |p| p.factor);
+        let per_tile = (config.vision.grid() / factor).pow(2);
+        let message = if processor.tile != (side as u32, side as u32) {
+            format!(
+                "the processor makes {:?}-px tiles; the vision tower takes {side}",
+                processor.tile
+            )
+        } else if processor.tokens_per_tile != per_tile {
+            format!(
+                "the processor places {} image tokens per tile; the projector gives {per_tile}",
+                processor.tokens_per_tile
+            )
+        } else if prompter.token_id(processor.patch_token()) != Some(config.image_token_id) {
+            format!(
+                "the tokenizer's `{}` is not the image token {}",
+                processor.patch_token(),
+                config.image_token_id
+            )
+        } else {
+            return Ok(());
+        };
+        Err(ModelError::Config {
+            path: dir.to_path_buf(),
+            message,
         })
     }
 
@@ -458,6 +586,14 @@ impl Llava {
                 let ids = self.prompter.ids_with(prompt, &placeholder)?;
                 (tiles, ids)
             }
+            ImagePath::Shuffled { processor, .. } => {
+                let tiles = processor.process(image)?;
+                let text = processor.image_text(tiles.pixel_values.dim(0)?);
+                let ids = self
+                    .prompter
+                    .ids_expanded(prompt, &processor.image_marker, &text)?;
+                (tiles, ids)
+            }
         };
         Ok(LlavaInput { input_ids, tiles })
     }
@@ -518,7 +654,47 @@ impl Llava {
             ImagePath::Pixtral { processor, tower } => {
                 self.pixtral_features(batch, processor, tower, &taps)
             }
+            ImagePath::Shuffled { processor, tower } => {
+                self.shuffled_features(batch, processor, tower, &taps)
+            }
         }
+    }
+
+    /// Aya-Vision: the tower run once over every tile of the batch; an
+    /// item's features are its tiles' in order (the thumbnail last).
+    fn shuffled_features(
+        &self,
+        batch: &[&LlavaInput],
+        processor: &GotOcr2Processor,
+        tower: &siglip::Tower,
+        taps: &Taps,
+    ) -> Result<Vec<Tensor>> {
+        let side = self.config.vision.image_size();
+        let mut counts = Vec::with_capacity(batch.len());
+        for item in batch {
+            self.check_ids(item)?;
+            let (h, w) = item.tiles.image_size;
+            let n = processor.num_tiles((h as u32, w as u32));
+            if item.tiles.pixel_values.dims() != [n, 3, side, side] {
+                return Err(ModelError::InvalidInput(format!(
+                    "pixel values {:?} for {n} tiles of {side} px",
+                    item.tiles.pixel_values.dims()
+                )));
+            }
+            counts.push(n);
+        }
+        let pixels: Vec<&Tensor> = batch.iter().map(|i| &i.tiles.pixel_values).collect();
+        let pixels = Tensor::cat(&pixels, 0)?
+            .to_device(&self.device)?
+            .to_dtype(self.dtype)?;
+        let features = self.project(&tower.forward(&pixels, taps)?, taps)?;
+        let mut out = Vec::with_capacity(batch.len());
+        let mut at = 0;
+        for n in counts {
+            out.push(features.narrow(0, at, n)?.flatten_to(1)?);
+            at += n;
+        }
+        Ok(out)
     }
 
     /// Anyres: the vision tower run once over every tile of the batch.

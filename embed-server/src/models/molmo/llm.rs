@@ -274,7 +274,7 @@ impl Llm {
             x,
             cache,
             taps,
-            &self.ln_f,
+            |x| self.ln_f.forward(x),
             |_, block, x, past| block.forward(x, &self.rope, positions, mask, past),
         )
     }

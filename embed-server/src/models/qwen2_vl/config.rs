@@ -9,7 +9,7 @@ use serde::Deserialize;
 
 use crate::models::Activation;
 use crate::models::causal_lm::{OneOrMany, qwen2_sliding_windows};
-use crate::models::decoder::DecoderConfig;
+use crate::models::decoder::{DecoderConfig, DecoderKind};
 
 #[derive(Debug, Clone, Default, Deserialize)]
 struct RawRope {
@@ -268,6 +268,7 @@ impl QwenVlConfig {
             text.layer_types.as_deref(),
         )?;
         let decoder = DecoderConfig {
+            kind: DecoderKind::Llama,
             hidden_size: text.hidden_size,
             intermediate_size: text.intermediate_size,
             num_attention_heads: heads,
