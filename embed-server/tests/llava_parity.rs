@@ -163,12 +163,21 @@ fn aya_vision_images_give_several_tiles_in_non_square_grids_and_prompts_outslide
         for name in ["frame", "small", "wide", "tall", "big"] {
             let input = model.process(&f.image(name), "Hi").unwrap();
             tiles.insert(input.tiles.pixel_values.dim(0).unwrap());
-            assert!(input.seq_len() > window, "{kind} {name}: the window covers the prompt");
+            assert!(
+                input.seq_len() > window,
+                "{kind} {name}: the window covers the prompt"
+            );
         }
         // Square and non-square grids of several tiles (+ the thumbnail).
         let square = |n: usize| (1..=n).any(|k| k * k == n);
-        assert!(tiles.iter().any(|&n| n > 1 && square(n - 1)), "{kind}: {tiles:?}");
-        assert!(tiles.iter().any(|&n| n > 1 && !square(n - 1)), "{kind}: {tiles:?}");
+        assert!(
+            tiles.iter().any(|&n| n > 1 && square(n - 1)),
+            "{kind}: {tiles:?}"
+        );
+        assert!(
+            tiles.iter().any(|&n| n > 1 && !square(n - 1)),
+            "{kind}: {tiles:?}"
+        );
     }
 }
 

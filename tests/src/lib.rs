@@ -78,6 +78,13 @@ pub fn pixtral_models() -> PathBuf {
     made_by_script("make_pixtral.py", "refs/cases.json")
 }
 
+/// The tiny Aya-Vision checkpoints and reference outputs made by
+/// `tests/parity/make_aya_vision.py` (aya_vision/, aya_vision-hub/,
+/// aya_vision-ds3/, refs/).
+pub fn aya_vision_models() -> PathBuf {
+    made_by_script("make_aya_vision.py", "refs/cases.json")
+}
+
 /// The output folder of `tests/parity/SCRIPT`, built once per version of the
 /// script and shared by the test binaries: made in a temporary folder, then
 /// renamed into place once `marker` exists in it.

@@ -382,8 +382,16 @@ mod tests {
         assert_eq!(c.decoder.head_dim, 16);
         assert!(c.decoder.qkv_bias && c.decoder.o_bias && !c.decoder.mlp_bias);
         assert!(c.decoder.tie_word_embeddings);
-        assert_eq!(c.decoder.kind, DecoderKind::Cohere2 { logit_scale: 0.0625 });
-        assert_eq!((c.decoder.rms_norm_eps, c.eos_token_ids.clone()), (1e-5, vec![255001]));
+        assert_eq!(
+            c.decoder.kind,
+            DecoderKind::Cohere2 {
+                logit_scale: 0.0625
+            }
+        );
+        assert_eq!(
+            (c.decoder.rms_norm_eps, c.eos_token_ids.clone()),
+            (1e-5, vec![255001])
+        );
         let null = serde_json::json!({"model_type": "cohere2", "sliding_window": null});
         assert!(CausalLmConfig::from_value(&null, "llama", None).is_err());
         let gemma = serde_json::json!({"model_type": "gemma"});

@@ -379,10 +379,22 @@ impl SeqIndex {
         let k = self.keys.len() / b;
         let mut m = Vec::with_capacity(b * t * k);
         for row in 0..b {
+            let keys = &self.keys[row * k..(row + 1) * k];
             for &q in &self.queries[row * t..(row + 1) * t] {
-                m.extend(self.keys[row * k..(row + 1) * k].iter().map(|key| {
-                    let seen = key.is_some_and(|j| j <= q && window.is_none_or(|w| q - j < w));
-                    if seen { 0f32 } else { f32::NEG_INFINITY }
+                let sees = |window: Option<usize>, key: &Option<usize>| {
+                    key.is_some_and(|j| j <= q && window.is_none_or(|w| q - j < w))
+                };
+                // A padding query past the window of every real key would
+                // see none and turn NaN, and so would every later layer's
+                // keys; it sees the row causally instead (its output is
+                // never read).
+                let window = window.filter(|_| keys.iter().any(|key| sees(window, key)));
+                m.extend(keys.iter().map(|key| {
+                    if sees(window, key) {
+                        0f32
+                    } else {
+                        f32::NEG_INFINITY
+                    }
                 }));
             }
         }
@@ -528,11 +540,7 @@ enum RopeLayout {
 }
 
 impl Attention {
-    fn load(
-        c: &DecoderConfig,
-        window: Option<usize>,
-        vb: VarBuilder,
-    ) -> candle_core::Result<Self> {
+    fn load(c: &DecoderConfig, window: Option<usize>, vb: VarBuilder) -> candle_core::Result<Self> {
         let (d, hd) = (c.hidden_size, c.head_dim);
         let (q, kv) = (c.num_attention_heads * hd, c.num_key_value_heads * hd);
         let (q_proj, k_proj, v_proj) = if c.fused_projections {
@@ -802,6 +810,12 @@ mod tests {
         assert_eq!(m[1][2], vec![true, false, false]);
         let w = mask_rows(&index, Some(2));
         assert_eq!(w[0][2], vec![false, true, true]);
+        // A padding query beyond the window of the row's last real key
+        // still sees keys (not NaN).
+        let index = SeqIndex::prompt(&[1, 4], 4);
+        let w = mask_rows(&index, Some(2));
+        assert_eq!(w[0][3], vec![true, false, false, false]);
+        assert_eq!(w[1][3], vec![false, false, true, true]);
     }
 
     #[test]

@@ -77,7 +77,8 @@ pub fn run_script(script: &str, name: &str) -> PathBuf {
     dir
 }
 
-/// `max |a - b| - rel * |b|`, which must stay below the absolute tolerance.
+/// `max |a - b| - rel * |b|`, which must stay below the absolute tolerance
+/// (infinite where either is NaN, which `f32::max` would skip).
 pub fn excess(a: &Tensor, b: &Tensor, rel: f32) -> f32 {
     assert_eq!(a.dims(), b.dims());
     let flat = |t: &Tensor| {
@@ -91,7 +92,10 @@ pub fn excess(a: &Tensor, b: &Tensor, rel: f32) -> f32 {
     let (a, b) = (flat(a), flat(b));
     a.iter()
         .zip(&b)
-        .map(|(x, y)| (x - y).abs() - rel * y.abs())
+        .map(|(x, y)| {
+            let d = (x - y).abs() - rel * y.abs();
+            if d.is_nan() { f32::INFINITY } else { d }
+        })
         .fold(0f32, f32::max)
 }
 

@@ -504,6 +504,45 @@ mod tests {
         assert!(LlavaConfig::from_value(&next).is_err());
     }
 
+    /// CohereLabs/aya-vision-8b's published config (as transformers 5
+    /// counts it on the meta device: 8,631,842,032), and the defaults.
+    #[test]
+    fn parameter_count_of_aya_vision_8b_and_defaults() {
+        let config = serde_json::json!({
+            "model_type": "aya_vision", "image_token_index": 255036, "downsample_factor": 2,
+            "alignment_intermediate_size": 28672, "adapter_layer_norm_eps": 1e-6,
+            "vision_feature_layer": -1, "vision_feature_select_strategy": "full",
+            "text_config": {"model_type": "cohere2", "hidden_size": 4096, "intermediate_size": 14336,
+                "logit_scale": 0.25, "num_attention_heads": 32, "num_hidden_layers": 32,
+                "num_key_value_heads": 8, "vocab_size": 256000, "rope_theta": 50000,
+                "sliding_window": 4096, "max_position_embeddings": 16384},
+            "vision_config": {"model_type": "siglip_vision_model", "hidden_size": 1152, "image_size": 364,
+                "intermediate_size": 4304, "num_attention_heads": 16, "num_hidden_layers": 27,
+                "patch_size": 14, "vision_use_head": false}
+        });
+        let c = LlavaConfig::from_value(&config).unwrap();
+        assert_eq!(c.parameter_count(), 8_631_842_032);
+        let p = c.pixel_shuffle.unwrap();
+        assert_eq!((p.factor, p.intermediate), (2, 28672));
+        assert!(c.text.decoder.tie_word_embeddings && c.pinpoints.is_empty());
+        // AyaVisionConfig's default tower (384 px in 14-px patches: 27 per
+        // side) cannot be shuffled by its default factor 2; transformers
+        // fails in the reshape.
+        let bare = serde_json::json!({"model_type": "aya_vision"});
+        let e = LlavaConfig::from_value(&bare).unwrap_err();
+        assert!(
+            e.contains("downsample_factor 2") && e.contains("27x27"),
+            "{e}"
+        );
+        let mut bare = bare;
+        bare["downsample_factor"] = 3.into();
+        let c = LlavaConfig::from_value(&bare).unwrap();
+        assert_eq!(c.image_token_id, 255036);
+        assert_eq!(c.text.model_type, "cohere2");
+        assert_eq!(c.feature_layers, vec![26]);
+        assert!(!c.vision_head);
+    }
+
     /// mistral-community/pixtral-12b's published config gives its model
     /// card's 12.7B parameters (transformers counts 12,682,739,712).
     #[test]

@@ -28,6 +28,7 @@ struct RawSize {
 
 #[derive(Debug, Clone, Deserialize)]
 struct RawImages {
+    do_resize: Option<bool>,
     size: Option<RawSize>,
     resample: Option<u8>,
     do_convert_rgb: Option<bool>,
@@ -115,10 +116,15 @@ impl GotOcr2Processor {
             }) => (h, w),
             Some(_) => return Err(bad(&path, "size needs height and width")),
         };
-        let (min_patches, max_patches) = (
-            raw.min_patches.unwrap_or(1),
-            raw.max_patches.unwrap_or(12),
-        );
+        let (min_patches, max_patches) =
+            (raw.min_patches.unwrap_or(1), raw.max_patches.unwrap_or(12));
+        // Without tiling the image would reach the tower at its own size.
+        if max_patches <= 1 && raw.do_resize == Some(false) {
+            return Err(bad(
+                &path,
+                "do_resize false without crop_to_patches tiles (max_patches > 1) is not supported",
+            ));
+        }
         if tile.0 == 0 || tile.1 == 0 || min_patches > max_patches {
             return Err(bad(
                 &path,
@@ -127,7 +133,10 @@ impl GotOcr2Processor {
         }
         let cell = p.patch_size.unwrap_or(28) * p.downsample_factor.unwrap_or(1);
         if cell == 0 {
-            return Err(bad(&v5, "patch_size and downsample_factor must be positive"));
+            return Err(bad(
+                &v5,
+                "patch_size and downsample_factor must be positive",
+            ));
         }
         let side = p.img_size.unwrap_or(364) / cell;
         let text = |v: Option<String>, default: &str| v.unwrap_or_else(|| default.into());
