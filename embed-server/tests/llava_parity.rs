@@ -149,8 +149,8 @@ fn pixtral_matches_transformers_in_both_layouts() {
 }
 
 #[test]
-fn aya_vision_matches_transformers_in_both_layouts() {
-    check_layouts("aya_vision", &["", "-hub"]);
+fn aya_vision_matches_transformers_in_every_layout() {
+    check_layouts("aya_vision", &["", "-hub", "-saved"]);
     check_layouts("aya_vision-ds3", &[""]);
 }
 

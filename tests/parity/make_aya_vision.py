@@ -21,6 +21,8 @@ helpers of make_llava.py:
   aya_vision-hub/  the same in the hub layout (`vision_tower.vision_model.*`,
                    `language_model.model.*`, preprocessor_config.json +
                    processor_config.json, chat_template.json, `rope_theta`)
+  aya_vision-saved/ hub files with the weight names transformers 5.23 writes
+                   (`vision_tower.*`, `language_model.model.*`)
   aya_vision-ds3/  downsample 3, explicit `layer_types` (full first),
                    attention biases, no GQA, more tiles allowed
   refs/            <model>__<image>__<prompt>.safetensors: pixel_values
@@ -216,6 +218,8 @@ def main() -> None:
         processor.save_pretrained(out / kind)
         if kind == "aya_vision":
             write_hub_layout(out / kind, out / f"{kind}-hub", AYA_TEMPLATE)
+            write_hub_layout(out / kind, out / f"{kind}-saved", AYA_TEMPLATE)
+            (out / f"{kind}-saved" / "model.safetensors").write_bytes((out / kind / "model.safetensors").read_bytes())
         rename_weights(out / kind, "module")
         for image_name, image in images.items():
             for prompt_name, prompt in PROMPTS.items():
