@@ -7,19 +7,27 @@
 use candle_core::{DType, Device, Tensor};
 
 use super::decoder::{Decoder, KvCache, RopeAngles, SeqIndex};
-use super::greedy::GreedyDecoder;
-use super::{BatchHiddenStates, ModelError, Result, Taps};
+use super::greedy::{self, Generated, GreedyDecoder};
+use super::{Answer, BatchHiddenStates, ModelError, Result, Taps};
+
+/// The language side every chat VLM holds: the shared decoder and what
+/// decoding with it needs.
+pub(crate) struct ChatLm {
+    pub decoder: Decoder,
+    /// Token ids that end an answer.
+    pub eos: Vec<u32>,
+    /// Positions the model has (prompt + answer must fit).
+    pub max_positions: usize,
+    /// Where and in what dtype the model runs.
+    pub device: Device,
+    pub dtype: DType,
+}
 
 /// A chat VLM over the shared decoder.
-pub(crate) trait ChatVlm {
+pub(crate) trait ChatVlm: Sized {
     type Input;
 
-    fn decoder(&self) -> &Decoder;
-    fn device(&self) -> &Device;
-    fn dtype(&self) -> DType;
-    /// Positions the model has (prompt + answer must fit).
-    fn max_positions(&self) -> usize;
-    fn eos(&self) -> &[u32];
+    fn lm(&self) -> &ChatLm;
     /// Tokens of an item's prompt, image tokens included.
     fn seq_len(input: &Self::Input) -> usize;
     /// Hidden state 0 `[B, S, D]` of the right-padded `batch`, its rotary
@@ -30,7 +38,7 @@ pub(crate) trait ChatVlm {
     fn step_angles(&self, rows: &[&Self::Input], step: usize) -> Result<RopeAngles>;
 
     fn num_hidden_states(&self) -> usize {
-        self.decoder().num_layers() + 1
+        self.lm().decoder.num_layers() + 1
     }
 
     /// The tapped decoder hidden states of a batch of any image sizes and
@@ -44,32 +52,65 @@ pub(crate) trait ChatVlm {
         taps.check(self.num_hidden_states())?;
         let (x, rope, lengths) = self.embed_prompts(batch)?;
         let index = SeqIndex::prompt(&lengths, x.dim(1)?);
-        let (layers, _) = self.decoder().forward(x, &rope, &index, None, taps)?;
+        let (layers, _) = self.lm().decoder.forward(x, &rope, &index, None, taps)?;
         BatchHiddenStates::right_padded(taps.clone(), layers, &lengths)
+    }
+
+    /// Greedy answers with every tapped state ([`decode_greedy`]); a family
+    /// with limits of its own checks them first.
+    fn generate_batch(
+        &self,
+        batch: &[Answer<'_, Self::Input>],
+        taps: &Taps,
+    ) -> Result<Vec<Result<Generated>>> {
+        decode_greedy(self, batch, taps)
+    }
+
+    /// [`EmbedModel::generate`](super::EmbedModel::generate): the answers'
+    /// tapped states.
+    fn generate_states(
+        &self,
+        batch: &[Answer<'_, Self::Input>],
+        taps: &Taps,
+    ) -> Result<Vec<Result<BatchHiddenStates>>> {
+        Ok(greedy::as_hidden_states(
+            self.generate_batch(batch, taps)?,
+            taps,
+        ))
     }
 }
 
-/// A [`ChatVlm`] as [`greedy::generate`](super::greedy::generate) decodes it.
-pub(crate) struct Greedy<'a, M>(pub &'a M);
+/// Greedy answers of `model` with every tapped state (see
+/// [`greedy::generate`]).
+pub(crate) fn decode_greedy<M: ChatVlm>(
+    model: &M,
+    batch: &[Answer<'_, M::Input>],
+    taps: &Taps,
+) -> Result<Vec<Result<Generated>>> {
+    greedy::generate(&Greedy(model), batch, taps)
+}
+
+/// A [`ChatVlm`] as [`greedy::generate`] decodes it.
+struct Greedy<'a, M>(pub &'a M);
 
 impl<M: ChatVlm> GreedyDecoder for Greedy<'_, M> {
     type Input = M::Input;
     type Cache = KvCache;
 
     fn device(&self) -> &Device {
-        self.0.device()
+        &self.0.lm().device
     }
 
     fn dtype(&self) -> DType {
-        self.0.dtype()
+        self.0.lm().dtype
     }
 
     fn hidden_size(&self) -> usize {
-        self.0.decoder().hidden_size()
+        self.0.lm().decoder.hidden_size()
     }
 
     fn logits_size(&self) -> usize {
-        self.0.decoder().logits_size()
+        self.0.lm().decoder.logits_size()
     }
 
     fn num_hidden_states(&self) -> usize {
@@ -77,7 +118,7 @@ impl<M: ChatVlm> GreedyDecoder for Greedy<'_, M> {
     }
 
     fn max_positions(&self) -> usize {
-        self.0.max_positions()
+        self.0.lm().max_positions
     }
 
     fn prompt_len(&self, input: &M::Input) -> usize {
@@ -85,7 +126,7 @@ impl<M: ChatVlm> GreedyDecoder for Greedy<'_, M> {
     }
 
     fn is_eos(&self, token: u32) -> bool {
-        self.0.eos().contains(&token)
+        self.0.lm().eos.contains(&token)
     }
 
     fn prefill(&self, batch: &[&M::Input], cache: &mut KvCache) -> Result<Tensor> {
@@ -93,7 +134,8 @@ impl<M: ChatVlm> GreedyDecoder for Greedy<'_, M> {
         let index = SeqIndex::prompt(&lengths, x.dim(1)?);
         let (_, last) =
             self.0
-                .decoder()
+                .lm()
+                .decoder
                 .forward(x, &rope, &index, Some(cache), &Taps::default())?;
         last.ok_or_else(|| ModelError::InvalidInput("no final state".into()))
     }
@@ -107,10 +149,10 @@ impl<M: ChatVlm> GreedyDecoder for Greedy<'_, M> {
         cache: &mut KvCache,
         taps: &Taps,
     ) -> Result<(Vec<Tensor>, Tensor)> {
-        let decoder = self.0.decoder();
+        let decoder = &self.0.lm().decoder;
         let x = decoder
             .embed(tokens)?
-            .to_dtype(self.0.dtype())?
+            .to_dtype(self.0.lm().dtype)?
             .reshape((rows.len(), 1, ()))?;
         let rope = self.0.step_angles(rows, step)?;
         let lengths: Vec<usize> = rows.iter().map(|r| M::seq_len(r)).collect();
@@ -121,6 +163,6 @@ impl<M: ChatVlm> GreedyDecoder for Greedy<'_, M> {
     }
 
     fn logits(&self, h: &Tensor) -> Result<Tensor> {
-        Ok(self.0.decoder().logits(h)?)
+        Ok(self.0.lm().decoder.logits(h)?)
     }
 }

@@ -59,14 +59,14 @@ pub use processor::{AnyresProcessor, Tiles, select_best_resolution};
 
 use super::causal_lm::generation_eos;
 use super::chat::ImagePrompter;
-use super::chat_vlm::{ChatVlm, Greedy};
+use super::chat_vlm::{ChatLm, ChatVlm};
 use super::decoder::{Decoder, RopeAngles};
 use super::greedy;
 use super::towers::VisionTower;
 use super::weights::LazySafetensors;
 use super::{
     Activation, Answer, BatchHiddenStates, EmbedModel, ImageSize, ModelError, ModelInfo, Prepared,
-    Result, Taps, Tower, clip, read_json, siglip,
+    Result, Taps, Tower, clip, expect_language, image_and_prompt, language_item, read_json, siglip,
 };
 
 /// One item, processed.
@@ -280,12 +280,9 @@ pub struct Llava {
     prompter: ImagePrompter,
     images: ImagePath,
     projector: Projector,
-    decoder: Decoder,
+    lm: ChatLm,
     inv_freq: Vec<f32>,
-    eos: Vec<u32>,
     info: ModelInfo,
-    device: Device,
-    dtype: DType,
 }
 
 impl Llava {
@@ -422,17 +419,21 @@ impl Llava {
             otter: None,
             lora: None,
         };
+        let max_positions = config.text.max_position_embeddings;
         Ok(Self {
             inv_freq: config.text.inverse_frequencies(),
             config,
             prompter,
             images,
             projector,
-            decoder,
-            eos,
+            lm: ChatLm {
+                decoder,
+                eos,
+                max_positions,
+                device: device.clone(),
+                dtype,
+            },
             info,
-            device: device.clone(),
-            dtype,
         })
     }
 
@@ -599,7 +600,7 @@ impl Llava {
     }
 
     fn check_ids(&self, item: &LlavaInput) -> Result<()> {
-        let vocab = self.decoder.vocab_size();
+        let vocab = self.lm.decoder.vocab_size();
         match item.input_ids.iter().find(|&&i| i as usize >= vocab) {
             Some(id) => Err(ModelError::InvalidInput(format!(
                 "token id {id} outside the vocabulary of {vocab}"
@@ -685,8 +686,8 @@ impl Llava {
         }
         let pixels: Vec<&Tensor> = batch.iter().map(|i| &i.tiles.pixel_values).collect();
         let pixels = Tensor::cat(&pixels, 0)?
-            .to_device(&self.device)?
-            .to_dtype(self.dtype)?;
+            .to_device(&self.lm.device)?
+            .to_dtype(self.lm.dtype)?;
         let features = self.project(&tower.forward(&pixels, taps)?, taps)?;
         let mut out = Vec::with_capacity(batch.len());
         let mut at = 0;
@@ -711,8 +712,8 @@ impl Llava {
             .collect::<Result<Vec<_>>>()?;
         let pixels: Vec<&Tensor> = batch.iter().map(|i| &i.tiles.pixel_values).collect();
         let pixels = Tensor::cat(&pixels, 0)?
-            .to_device(&self.device)?
-            .to_dtype(self.dtype)?;
+            .to_device(&self.lm.device)?
+            .to_dtype(self.lm.dtype)?;
         let features = self.project(&tower.forward(&pixels, taps)?, taps)?;
         let mut out = Vec::with_capacity(batch.len());
         let mut at = 0;
@@ -757,8 +758,8 @@ impl Llava {
                 .map(|&i| &batch[i].tiles.pixel_values)
                 .collect();
             let pixels = Tensor::cat(&pixels, 0)?
-                .to_device(&self.device)?
-                .to_dtype(self.dtype)?;
+                .to_device(&self.lm.device)?
+                .to_dtype(self.lm.dtype)?;
             let features = self.project(&tower.forward(&pixels, taps)?, taps)?;
             for (row, &i) in members.iter().enumerate() {
                 out[i] = Some(features.get(row)?);
@@ -834,13 +835,16 @@ impl Llava {
                     }
                 })
                 .collect();
-            let text = self.decoder.embed(ids)?.to_dtype(self.dtype)?;
-            let all = Tensor::cat(&[&text, &feats.to_dtype(self.dtype)?], 0)?;
-            let index = Tensor::from_vec(index, n, &self.device)?;
+            let text = self.lm.decoder.embed(ids)?.to_dtype(self.lm.dtype)?;
+            let all = Tensor::cat(&[&text, &feats.to_dtype(self.lm.dtype)?], 0)?;
+            let index = Tensor::from_vec(index, n, &self.lm.device)?;
             let mut row = all.index_select(&index, 0)?;
             if n < s {
                 row = Tensor::cat(
-                    &[&row, &Tensor::zeros((s - n, d), self.dtype, &self.device)?],
+                    &[
+                        &row,
+                        &Tensor::zeros((s - n, d), self.lm.dtype, &self.lm.device)?,
+                    ],
                     0,
                 )?;
             }
@@ -848,8 +852,13 @@ impl Llava {
             positions.extend(0..s as u32);
         }
         let x = Tensor::stack(&rows, 0)?;
-        let rope =
-            RopeAngles::from_positions(&self.inv_freq, &positions, batch.len(), s, &self.device)?;
+        let rope = RopeAngles::from_positions(
+            &self.inv_freq,
+            &positions,
+            batch.len(),
+            s,
+            &self.lm.device,
+        )?;
         let lengths = batch.iter().map(|i| i.seq_len()).collect();
         Ok((x, rope, lengths))
     }
@@ -860,7 +869,7 @@ impl Llava {
         batch: &[Answer<'_, LlavaInput>],
         taps: &Taps,
     ) -> Result<Vec<Result<greedy::Generated>>> {
-        greedy::generate(&Greedy(self), batch, taps)
+        ChatVlm::generate_batch(self, batch, taps)
     }
 }
 
@@ -901,24 +910,8 @@ fn bilinear(x: &Tensor, (oh, ow): (usize, usize)) -> candle_core::Result<Tensor>
 impl ChatVlm for Llava {
     type Input = LlavaInput;
 
-    fn decoder(&self) -> &Decoder {
-        &self.decoder
-    }
-
-    fn device(&self) -> &Device {
-        &self.device
-    }
-
-    fn dtype(&self) -> DType {
-        self.dtype
-    }
-
-    fn max_positions(&self) -> usize {
-        self.config.text.max_position_embeddings
-    }
-
-    fn eos(&self) -> &[u32] {
-        &self.eos
+    fn lm(&self) -> &ChatLm {
+        &self.lm
     }
 
     fn seq_len(input: &LlavaInput) -> usize {
@@ -936,7 +929,7 @@ impl ChatVlm for Llava {
             &positions,
             rows.len(),
             1,
-            &self.device,
+            &self.lm.device,
         )?)
     }
 }
@@ -955,21 +948,10 @@ impl EmbedModel for Llava {
         image: Option<&DynamicImage>,
         prompt: Option<&str>,
     ) -> Result<Prepared<LlavaInput>> {
-        let (Some(image), Some(prompt)) = (image, prompt) else {
-            return Err(ModelError::NeedsImageAndPrompt {
-                model_type: self.info.model_type.clone(),
-            });
-        };
+        let (image, prompt) = image_and_prompt(&self.info, image, prompt)?;
         let input = self.process(image, prompt)?;
-        let max_tokens = self.config.text.max_position_embeddings;
-        if input.seq_len() > max_tokens {
-            return Err(ModelError::PromptTooLong { max_tokens });
-        }
-        Ok(Prepared {
-            tokens: input.seq_len(),
-            input,
-            tower: Tower::Language,
-        })
+        let len = input.seq_len();
+        language_item(input, len, self.lm.max_positions)
     }
 
     fn forward(
@@ -978,11 +960,7 @@ impl EmbedModel for Llava {
         batch: &[&LlavaInput],
         taps: &Taps,
     ) -> Result<BatchHiddenStates> {
-        if tower != Tower::Language {
-            return Err(ModelError::NeedsImageAndPrompt {
-                model_type: self.info.model_type.clone(),
-            });
-        }
+        expect_language(&self.info, tower)?;
         self.tapped_hidden_states(batch, taps)
     }
 
@@ -991,10 +969,7 @@ impl EmbedModel for Llava {
         batch: &[Answer<'_, LlavaInput>],
         taps: &Taps,
     ) -> Result<Vec<Result<BatchHiddenStates>>> {
-        Ok(greedy::as_hidden_states(
-            self.generate_batch(batch, taps)?,
-            taps,
-        ))
+        ChatVlm::generate_states(self, batch, taps)
     }
 }
 

@@ -39,7 +39,7 @@ pub use processor::{HdImage, HdProcessor};
 
 use super::causal_lm::generation_eos;
 use super::chat::ImagePrompter;
-use super::chat_vlm::{ChatVlm, Greedy};
+use super::chat_vlm::{ChatLm, ChatVlm, decode_greedy};
 use super::decoder::{Decoder, RopeAngles};
 use super::greedy;
 use super::lora::{Adapter, LoraInfo};
@@ -135,11 +135,8 @@ pub struct Phi4Mm {
     images: HdProcessor,
     prompter: ImagePrompter,
     vision: ImageEmbedding,
-    decoder: Decoder,
-    eos: Vec<u32>,
+    lm: ChatLm,
     info: ModelInfo,
-    device: Device,
-    dtype: DType,
 }
 
 impl Phi4Mm {
@@ -214,16 +211,20 @@ impl Phi4Mm {
             otter: None,
             lora,
         };
+        let max_positions = config.text.max_position_embeddings;
         Ok(Self {
             config,
             images,
             prompter,
             vision,
-            decoder,
-            eos,
+            lm: ChatLm {
+                decoder,
+                eos,
+                max_positions,
+                device: device.clone(),
+                dtype,
+            },
             info,
-            device: device.clone(),
-            dtype,
         })
     }
 
@@ -253,7 +254,7 @@ impl Phi4Mm {
     }
 
     fn check(&self, item: &Phi4MmInput) -> Result<()> {
-        let vocab = self.decoder.vocab_size();
+        let vocab = self.lm.decoder.vocab_size();
         if let Some(id) = item.input_ids.iter().find(|&&i| i as usize >= vocab) {
             return Err(ModelError::InvalidInput(format!(
                 "token id {id} outside the vocabulary of {vocab}"
@@ -285,7 +286,7 @@ impl Phi4Mm {
             self.check(item)?;
         }
         let images: Vec<&HdImage> = batch.iter().map(|i| &i.image).collect();
-        let features = self.vision.forward(&images, self.dtype)?;
+        let features = self.vision.forward(&images, self.lm.dtype)?;
         let s = batch.iter().map(|i| i.seq_len()).max().unwrap_or(0);
         let d = self.config.text.decoder.hidden_size;
         let image = self.config.vision.image_token_id;
@@ -314,12 +315,15 @@ impl Phi4Mm {
                     }
                 })
                 .collect();
-            let text = self.decoder.embed(ids)?.to_dtype(self.dtype)?;
-            let all = Tensor::cat(&[&text, &feats.to_dtype(self.dtype)?], 0)?;
-            let mut row = all.index_select(&Tensor::from_vec(index, n, &self.device)?, 0)?;
+            let text = self.lm.decoder.embed(ids)?.to_dtype(self.lm.dtype)?;
+            let all = Tensor::cat(&[&text, &feats.to_dtype(self.lm.dtype)?], 0)?;
+            let mut row = all.index_select(&Tensor::from_vec(index, n, &self.lm.device)?, 0)?;
             if n < s {
                 row = Tensor::cat(
-                    &[&row, &Tensor::zeros((s - n, d), self.dtype, &self.device)?],
+                    &[
+                        &row,
+                        &Tensor::zeros((s - n, d), self.lm.dtype, &self.lm.device)?,
+                    ],
                     0,
                 )?;
             }
@@ -336,7 +340,7 @@ impl Phi4Mm {
         self.config
             .text
             .rope
-            .angles(&positions, lengths, t, &self.device)
+            .angles(&positions, lengths, t, &self.lm.device)
     }
 
     /// Greedy answers with every tapped state (see [`greedy::generate`]);
@@ -364,7 +368,7 @@ impl Phi4Mm {
                 keep_going: a.keep_going,
             })
             .collect();
-        let mut answers = greedy::generate(&Greedy(self), &runnable, taps)?.into_iter();
+        let mut answers = decode_greedy(self, &runnable, taps)?.into_iter();
         let switch = rope.original_max_position_embeddings;
         Ok(batch
             .iter()
@@ -390,24 +394,16 @@ impl Phi4Mm {
 impl ChatVlm for Phi4Mm {
     type Input = Phi4MmInput;
 
-    fn decoder(&self) -> &Decoder {
-        &self.decoder
+    fn lm(&self) -> &ChatLm {
+        &self.lm
     }
 
-    fn device(&self) -> &Device {
-        &self.device
-    }
-
-    fn dtype(&self) -> DType {
-        self.dtype
-    }
-
-    fn max_positions(&self) -> usize {
-        self.config.text.max_position_embeddings
-    }
-
-    fn eos(&self) -> &[u32] {
-        &self.eos
+    fn generate_batch(
+        &self,
+        batch: &[Answer<'_, Phi4MmInput>],
+        taps: &Taps,
+    ) -> Result<Vec<Result<greedy::Generated>>> {
+        Phi4Mm::generate_batch(self, batch, taps)
     }
 
     fn seq_len(input: &Phi4MmInput) -> usize {
@@ -429,7 +425,7 @@ impl ChatVlm for Phi4Mm {
             .config
             .text
             .rope
-            .angles(&positions, &sequence, 1, &self.device)?)
+            .angles(&positions, &sequence, 1, &self.lm.device)?)
     }
 }
 
@@ -450,7 +446,7 @@ impl EmbedModel for Phi4Mm {
         let (image, prompt) = image_and_prompt(&self.info, image, prompt)?;
         let input = self.process(image, prompt)?;
         let len = input.seq_len();
-        language_item(input, len, self.config.text.max_position_embeddings)
+        language_item(input, len, self.lm.max_positions)
     }
 
     fn forward(
@@ -468,10 +464,7 @@ impl EmbedModel for Phi4Mm {
         batch: &[Answer<'_, Phi4MmInput>],
         taps: &Taps,
     ) -> Result<Vec<Result<BatchHiddenStates>>> {
-        Ok(greedy::as_hidden_states(
-            self.generate_batch(batch, taps)?,
-            taps,
-        ))
+        ChatVlm::generate_states(self, batch, taps)
     }
 }
 

@@ -27,7 +27,7 @@ pub use processor::{ImagePatches, QwenImageProcessor, smart_resize};
 
 use super::causal_lm::generation_eos;
 use super::chat::ImagePrompter;
-use super::chat_vlm::{ChatVlm, Greedy};
+use super::chat_vlm::{ChatLm, ChatVlm};
 use super::decoder::{Decoder, RopeAngles, inverse_frequencies};
 use super::greedy;
 use super::lora::{Adapter, LoraInfo};
@@ -62,12 +62,9 @@ pub struct QwenVl {
     images: QwenImageProcessor,
     prompter: ImagePrompter,
     vision: VisionTower,
-    decoder: Decoder,
+    lm: ChatLm,
     inv_freq: Vec<f32>,
-    eos: Vec<u32>,
     info: ModelInfo,
-    device: Device,
-    dtype: DType,
 }
 
 /// A weight's name in the hub layout, from a module path of either layout.
@@ -180,17 +177,21 @@ impl QwenVl {
             otter: None,
             lora,
         };
+        let max_positions = config.max_position_embeddings;
         Ok(Self {
             inv_freq: inverse_frequencies(config.rope_theta, config.decoder.head_dim),
             config,
             images,
             prompter,
             vision,
-            decoder,
-            eos,
+            lm: ChatLm {
+                decoder,
+                eos,
+                max_positions,
+                device: device.clone(),
+                dtype,
+            },
             info,
-            device: device.clone(),
-            dtype,
         })
     }
 
@@ -235,7 +236,7 @@ impl QwenVl {
     }
 
     fn check(&self, item: &QwenVlInput) -> Result<()> {
-        let vocab = self.decoder.vocab_size();
+        let vocab = self.lm.decoder.vocab_size();
         if let Some(id) = item.input_ids.iter().find(|&&i| i as usize >= vocab) {
             return Err(ModelError::InvalidInput(format!(
                 "token id {id} outside the vocabulary of {vocab}"
@@ -274,7 +275,7 @@ impl QwenVl {
                 angles.push(p[axis] as f32 * inv);
             }
         }
-        Ok(RopeAngles::from_angles(&angles, b, t, &self.device)?)
+        Ok(RopeAngles::from_angles(&angles, b, t, &self.lm.device)?)
     }
 
     /// Embeddings (hidden state 0) of a right-padded batch, the image
@@ -304,13 +305,17 @@ impl QwenVl {
                 .position(|&i| i == self.config.image_token_id)
                 .ok_or_else(|| ModelError::InvalidInput("no image tokens".into()))?;
             let n = item.image.num_tokens(m);
-            let text = self.decoder.embed(ids)?.to_dtype(self.dtype)?;
-            let mut parts = vec![text.i(..start)?, feats.to_dtype(self.dtype)?];
+            let text = self.lm.decoder.embed(ids)?.to_dtype(self.lm.dtype)?;
+            let mut parts = vec![text.i(..start)?, feats.to_dtype(self.lm.dtype)?];
             if start + n < ids.len() {
                 parts.push(text.i(start + n..)?);
             }
             if ids.len() < s {
-                parts.push(Tensor::zeros((s - ids.len(), d), self.dtype, &self.device)?);
+                parts.push(Tensor::zeros(
+                    (s - ids.len(), d),
+                    self.lm.dtype,
+                    &self.lm.device,
+                )?);
             }
             rows.push(Tensor::cat(&parts, 0)?);
             positions.extend_from_slice(&item.positions);
@@ -328,31 +333,15 @@ impl QwenVl {
         batch: &[Answer<'_, QwenVlInput>],
         taps: &Taps,
     ) -> Result<Vec<Result<greedy::Generated>>> {
-        greedy::generate(&Greedy(self), batch, taps)
+        ChatVlm::generate_batch(self, batch, taps)
     }
 }
 
 impl ChatVlm for QwenVl {
     type Input = QwenVlInput;
 
-    fn decoder(&self) -> &Decoder {
-        &self.decoder
-    }
-
-    fn device(&self) -> &Device {
-        &self.device
-    }
-
-    fn dtype(&self) -> DType {
-        self.dtype
-    }
-
-    fn max_positions(&self) -> usize {
-        self.config.max_position_embeddings
-    }
-
-    fn eos(&self) -> &[u32] {
-        &self.eos
+    fn lm(&self) -> &ChatLm {
+        &self.lm
     }
 
     fn seq_len(input: &QwenVlInput) -> usize {
@@ -390,7 +379,7 @@ impl EmbedModel for QwenVl {
         let (image, prompt) = image_and_prompt(&self.info, image, prompt)?;
         let input = self.process(image, prompt)?;
         let len = input.seq_len();
-        language_item(input, len, self.config.max_position_embeddings)
+        language_item(input, len, self.lm.max_positions)
     }
 
     fn forward(
@@ -408,10 +397,7 @@ impl EmbedModel for QwenVl {
         batch: &[Answer<'_, QwenVlInput>],
         taps: &Taps,
     ) -> Result<Vec<Result<BatchHiddenStates>>> {
-        Ok(greedy::as_hidden_states(
-            self.generate_batch(batch, taps)?,
-            taps,
-        ))
+        ChatVlm::generate_states(self, batch, taps)
     }
 }
 
