@@ -2,32 +2,43 @@
 //! share: their language model is the one [`Decoder`], so once a family
 //! says how to embed a batch of prompts (its image features merged in) and
 //! where each row's answer continues, the prompt pass, the tapped hidden
-//! states and greedy decoding are the same for all of them.
+//! states, greedy decoding and how the server runs them ([`EmbedModel`]:
+//! every item an image and a prompt through the decoder) are the same for
+//! all of them.
 
 use candle_core::{DType, Device, Tensor};
+use image::DynamicImage;
 
 use super::decoder::{Decoder, KvCache, RopeAngles, SeqIndex};
 use super::greedy::{self, Generated, GreedyDecoder};
-use super::{Answer, BatchHiddenStates, ModelError, Result, Taps};
+use super::{
+    Answer, BatchHiddenStates, EmbedModel, ModelError, ModelInfo, Prepared, Result, Taps, Tower,
+    expect_language, image_and_prompt, language_item,
+};
 
 /// The language side every chat VLM holds: the shared decoder and what
 /// decoding with it needs.
-pub(crate) struct ChatLm {
-    pub decoder: Decoder,
+pub struct ChatLm {
+    pub(crate) decoder: Decoder,
     /// Token ids that end an answer.
-    pub eos: Vec<u32>,
+    pub(crate) eos: Vec<u32>,
     /// Positions the model has (prompt + answer must fit).
-    pub max_positions: usize,
+    pub(crate) max_positions: usize,
     /// Where and in what dtype the model runs.
-    pub device: Device,
-    pub dtype: DType,
+    pub(crate) device: Device,
+    pub(crate) dtype: DType,
 }
 
 /// A chat VLM over the shared decoder.
-pub(crate) trait ChatVlm: Sized {
+pub trait ChatVlm: Sized {
     type Input;
 
     fn lm(&self) -> &ChatLm;
+    /// What is served (`EmbedModel::info`).
+    fn model_info(&self) -> &ModelInfo;
+    /// One item: the image and the prompt through the family's processor
+    /// and chat template.
+    fn process(&self, image: &DynamicImage, prompt: &str) -> Result<Self::Input>;
     /// Tokens of an item's prompt, image tokens included.
     fn seq_len(input: &Self::Input) -> usize;
     /// Hidden state 0 `[B, S, D]` of the right-padded `batch`, its rotary
@@ -77,6 +88,44 @@ pub(crate) trait ChatVlm: Sized {
             self.generate_batch(batch, taps)?,
             taps,
         ))
+    }
+}
+
+/// A chat VLM as the server runs it: every item is an image and a prompt
+/// through the decoder (`Tower::Language`).
+impl<M> EmbedModel for M
+where
+    M: ChatVlm + Send + Sync + 'static,
+    M::Input: Send + Sync + 'static,
+{
+    type Input = M::Input;
+
+    fn info(&self) -> &ModelInfo {
+        self.model_info()
+    }
+
+    fn prepare(
+        &self,
+        image: Option<&DynamicImage>,
+        prompt: Option<&str>,
+    ) -> Result<Prepared<M::Input>> {
+        let (image, prompt) = image_and_prompt(self.model_info(), image, prompt)?;
+        let input = ChatVlm::process(self, image, prompt)?;
+        let len = M::seq_len(&input);
+        language_item(input, len, self.lm().max_positions)
+    }
+
+    fn forward(&self, tower: Tower, batch: &[&M::Input], taps: &Taps) -> Result<BatchHiddenStates> {
+        expect_language(self.model_info(), tower)?;
+        ChatVlm::tapped_hidden_states(self, batch, taps)
+    }
+
+    fn generate(
+        &self,
+        batch: &[Answer<'_, M::Input>],
+        taps: &Taps,
+    ) -> Result<Vec<Result<BatchHiddenStates>>> {
+        self.generate_states(batch, taps)
     }
 }
 

@@ -166,7 +166,7 @@ impl Norm {
 /// Rotary angles of every query position: `cos`/`sin` `[B, T, rot/2]`
 /// `f32`, applied in the rotate-half layout to the first `rot` dims of each
 /// head (all of them, or Phi-3's `partial_rotary_factor` of them).
-pub(crate) struct RopeAngles {
+pub struct RopeAngles {
     pub cos: Tensor,
     pub sin: Tensor,
 }

@@ -65,8 +65,8 @@ use super::greedy;
 use super::towers::VisionTower;
 use super::weights::LazySafetensors;
 use super::{
-    Activation, Answer, BatchHiddenStates, EmbedModel, ImageSize, ModelError, ModelInfo, Prepared,
-    Result, Taps, Tower, clip, expect_language, image_and_prompt, language_item, read_json, siglip,
+    Activation, Answer, BatchHiddenStates, ImageSize, ModelError, ModelInfo, Result, Taps, clip,
+    read_json, siglip,
 };
 
 /// One item, processed.
@@ -914,6 +914,14 @@ impl ChatVlm for Llava {
         &self.lm
     }
 
+    fn model_info(&self) -> &ModelInfo {
+        &self.info
+    }
+
+    fn process(&self, image: &DynamicImage, prompt: &str) -> Result<LlavaInput> {
+        Llava::process(self, image, prompt)
+    }
+
     fn seq_len(input: &LlavaInput) -> usize {
         input.seq_len()
     }
@@ -931,45 +939,6 @@ impl ChatVlm for Llava {
             1,
             &self.lm.device,
         )?)
-    }
-}
-
-/// LLaVA as a served model: every item is an image and a prompt through
-/// the decoder (`Tower::Language`).
-impl EmbedModel for Llava {
-    type Input = LlavaInput;
-
-    fn info(&self) -> &ModelInfo {
-        &self.info
-    }
-
-    fn prepare(
-        &self,
-        image: Option<&DynamicImage>,
-        prompt: Option<&str>,
-    ) -> Result<Prepared<LlavaInput>> {
-        let (image, prompt) = image_and_prompt(&self.info, image, prompt)?;
-        let input = self.process(image, prompt)?;
-        let len = input.seq_len();
-        language_item(input, len, self.lm.max_positions)
-    }
-
-    fn forward(
-        &self,
-        tower: Tower,
-        batch: &[&LlavaInput],
-        taps: &Taps,
-    ) -> Result<BatchHiddenStates> {
-        expect_language(&self.info, tower)?;
-        self.tapped_hidden_states(batch, taps)
-    }
-
-    fn generate(
-        &self,
-        batch: &[Answer<'_, LlavaInput>],
-        taps: &Taps,
-    ) -> Result<Vec<Result<BatchHiddenStates>>> {
-        ChatVlm::generate_states(self, batch, taps)
     }
 }
 

@@ -44,10 +44,7 @@ use super::decoder::{Decoder, RopeAngles};
 use super::greedy;
 use super::lora::{Adapter, LoraInfo};
 use super::weights::LazySafetensors;
-use super::{
-    Answer, BatchHiddenStates, EmbedModel, ImageSize, ModelError, ModelInfo, Prepared, Result,
-    Taps, Tower, expect_language, image_and_prompt, language_item, read_json,
-};
+use super::{Answer, BatchHiddenStates, ImageSize, ModelError, ModelInfo, Result, Taps, read_json};
 use vision::ImageEmbedding;
 
 /// One item, processed.
@@ -398,6 +395,14 @@ impl ChatVlm for Phi4Mm {
         &self.lm
     }
 
+    fn model_info(&self) -> &ModelInfo {
+        &self.info
+    }
+
+    fn process(&self, image: &DynamicImage, prompt: &str) -> Result<Phi4MmInput> {
+        Phi4Mm::process(self, image, prompt)
+    }
+
     fn generate_batch(
         &self,
         batch: &[Answer<'_, Phi4MmInput>],
@@ -426,45 +431,6 @@ impl ChatVlm for Phi4Mm {
             .text
             .rope
             .angles(&positions, &sequence, 1, &self.lm.device)?)
-    }
-}
-
-/// Phi-4-multimodal as a served model: every item is an image and a prompt
-/// through the decoder (`Tower::Language`).
-impl EmbedModel for Phi4Mm {
-    type Input = Phi4MmInput;
-
-    fn info(&self) -> &ModelInfo {
-        &self.info
-    }
-
-    fn prepare(
-        &self,
-        image: Option<&DynamicImage>,
-        prompt: Option<&str>,
-    ) -> Result<Prepared<Phi4MmInput>> {
-        let (image, prompt) = image_and_prompt(&self.info, image, prompt)?;
-        let input = self.process(image, prompt)?;
-        let len = input.seq_len();
-        language_item(input, len, self.lm.max_positions)
-    }
-
-    fn forward(
-        &self,
-        tower: Tower,
-        batch: &[&Phi4MmInput],
-        taps: &Taps,
-    ) -> Result<BatchHiddenStates> {
-        expect_language(&self.info, tower)?;
-        self.tapped_hidden_states(batch, taps)
-    }
-
-    fn generate(
-        &self,
-        batch: &[Answer<'_, Phi4MmInput>],
-        taps: &Taps,
-    ) -> Result<Vec<Result<BatchHiddenStates>>> {
-        ChatVlm::generate_states(self, batch, taps)
     }
 }
 

@@ -32,10 +32,7 @@ use super::decoder::{Decoder, RopeAngles, inverse_frequencies};
 use super::greedy;
 use super::lora::{Adapter, LoraInfo};
 use super::weights::LazySafetensors;
-use super::{
-    Answer, BatchHiddenStates, EmbedModel, ImageSize, ModelError, ModelInfo, Prepared, Result,
-    Taps, Tower, expect_language, image_and_prompt, language_item, read_json,
-};
+use super::{Answer, BatchHiddenStates, ImageSize, ModelError, ModelInfo, Result, Taps, read_json};
 use processor::mrope_positions;
 use vision::VisionTower;
 
@@ -344,6 +341,14 @@ impl ChatVlm for QwenVl {
         &self.lm
     }
 
+    fn model_info(&self) -> &ModelInfo {
+        &self.info
+    }
+
+    fn process(&self, image: &DynamicImage, prompt: &str) -> Result<QwenVlInput> {
+        QwenVl::process(self, image, prompt)
+    }
+
     fn seq_len(input: &QwenVlInput) -> usize {
         input.seq_len()
     }
@@ -359,45 +364,6 @@ impl ChatVlm for QwenVl {
             .map(|r| [r.next_position + step as u32; 3])
             .collect();
         self.mrope(&positions, rows.len(), 1)
-    }
-}
-
-/// Qwen-VL as a served model: every item is an image and a prompt through
-/// the decoder (`Tower::Language`).
-impl EmbedModel for QwenVl {
-    type Input = QwenVlInput;
-
-    fn info(&self) -> &ModelInfo {
-        &self.info
-    }
-
-    fn prepare(
-        &self,
-        image: Option<&DynamicImage>,
-        prompt: Option<&str>,
-    ) -> Result<Prepared<QwenVlInput>> {
-        let (image, prompt) = image_and_prompt(&self.info, image, prompt)?;
-        let input = self.process(image, prompt)?;
-        let len = input.seq_len();
-        language_item(input, len, self.lm.max_positions)
-    }
-
-    fn forward(
-        &self,
-        tower: Tower,
-        batch: &[&QwenVlInput],
-        taps: &Taps,
-    ) -> Result<BatchHiddenStates> {
-        expect_language(&self.info, tower)?;
-        self.tapped_hidden_states(batch, taps)
-    }
-
-    fn generate(
-        &self,
-        batch: &[Answer<'_, QwenVlInput>],
-        taps: &Taps,
-    ) -> Result<Vec<Result<BatchHiddenStates>>> {
-        ChatVlm::generate_states(self, batch, taps)
     }
 }
 
