@@ -24,13 +24,14 @@
 
 use std::sync::OnceLock;
 
-use candle_core::{DType, Device, IndexOp};
+use candle_core::{DType, Device};
 use embed_server::models::llava::{Llava, LlavaInput};
-use embed_server::models::{Answer, Taps};
 
+mod chat;
 mod common;
 
-use common::{BATCH_TOL, Case, Fixture, TOL, excess, ids};
+use chat::{check_batch_equals_one_by_one, check_chat_case};
+use common::{Case, Fixture, excess, ids};
 
 fn anyres() -> &'static Fixture {
     static FIXTURE: OnceLock<Fixture> = OnceLock::new();
@@ -82,37 +83,13 @@ fn check_case(model: &Llava, f: &Fixture, case: &Case) -> f32 {
         assert_eq!(size, vec![h as i64, w as i64], "{name}: image_sizes");
     }
     assert_eq!(input.input_ids, ids(&r["input_ids"]), "{name}: input_ids");
-    let n = model.num_hidden_states();
-    let states = model
-        .tapped_hidden_states(&[&input], &Taps::all(n))
-        .unwrap();
-    let mut worst = 0f32;
-    for i in 0..n {
-        let ours = states.layer(i).unwrap().i(0).unwrap();
-        let d = excess(&ours, &r[&format!("hidden_states.{i}")], TOL);
-        assert!(d <= TOL, "{name}: hidden_states[{i}] off by {d}");
-        worst = worst.max(excess(&ours, &r[&format!("hidden_states.{i}")], 0.0));
-    }
-    if case.generated {
-        let keep_going = || true;
-        let answer = Answer {
-            input: &input,
-            max_new_tokens: f.cases.max_new_tokens,
-            keep_going: &keep_going,
-        };
-        let g = model
-            .generate_batch(&[answer], &Taps::all(n))
-            .unwrap()
-            .pop()
-            .unwrap()
-            .unwrap();
-        assert_eq!(g.token_ids, ids(&r["generated_ids"]), "{name}: greedy ids");
-        for i in 0..n {
-            let d = excess(&g.hidden_states[i], &r[&format!("generated.{i}")], TOL);
-            assert!(d <= TOL, "{name}: generated hidden_states[{i}] off by {d}");
-        }
-    }
-    worst
+    check_chat_case(
+        model,
+        &input,
+        &r,
+        name,
+        case.generated.then_some(f.cases.max_new_tokens),
+    )
 }
 
 const MODELS: [&str; 3] = ["llava_next-mistral", "llava_next-llama", "llava_onevision"];
@@ -234,7 +211,6 @@ fn mixed_image_sizes_in_a_batch_equal_one_by_one() {
     {
         let model = load(kind);
         let f = fixture_of(kind);
-        let n = model.num_hidden_states();
         let items: Vec<LlavaInput> = [
             ("big", "What is the robot doing?"),
             ("small", "Hi"),
@@ -245,47 +221,7 @@ fn mixed_image_sizes_in_a_batch_equal_one_by_one() {
         .iter()
         .map(|(img, p)| model.process(&f.image(img), p).unwrap())
         .collect();
-        let batch_refs: Vec<&LlavaInput> = items.iter().collect();
-        let taps = Taps::all(n);
-        let batch = model.tapped_hidden_states(&batch_refs, &taps).unwrap();
-        let lengths = batch.lengths().unwrap();
-        for (b, item) in items.iter().enumerate() {
-            assert_eq!(lengths[b], item.seq_len());
-            let single = model.tapped_hidden_states(&[item], &taps).unwrap();
-            for i in 0..n {
-                let ours = batch.layer(i).unwrap().i((b, ..item.seq_len())).unwrap();
-                let d = excess(&ours, &single.layer(i).unwrap().i(0).unwrap(), 0.0);
-                assert!(d <= BATCH_TOL, "{kind}: row {b} layer {i} off by {d}");
-            }
-        }
-        let keep_going = || true;
-        let answers: Vec<Answer<'_, LlavaInput>> = items
-            .iter()
-            .zip([3, 5, 4, 2])
-            .map(|(input, max_new_tokens)| Answer {
-                input,
-                max_new_tokens,
-                keep_going: &keep_going,
-            })
-            .collect();
-        let together = model.generate_batch(&answers, &taps).unwrap();
-        for (answer, got) in answers.iter().zip(together) {
-            let got = got.unwrap();
-            let alone = model
-                .generate_batch(std::slice::from_ref(answer), &taps)
-                .unwrap()
-                .pop()
-                .unwrap()
-                .unwrap();
-            assert_eq!(got.token_ids, alone.token_ids, "{kind}: batched greedy ids");
-            for (x, y) in got.hidden_states.iter().zip(&alone.hidden_states) {
-                let d = excess(x, y, 0.0);
-                assert!(
-                    d <= BATCH_TOL,
-                    "{kind}: batched generated states off by {d}"
-                );
-            }
-        }
+        check_batch_equals_one_by_one(&model, &items, &[3, 5, 4, 2], 0.0, kind);
     }
 }
 

@@ -18,11 +18,13 @@ use std::sync::OnceLock;
 
 use candle_core::{DType, Device, IndexOp, Tensor};
 use embed_server::models::phi4_mm::{Phi4Mm, Phi4MmInput};
-use embed_server::models::{Answer, EmbedModel, ModelError, Taps};
+use embed_server::models::{Answer, ChatVlm, EmbedModel, ModelError, Taps};
 
+mod chat;
 mod common;
 
-use common::{BATCH_TOL, Case, Fixture, TOL, excess, ids};
+use chat::{check_batch_equals_one_by_one, check_chat_case};
+use common::{BATCH_TOL, Case, Fixture, excess, ids};
 
 fn fixture() -> &'static Fixture {
     static FIXTURE: OnceLock<Fixture> = OnceLock::new();
@@ -76,34 +78,13 @@ fn check_case(model: &Phi4Mm, case: &Case, max_new_tokens: usize) {
         .process(&fixture().image(&case.image), &case.prompt)
         .unwrap();
     check_processor(&input, &r, name);
-    let n = model.num_hidden_states();
-    let states = model
-        .tapped_hidden_states(&[&input], &Taps::all(n))
-        .unwrap();
-    for i in 0..n {
-        let ours = states.layer(i).unwrap().i(0).unwrap();
-        let d = excess(&ours, &r[&format!("hidden_states.{i}")], TOL);
-        assert!(d <= TOL, "{name}: hidden_states[{i}] off by {d}");
-    }
-    if case.generated {
-        let keep_going = || true;
-        let answer = Answer {
-            input: &input,
-            max_new_tokens,
-            keep_going: &keep_going,
-        };
-        let g = model
-            .generate_batch(&[answer], &Taps::all(n))
-            .unwrap()
-            .pop()
-            .unwrap()
-            .unwrap();
-        assert_eq!(g.token_ids, ids(&r["generated_ids"]), "{name}: greedy ids");
-        for i in 0..n {
-            let d = excess(&g.hidden_states[i], &r[&format!("generated.{i}")], TOL);
-            assert!(d <= TOL, "{name}: generated hidden_states[{i}] off by {d}");
-        }
-    }
+    check_chat_case(
+        model,
+        &input,
+        &r,
+        name,
+        case.generated.then_some(max_new_tokens),
+    );
 }
 
 #[test]
@@ -169,7 +150,6 @@ fn the_vision_lora_changes_the_decoder() {
 #[test]
 fn mixed_image_sizes_in_a_batch_equal_one_by_one() {
     let model = load("native");
-    let n = model.num_hidden_states();
     let items: Vec<Phi4MmInput> = [
         ("grid", "What is the robot doing?"),
         ("frame", "Hi"),
@@ -179,46 +159,8 @@ fn mixed_image_sizes_in_a_batch_equal_one_by_one() {
     .iter()
     .map(|(img, p)| model.process(&fixture().image(img), p).unwrap())
     .collect();
-    let refs: Vec<&Phi4MmInput> = items.iter().collect();
-    let taps = Taps::all(n);
-    let batch = model.tapped_hidden_states(&refs, &taps).unwrap();
-    let lengths = batch.lengths().unwrap();
-    for (b, item) in items.iter().enumerate() {
-        assert_eq!(lengths[b], item.seq_len());
-        let single = model.tapped_hidden_states(&[item], &taps).unwrap();
-        for i in 0..n {
-            let ours = batch.layer(i).unwrap().i((b, ..item.seq_len())).unwrap();
-            let d = excess(&ours, &single.layer(i).unwrap().i(0).unwrap(), BATCH_TOL);
-            assert!(d <= BATCH_TOL, "row {b} layer {i} off by {d}");
-        }
-    }
-    // Batched answers equal single answers (rows on both sides of the
-    // LongRoPE switch).
-    let keep_going = || true;
-    let answers: Vec<Answer<'_, Phi4MmInput>> = items
-        .iter()
-        .zip([3, 5, 4, 2])
-        .map(|(input, max_new_tokens)| Answer {
-            input,
-            max_new_tokens,
-            keep_going: &keep_going,
-        })
-        .collect();
-    let together = model.generate_batch(&answers, &taps).unwrap();
-    for (answer, got) in answers.iter().zip(together) {
-        let got = got.unwrap();
-        let alone = model
-            .generate_batch(std::slice::from_ref(answer), &taps)
-            .unwrap()
-            .pop()
-            .unwrap()
-            .unwrap();
-        assert_eq!(got.token_ids, alone.token_ids, "batched greedy ids");
-        for (x, y) in got.hidden_states.iter().zip(&alone.hidden_states) {
-            let d = excess(x, y, BATCH_TOL);
-            assert!(d <= BATCH_TOL, "batched generated states off by {d}");
-        }
-    }
+    // Answers on both sides of the LongRoPE switch.
+    check_batch_equals_one_by_one(&model, &items, &[3, 5, 4, 2], BATCH_TOL, "phi4mm");
 }
 
 #[test]

@@ -14,15 +14,17 @@
 
 use std::sync::OnceLock;
 
-use candle_core::{DType, Device, IndexOp};
+use candle_core::{DType, Device};
 use embed_server::models::lora::Adapter;
 use embed_server::models::qwen2_vl::{QwenVl, QwenVlInput};
-use embed_server::models::{Answer, Taps};
+use embed_server::models::{ChatVlm, Taps};
 use serde::Deserialize;
 
+mod chat;
 mod common;
 
-use common::{BATCH_TOL, Case, Fixture, TOL, excess, ids};
+use chat::{check_batch_equals_one_by_one, check_chat_case};
+use common::{Case, Fixture, excess, ids};
 
 fn fixture() -> &'static Fixture {
     static FIXTURE: OnceLock<Fixture> = OnceLock::new();
@@ -65,34 +67,13 @@ fn check_case(model: &QwenVl, case: &Case, max_new_tokens: usize) {
     );
     assert_eq!(input.input_ids, ids(&r["input_ids"]), "{name}: input_ids");
     // Every hidden state.
-    let n = model.num_hidden_states();
-    let states = model
-        .tapped_hidden_states(&[&input], &Taps::all(n))
-        .unwrap();
-    for i in 0..n {
-        let ours = states.layer(i).unwrap().i(0).unwrap();
-        let d = excess(&ours, &r[&format!("hidden_states.{i}")], TOL);
-        assert!(d <= TOL, "{name}: hidden_states[{i}] off by {d}");
-    }
-    if case.generated {
-        let keep_going = || true;
-        let answer = Answer {
-            input: &input,
-            max_new_tokens,
-            keep_going: &keep_going,
-        };
-        let g = model
-            .generate_batch(&[answer], &Taps::all(n))
-            .unwrap()
-            .pop()
-            .unwrap()
-            .unwrap();
-        assert_eq!(g.token_ids, ids(&r["generated_ids"]), "{name}: greedy ids");
-        for i in 0..n {
-            let d = excess(&g.hidden_states[i], &r[&format!("generated.{i}")], TOL);
-            assert!(d <= TOL, "{name}: generated hidden_states[{i}] off by {d}");
-        }
-    }
+    check_chat_case(
+        model,
+        &input,
+        &r,
+        name,
+        case.generated.then_some(max_new_tokens),
+    );
 }
 
 #[test]
@@ -137,7 +118,6 @@ fn a_lora_adapter_merged_at_load_equals_peft() {
 fn mixed_image_sizes_in_a_batch_equal_one_by_one() {
     for kind in ["qwen2_vl", "qwen2_5_vl"] {
         let model = load(kind);
-        let n = model.num_hidden_states();
         let items: Vec<QwenVlInput> = [
             ("big", "What is the robot doing?"),
             ("small", "Hi"),
@@ -146,48 +126,10 @@ fn mixed_image_sizes_in_a_batch_equal_one_by_one() {
         .iter()
         .map(|(img, p)| model.process(&fixture().image(img), p).unwrap())
         .collect();
-        let refs: Vec<&QwenVlInput> = items.iter().collect();
-        let taps = Taps::all(n);
-        let batch = model.tapped_hidden_states(&refs, &taps).unwrap();
-        let lengths = batch.lengths().unwrap();
-        for (b, item) in items.iter().enumerate() {
-            assert_eq!(lengths[b], item.seq_len());
-            let single = model.tapped_hidden_states(&[item], &taps).unwrap();
-            for i in 0..n {
-                let ours = batch.layer(i).unwrap().i((b, ..item.seq_len())).unwrap();
-                let d = excess(&ours, &single.layer(i).unwrap().i(0).unwrap(), 0.0);
-                assert!(d <= BATCH_TOL, "{kind}: row {b} layer {i} off by {d}");
-            }
-        }
-        // Batched answers equal single answers.
-        let keep_going = || true;
-        let answers: Vec<Answer<'_, QwenVlInput>> = items
-            .iter()
-            .zip([3, 5, 4])
-            .map(|(input, max_new_tokens)| Answer {
-                input,
-                max_new_tokens,
-                keep_going: &keep_going,
-            })
-            .collect();
-        let together = model.generate_batch(&answers, &taps).unwrap();
-        for (answer, got) in answers.iter().zip(together) {
-            let got = got.unwrap();
-            let alone = model
-                .generate_batch(std::slice::from_ref(answer), &taps)
-                .unwrap()
-                .pop()
-                .unwrap()
-                .unwrap();
-            assert_eq!(got.token_ids, alone.token_ids, "{kind}: batched greedy ids");
-            assert_eq!(got.token_ids.len(), answer.max_new_tokens);
-            for (x, y) in got.hidden_states.iter().zip(&alone.hidden_states) {
-                let d = excess(x, y, 0.0);
-                assert!(
-                    d <= BATCH_TOL,
-                    "{kind}: batched generated states off by {d}"
-                );
-            }
+        let limits = [3, 5, 4];
+        let answers = check_batch_equals_one_by_one(&model, &items, &limits, 0.0, kind);
+        for (answer, limit) in answers.iter().zip(limits) {
+            assert_eq!(answer.token_ids.len(), limit, "{kind}: no early EOS");
         }
     }
 }

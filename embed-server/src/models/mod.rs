@@ -43,6 +43,7 @@ use image::DynamicImage;
 use serde::Serialize;
 use utoipa::ToSchema;
 
+pub use chat_vlm::{ChatLm, ChatVlm};
 pub use layers::Activation;
 pub use tokenizer::{TextBatch, TextPadding};
 

@@ -61,13 +61,9 @@ use super::causal_lm::generation_eos;
 use super::chat::ImagePrompter;
 use super::chat_vlm::{ChatLm, ChatVlm};
 use super::decoder::{Decoder, RopeAngles};
-use super::greedy;
 use super::towers::VisionTower;
 use super::weights::LazySafetensors;
-use super::{
-    Activation, Answer, BatchHiddenStates, ImageSize, ModelError, ModelInfo, Result, Taps, clip,
-    read_json, siglip,
-};
+use super::{Activation, ImageSize, ModelError, ModelInfo, Result, Taps, clip, read_json, siglip};
 
 /// One item, processed.
 #[derive(Debug, Clone)]
@@ -506,20 +502,6 @@ impl Llava {
         &self.config
     }
 
-    pub fn num_hidden_states(&self) -> usize {
-        ChatVlm::num_hidden_states(self)
-    }
-
-    /// The tapped decoder hidden states of a batch (see
-    /// [`ChatVlm::tapped_hidden_states`]).
-    pub fn tapped_hidden_states(
-        &self,
-        batch: &[&LlavaInput],
-        taps: &Taps,
-    ) -> Result<BatchHiddenStates> {
-        ChatVlm::tapped_hidden_states(self, batch, taps)
-    }
-
     /// Where the tile features of an image of `(height, width)` go, as
     /// `pack_image_features` (and the processor's token count) lays them.
     pub fn feature_layout(&self, (h, w): (usize, usize)) -> Result<FeatureLayout> {
@@ -861,15 +843,6 @@ impl Llava {
         )?;
         let lengths = batch.iter().map(|i| i.seq_len()).collect();
         Ok((x, rope, lengths))
-    }
-
-    /// Greedy answers with every tapped state (see [`greedy::generate`]).
-    pub fn generate_batch(
-        &self,
-        batch: &[Answer<'_, LlavaInput>],
-        taps: &Taps,
-    ) -> Result<Vec<Result<greedy::Generated>>> {
-        ChatVlm::generate_batch(self, batch, taps)
     }
 }
 

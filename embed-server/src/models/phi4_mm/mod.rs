@@ -44,7 +44,7 @@ use super::decoder::{Decoder, RopeAngles};
 use super::greedy;
 use super::lora::{Adapter, LoraInfo};
 use super::weights::LazySafetensors;
-use super::{Answer, BatchHiddenStates, ImageSize, ModelError, ModelInfo, Result, Taps, read_json};
+use super::{Answer, ImageSize, ModelError, ModelInfo, Result, Taps, read_json};
 use vision::ImageEmbedding;
 
 /// One item, processed.
@@ -229,20 +229,6 @@ impl Phi4Mm {
         &self.config
     }
 
-    pub fn num_hidden_states(&self) -> usize {
-        ChatVlm::num_hidden_states(self)
-    }
-
-    /// The tapped decoder hidden states of a batch (see
-    /// [`ChatVlm::tapped_hidden_states`]).
-    pub fn tapped_hidden_states(
-        &self,
-        batch: &[&Phi4MmInput],
-        taps: &Taps,
-    ) -> Result<BatchHiddenStates> {
-        ChatVlm::tapped_hidden_states(self, batch, taps)
-    }
-
     /// The processor's outputs for one image and prompt (CPU only).
     pub fn process(&self, image: &DynamicImage, prompt: &str) -> Result<Phi4MmInput> {
         let image = self.images.process(image)?;
@@ -342,7 +328,7 @@ impl Phi4Mm {
 
     /// Greedy answers with every tapped state (see [`greedy::generate`]);
     /// a row whose answer could cross the LongRoPE switch is refused.
-    pub fn generate_batch(
+    fn answers_before_the_switch(
         &self,
         batch: &[Answer<'_, Phi4MmInput>],
         taps: &Taps,
@@ -408,7 +394,7 @@ impl ChatVlm for Phi4Mm {
         batch: &[Answer<'_, Phi4MmInput>],
         taps: &Taps,
     ) -> Result<Vec<Result<greedy::Generated>>> {
-        Phi4Mm::generate_batch(self, batch, taps)
+        self.answers_before_the_switch(batch, taps)
     }
 
     fn seq_len(input: &Phi4MmInput) -> usize {

@@ -29,10 +29,9 @@ use super::causal_lm::generation_eos;
 use super::chat::ImagePrompter;
 use super::chat_vlm::{ChatLm, ChatVlm};
 use super::decoder::{Decoder, RopeAngles, inverse_frequencies};
-use super::greedy;
 use super::lora::{Adapter, LoraInfo};
 use super::weights::LazySafetensors;
-use super::{Answer, BatchHiddenStates, ImageSize, ModelError, ModelInfo, Result, Taps, read_json};
+use super::{ImageSize, ModelError, ModelInfo, Result, read_json};
 use processor::mrope_positions;
 use vision::VisionTower;
 
@@ -200,20 +199,6 @@ impl QwenVl {
         &self.images
     }
 
-    pub fn num_hidden_states(&self) -> usize {
-        ChatVlm::num_hidden_states(self)
-    }
-
-    /// The tapped decoder hidden states of a batch (see
-    /// [`ChatVlm::tapped_hidden_states`]).
-    pub fn tapped_hidden_states(
-        &self,
-        batch: &[&QwenVlInput],
-        taps: &Taps,
-    ) -> Result<BatchHiddenStates> {
-        ChatVlm::tapped_hidden_states(self, batch, taps)
-    }
-
     /// The processor's outputs for one image and prompt (CPU only).
     pub fn process(&self, image: &DynamicImage, prompt: &str) -> Result<QwenVlInput> {
         let v = &self.config.vision;
@@ -322,15 +307,6 @@ impl QwenVl {
         let rope = self.mrope(&positions, batch.len(), s)?;
         let lengths = batch.iter().map(|i| i.seq_len()).collect();
         Ok((x, rope, lengths))
-    }
-
-    /// Greedy answers with every tapped state (see [`greedy::generate`]).
-    pub fn generate_batch(
-        &self,
-        batch: &[Answer<'_, QwenVlInput>],
-        taps: &Taps,
-    ) -> Result<Vec<Result<greedy::Generated>>> {
-        ChatVlm::generate_batch(self, batch, taps)
     }
 }
 
