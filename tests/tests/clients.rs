@@ -64,7 +64,10 @@ fn schemathesis_finds_no_server_error_and_no_undocumented_response() {
     // `positive_data_acceptance` is left out on purpose: a schema cannot say
     // that a string must be a decodable PNG, so schema-valid bodies with
     // random image strings are rightly refused with 400.
+    let config = workspace_root().join("tests/schemathesis.toml");
     let out = Command::new(workspace_root().join(".venv/bin/st"))
+        .arg("--config-file")
+        .arg(&config)
         .args([
             "run",
             &server.url("/api-doc/openapi.json"),
