@@ -16,8 +16,8 @@ use image::DynamicImage;
 use serde::Deserialize;
 
 use super::Tiles;
-use super::processor::bad;
-use crate::models::{ModelError, Result, read_json};
+use super::processor::{bad, processor_configs};
+use crate::models::{ModelError, Result};
 use crate::preprocess::{Filter, ImageProcessor, ProcessorKind, convert_to_rgb, resample};
 
 #[derive(Debug, Clone, Deserialize)]
@@ -78,22 +78,7 @@ impl GotOcr2Processor {
     /// `preprocessor_config.json` + `processor_config.json`.
     pub fn load(dir: &Path) -> Result<Self> {
         let v5 = dir.join("processor_config.json");
-        let hub = dir.join("preprocessor_config.json");
-        let top = if v5.is_file() {
-            read_json(&v5)?
-        } else {
-            serde_json::json!({})
-        };
-        let (path, mut images) = match top.get("image_processor") {
-            Some(v) => (v5.clone(), v.clone()),
-            None if hub.is_file() => (hub.clone(), read_json(&hub)?),
-            None => {
-                return Err(bad(
-                    &hub,
-                    "missing: an Aya-Vision checkpoint needs preprocessor_config.json or processor_config.json",
-                ));
-            }
-        };
+        let (top, path, mut images) = processor_configs(dir, "an Aya-Vision")?;
         let raw: RawImages =
             serde_json::from_value(images.clone()).map_err(|e| bad(&path, e.to_string()))?;
         let p: RawProcessor = serde_json::from_value(top).map_err(|e| bad(&v5, e.to_string()))?;

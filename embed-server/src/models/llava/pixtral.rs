@@ -11,9 +11,9 @@ use image::DynamicImage;
 use serde::Deserialize;
 
 use super::Tiles;
-use super::processor::bad;
+use super::processor::{bad, processor_configs};
 use crate::models::chat::ImagePrompter;
-use crate::models::{ModelError, Result, read_json};
+use crate::models::{ModelError, Result};
 use crate::preprocess::{Filter, ImageProcessor, ProcessorKind, ResizeTo};
 
 #[derive(Debug, Clone, Deserialize)]
@@ -66,22 +66,7 @@ impl PixtralProcessor {
     /// break and end tokens.
     pub fn load(dir: &Path, prompter: &ImagePrompter, image_token: u32) -> Result<Self> {
         let v5 = dir.join("processor_config.json");
-        let hub = dir.join("preprocessor_config.json");
-        let top = if v5.is_file() {
-            read_json(&v5)?
-        } else {
-            serde_json::json!({})
-        };
-        let (path, mut images) = match top.get("image_processor") {
-            Some(v) => (v5.clone(), v.clone()),
-            None if hub.is_file() => (hub.clone(), read_json(&hub)?),
-            None => {
-                return Err(bad(
-                    &hub,
-                    "missing: a Pixtral checkpoint needs preprocessor_config.json or processor_config.json",
-                ));
-            }
-        };
+        let (top, path, mut images) = processor_configs(dir, "a Pixtral")?;
         let raw: RawImages =
             serde_json::from_value(images.clone()).map_err(|e| bad(&path, e.to_string()))?;
         let processor: RawProcessor =

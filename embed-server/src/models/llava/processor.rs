@@ -193,6 +193,40 @@ impl AnyresProcessor {
     }
 }
 
+/// The processor configs of a checkpoint in either layout: what transformers 5
+/// saves (`processor_config.json` with an `image_processor` object; `top` is
+/// that file, or `{}`) or the hub's `preprocessor_config.json`. Returns
+/// `(top, the image processor's file, its object)`; `family` names the
+/// checkpoint in the error when neither is there.
+pub(super) fn processor_configs(
+    dir: &Path,
+    family: &str,
+) -> Result<(serde_json::Value, std::path::PathBuf, serde_json::Value)> {
+    let v5 = dir.join("processor_config.json");
+    let hub = dir.join("preprocessor_config.json");
+    let top = if v5.is_file() {
+        read_json(&v5)?
+    } else {
+        serde_json::json!({})
+    };
+    let (path, images) = match top.get("image_processor") {
+        Some(v) => (v5, v.clone()),
+        None if hub.is_file() => {
+            let images = read_json(&hub)?;
+            (hub, images)
+        }
+        None => {
+            return Err(bad(
+                &hub,
+                format!(
+                    "missing: {family} checkpoint needs preprocessor_config.json or processor_config.json"
+                ),
+            ));
+        }
+    };
+    Ok((top, path, images))
+}
+
 pub(super) fn bad(path: &Path, message: impl Into<String>) -> ModelError {
     ModelError::Config {
         path: path.to_path_buf(),
