@@ -113,6 +113,77 @@ impl<'de> Deserialize<'de> for FdmTarget {
     }
 }
 
+/// The method a run trains, parsed once from `lam.architecture`,
+/// `lam.target` and `lam.instruction` ([`Config::method`]): the pipeline
+/// dispatches on it, `lam_summary.json` records it and reports name runs
+/// by it, so nothing downstream re-reads the keys or parses key strings.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "kebab-case")]
+pub enum Method {
+    /// LAPO: an FDM predicting the next frame, its clean twin, or a stored
+    /// embedding of it (LAPO+VLM).
+    Lapo {
+        backbone: Backbone,
+        target: FdmTarget,
+    },
+    /// The OTTER baseline: LAPO+VLM whose target is OTTER's text-aware
+    /// CLIP features (`trainer encode --source otter`), stored under
+    /// `features`.
+    Otter {
+        backbone: Backbone,
+        features: String,
+    },
+    /// UniVLA's two-stage task-centric LAM over per-frame `features`,
+    /// conditioned on the task instruction's embedding `instruction`.
+    Univla {
+        features: String,
+        instruction: String,
+    },
+}
+
+/// The IDM/FDM backbone of a LAPO-style method.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Backbone {
+    /// ResNet IDM and FDM (LAPO).
+    Resnet,
+    /// ViT IDM and FDM (LAPO-Trans).
+    Trans,
+}
+
+impl Method {
+    /// The paper's name: LAPO (`-Trans` for the ViT backbones, `-Twin` for
+    /// the clean-twin target, `+VLM(KEY)` for an embedding target), OTTER,
+    /// UniVLA.
+    pub fn name(&self) -> String {
+        let base = |backbone: &Backbone| match backbone {
+            Backbone::Resnet => "LAPO",
+            Backbone::Trans => "LAPO-Trans",
+        };
+        match self {
+            Self::Lapo { backbone, target } => match target {
+                FdmTarget::Next => base(backbone).to_string(),
+                FdmTarget::Twin => format!("{}-Twin", base(backbone)),
+                FdmTarget::Embedding(key) => format!("{}+VLM({key})", base(backbone)),
+            },
+            Self::Otter { .. } => "OTTER".to_string(),
+            Self::Univla { .. } => "UniVLA".to_string(),
+        }
+    }
+
+    /// The dataset key of the per-frame vectors the method reads, if any.
+    pub fn embedding_key(&self) -> Option<&str> {
+        match self {
+            Self::Lapo {
+                target: FdmTarget::Embedding(key),
+                ..
+            } => Some(key),
+            Self::Lapo { .. } => None,
+            Self::Otter { features, .. } | Self::Univla { features, .. } => Some(features),
+        }
+    }
+}
+
 /// Latent action learning (IDM + FDM + probe).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -328,26 +399,56 @@ impl Config {
                 )));
             }
         }
-        if self.lam.architecture == LamArchitecture::Univla {
-            if !matches!(self.lam.target, FdmTarget::Embedding(_)) {
-                return Err(TrainerError::Config(format!(
-                    "lam.architecture = \"univla\" works on per-frame features: lam.target must be embedding:KEY, not {}",
-                    self.lam.target
-                )));
-            }
-            if self.lam.instruction.as_deref().is_none_or(str::is_empty) {
-                return Err(TrainerError::Config(
-                    "lam.architecture = \"univla\" needs lam.instruction = KEY (the task instruction's embedding; `trainer encode --instruction` stores it)".into(),
-                ));
-            }
-            if self.lam.num_epochs < 2 {
-                return Err(TrainerError::Config(format!(
-                    "lam.num_epochs = {}: UniVLA's two stages need at least 2 (each gets half)",
-                    self.lam.num_epochs
-                )));
-            }
+        self.method()?;
+        if self.lam.architecture == LamArchitecture::Univla && self.lam.num_epochs < 2 {
+            return Err(TrainerError::Config(format!(
+                "lam.num_epochs = {}: UniVLA's two stages need at least 2 (each gets half)",
+                self.lam.num_epochs
+            )));
         }
         Ok(())
+    }
+
+    /// The method `lam.architecture`, `lam.target` and `lam.instruction`
+    /// describe; an error names the key that does not fit the others.
+    pub fn method(&self) -> Result<Method, TrainerError> {
+        let lam = &self.lam;
+        let backbone = match lam.architecture {
+            LamArchitecture::Resnet => Backbone::Resnet,
+            LamArchitecture::Trans => Backbone::Trans,
+            LamArchitecture::Univla => {
+                let FdmTarget::Embedding(features) = &lam.target else {
+                    return Err(TrainerError::Config(format!(
+                        "lam.architecture = \"univla\" works on per-frame features: lam.target must be embedding:KEY, not {}",
+                        lam.target
+                    )));
+                };
+                let instruction = lam.instruction.clone().filter(|k| !k.is_empty()).ok_or_else(|| {
+                    TrainerError::Config(
+                        "lam.architecture = \"univla\" needs lam.instruction = KEY (the task instruction's embedding; `trainer encode --instruction` stores it)".into(),
+                    )
+                })?;
+                return Ok(Method::Univla {
+                    features: features.clone(),
+                    instruction,
+                });
+            }
+        };
+        Ok(match &lam.target {
+            FdmTarget::Embedding(key)
+                if crate::encode::key::key_source(key)
+                    == Some(crate::encode::Source::Otter.as_str()) =>
+            {
+                Method::Otter {
+                    backbone,
+                    features: key.clone(),
+                }
+            }
+            target => Method::Lapo {
+                backbone,
+                target: target.clone(),
+            },
+        })
     }
 
     pub fn load(path: &Path) -> Result<Self, TrainerError> {

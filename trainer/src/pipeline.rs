@@ -11,7 +11,7 @@ use promptlam_env::dataset::Split;
 use promptlam_env::distractors::DistractorSpec;
 
 use crate::TrainerError;
-use crate::config::{Config, FdmTarget, LamArchitecture};
+use crate::config::{Config, FdmTarget, Method};
 use crate::data::Trajectories;
 use crate::encode::{self, Client, ClientError, EncodeError, EncodeOptions, RetryPolicy};
 use crate::report::ReportError;
@@ -240,14 +240,14 @@ pub fn load_for(
     split: Split,
     limit: Option<usize>,
 ) -> Result<Trajectories, TrainerError> {
-    let univla = config.lam.architecture == LamArchitecture::Univla;
-    let embedding_key = match &config.lam.target {
-        FdmTarget::Embedding(key) if split == Split::Unlabeled || univla => Some(key.as_str()),
-        _ => None,
-    };
+    let method = config.method()?;
+    let univla = matches!(method, Method::Univla { .. });
+    let embedding_key = method
+        .embedding_key()
+        .filter(|_| split == Split::Unlabeled || univla);
     let mut data = Trajectories::load(dataset, split, limit, embedding_key)?;
-    if let (true, Some(key)) = (univla, &config.lam.instruction) {
-        data.instruction = Some(crate::data::read_instruction(dataset, key)?);
+    if let Method::Univla { instruction, .. } = &method {
+        data.instruction = Some(crate::data::read_instruction(dataset, instruction)?);
     }
     Ok(data)
 }

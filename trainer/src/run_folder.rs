@@ -282,6 +282,7 @@ mod tests {
     #[test]
     fn a_diverged_summary_reads_back_as_nan() {
         let diverged = LamSummary {
+            method: None,
             task: Some("push".into()),
             distractors_enabled: Some(true),
             steps: 8,

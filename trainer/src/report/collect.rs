@@ -1,5 +1,6 @@
 //! Finding run folders and reading their results for the report: the
-//! method from `lam.architecture` and `lam.target` (see [`method_name`]),
+//! method's name from `lam_summary.json`'s `method`, else the saved
+//! config's ([`crate::config::Method::name`]),
 //! the seed from `general.seed`, the task from `lam_summary.json`'s `task`,
 //! else the deepest component of the folder's path that names an MT10 task
 //! (longest name first, so `runs/door-open/s0` gives `door-open`), else the
@@ -14,9 +15,6 @@ use promptlam_env::tasks::Task;
 use serde::Serialize;
 
 use super::ReportError;
-use crate::config::{FdmTarget, LamArchitecture};
-use crate::encode::Source;
-use crate::encode::key::key_source;
 use crate::run_folder::{self, Curves, RunFolder};
 
 /// One policy evaluation: success rate over episodes of one task.
@@ -69,28 +67,6 @@ impl RunResult {
 
     pub(crate) fn final_fdm_loss(&self) -> Option<f64> {
         self.lam.as_ref().and_then(|l| l.final_fdm_loss)
-    }
-}
-
-/// The paper's name for a LAM configuration: LAPO (ResNet IDM/FDM
-/// predicting the next frame), `-Trans` for the ViT backbones, `-Twin` for
-/// the clean-twin target, `+VLM(KEY)` for an embedding target; UniVLA for
-/// its baseline (whose features are its inputs as well as its target), and
-/// OTTER for the baseline whose target is OTTER's text-aware CLIP features
-/// (`trainer encode --source otter`).
-pub fn method_name(architecture: LamArchitecture, target: &FdmTarget) -> String {
-    let base = match architecture {
-        LamArchitecture::Resnet => "LAPO",
-        LamArchitecture::Trans => "LAPO-Trans",
-        LamArchitecture::Univla => return "UniVLA".to_string(),
-    };
-    match target {
-        FdmTarget::Embedding(key) if key_source(key) == Some(Source::Otter.as_str()) => {
-            "OTTER".to_string()
-        }
-        FdmTarget::Next => base.to_string(),
-        FdmTarget::Twin => format!("{base}-Twin"),
-        FdmTarget::Embedding(key) => format!("{base}+VLM({key})"),
     }
 }
 
@@ -150,12 +126,15 @@ fn find_run_dirs(dir: &Path, depth: usize, out: &mut Vec<PathBuf>) -> Result<(),
 
 fn read_run(dir: &Path) -> Result<RunResult, ReportError> {
     let folder = RunFolder::open(dir)?;
-    let lam_config = &folder.config.lam;
-    let mut method = method_name(lam_config.architecture, &lam_config.target);
+    let summary = folder.lam_summary()?;
+    let mut method = match summary.as_ref().and_then(|s| s.method.as_ref()) {
+        Some(method) => method.name(),
+        None => config_method(&folder.config)?,
+    };
     let mut task = None;
     let finite = |v: f64| Some(v).filter(|v| v.is_finite());
     let evals = folder.evals()?;
-    let lam = match folder.lam_summary()? {
+    let lam = match summary {
         Some(summary) => {
             task = summary.task;
             if summary.distractors_enabled == Some(false) {
@@ -204,15 +183,21 @@ fn read_run(dir: &Path) -> Result<RunResult, ReportError> {
     })
 }
 
+/// The name of the method a saved config trains (for runs whose summary
+/// predates the recorded method, or that have none yet).
+fn config_method(config: &crate::config::Config) -> Result<String, ReportError> {
+    Ok(config
+        .method()
+        .map_err(run_folder::FolderError::from)?
+        .name())
+}
+
 /// The method and seed of a saved config (absent keys take the config's
 /// defaults: ResNet, next frame, seed 0).
 #[cfg(test)]
 fn read_config(path: &Path) -> Result<(String, u64), ReportError> {
     let config = crate::config::Config::load(path).map_err(run_folder::FolderError::from)?;
-    Ok((
-        method_name(config.lam.architecture, &config.lam.target),
-        config.general.seed,
-    ))
+    Ok((config_method(&config)?, config.general.seed))
 }
 /// The deepest path component naming an MT10 task, else the folder name.
 fn task_from_path(dir: &Path) -> String {
@@ -275,28 +260,31 @@ mod tests {
 
     #[test]
     fn method_names_follow_the_config() {
-        use FdmTarget::*;
-        use LamArchitecture::*;
-        assert_eq!(method_name(Resnet, &Next), "LAPO");
-        assert_eq!(method_name(Resnet, &Twin), "LAPO-Twin");
+        use crate::config::{Config, FdmTarget::*, LamArchitecture::*};
+        let name = |architecture, target: crate::config::FdmTarget| {
+            let mut config = Config::default();
+            config.lam.architecture = architecture;
+            config.lam.target = target;
+            config.lam.instruction = Some("t5".into());
+            config.method().unwrap().name()
+        };
+        assert_eq!(name(Resnet, Next), "LAPO");
+        assert_eq!(name(Resnet, Twin), "LAPO-Twin");
+        assert_eq!(name(Resnet, Embedding("siglip".into())), "LAPO+VLM(siglip)");
+        assert_eq!(name(Trans, Next), "LAPO-Trans");
+        assert_eq!(name(Trans, Twin), "LAPO-Trans-Twin");
         assert_eq!(
-            method_name(Resnet, &Embedding("siglip".into())),
-            "LAPO+VLM(siglip)"
-        );
-        assert_eq!(method_name(Trans, &Next), "LAPO-Trans");
-        assert_eq!(method_name(Trans, &Twin), "LAPO-Trans-Twin");
-        assert_eq!(
-            method_name(Trans, &Embedding("clip".into())),
+            name(Trans, Embedding("clip".into())),
             "LAPO-Trans+VLM(clip)"
         );
-        assert_eq!(method_name(Univla, &Embedding("dinov2".into())), "UniVLA");
+        assert_eq!(name(Univla, Embedding("dinov2".into())), "UniVLA");
         let otter = "clip__instruction__layer-1-otter-mean-224x224__0123456789";
         for architecture in [Resnet, Trans] {
-            assert_eq!(method_name(architecture, &Embedding(otter.into())), "OTTER");
+            assert_eq!(name(architecture, Embedding(otter.into())), "OTTER");
         }
         let prompted = otter.replace("-otter-", "-prompt-");
         assert_eq!(
-            method_name(Resnet, &Embedding(prompted.clone())),
+            name(Resnet, Embedding(prompted.clone())),
             format!("LAPO+VLM({prompted})")
         );
 
@@ -324,6 +312,28 @@ mod tests {
             let err = read_config(&path).unwrap_err().to_string();
             assert!(err.contains("config.toml") && err.contains(names), "{err}");
         }
+    }
+
+    #[test]
+    fn the_summary_s_recorded_method_names_the_run() {
+        let tmp = TempDir::new("recorded-method");
+        let metrics = metrics(1..3, |_| 0.5);
+        // A summary written before the method was recorded: the config names it.
+        let old = tmp.0.join("old");
+        fake_run(
+            &old,
+            "target = \"twin\"",
+            0,
+            r#"{"steps":2,"final_fdm_loss":1.0,"final_probe_mse":0.5}"#,
+            &metrics,
+        );
+        // A summary that records the method wins over the config.
+        let recorded = tmp.0.join("recorded");
+        let summary = r#"{"method":{"kind":"otter","backbone":"resnet","features":"k"},"steps":2,"final_fdm_loss":1.0,"final_probe_mse":0.5}"#;
+        fake_run(&recorded, "target = \"embedding:k\"", 1, summary, &metrics);
+        let runs = collect_runs(&[tmp.0.clone()]).unwrap();
+        let names: Vec<&str> = runs.iter().map(|r| r.method.as_str()).collect();
+        assert_eq!(names, ["LAPO-Twin", "OTTER"]);
     }
 
     #[test]

@@ -27,7 +27,7 @@ pub use crate::run_folder::Curves;
 use crate::run_folder::FolderError;
 pub use aggregate::{Row, Table};
 use aggregate::{Score, group, probe_curves};
-pub use collect::{EvalResult, LamResult, RunResult, collect_runs, method_name};
+pub use collect::{EvalResult, LamResult, RunResult, collect_runs};
 use markdown::markdown;
 pub(crate) use markdown::{cell, num};
 use stats::Bootstrap;

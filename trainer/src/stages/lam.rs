@@ -19,7 +19,7 @@ use tch::{Device, Kind, Tensor, nn};
 use super::train_loop::{self, EpochBatches, Learner, Logged};
 use super::{RunDir, StageProgress};
 use crate::TrainerError;
-use crate::config::{Config, FdmTarget, LamArchitecture};
+use crate::config::{Config, FdmTarget, LamArchitecture, Method};
 use crate::data::{Batch, Trajectories, frames_to_tensor};
 use crate::nets::{
     ActionProbe, FrameSize, Idm, LatentFdm, PixelFdm, TokenFdm, TokenIdm, TokenInputs, VitFdm,
@@ -397,6 +397,10 @@ impl BatchTensors {
 /// What `train-lam` reports.
 #[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
 pub struct LamSummary {
+    /// What was trained (absent in summaries written before it was
+    /// recorded; a report then reads it from the run's config).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub method: Option<Method>,
     /// The dataset's task and whether its frames had distractors.
     pub task: Option<String>,
     pub distractors_enabled: Option<bool>,
@@ -570,7 +574,7 @@ pub fn train(
     device: Device,
     progress: &dyn StageProgress,
 ) -> Result<LamSummary, TrainerError> {
-    if config.lam.architecture == LamArchitecture::Univla {
+    if let Method::Univla { .. } = config.method()? {
         return super::univla::train(config, data, run, device, progress);
     }
     let mut learner = LamLearner::new(config, InputDims::of(&data), data.action_dim, device)?;
@@ -628,6 +632,7 @@ pub(super) fn train_learner(
     let final_probe_mse =
         evaluate_probe(&learner.model, &learner.probe, data, lam.batch_size, device)?;
     Ok(LamSummary {
+        method: Some(config.method()?),
         task: data.task.clone(),
         distractors_enabled: data.distractors_enabled,
         steps: finished.steps,
@@ -871,6 +876,9 @@ pub(crate) mod tests {
             !uninterrupted.contains("\"final_fdm_loss\": null"),
             "{uninterrupted}"
         );
+        // The summary records the typed method the config describes.
+        let summary: LamSummary = serde_json::from_str(&uninterrupted).unwrap();
+        assert_eq!(summary.method, Some(config.method().unwrap()));
 
         // Killed during the final probe evaluation: the last checkpoint is
         // there, the summary is not.

@@ -67,6 +67,7 @@ mod tests {
 
     fn finish(out: &Path, run: &plan::PlannedRun, probe: f64) {
         let summary = LamSummary {
+            method: None,
             task: Some(run.task.clone()),
             distractors_enabled: Some(true),
             steps: 4,
