@@ -9,7 +9,10 @@
 use std::path::Path;
 
 use promptlam_tests::json_vector as vector;
-use promptlam_tests::{Server, assert_close, file_b64, llava_models, mean_rows, pixtral_models};
+use promptlam_tests::{
+    Server, assert_close, copy_dir, file_b64, llava_models, mean_rows, pixtral_models,
+    workspace_root,
+};
 use serde_json::{Value, json};
 
 const ATOL: f64 = 1e-4;
@@ -28,6 +31,58 @@ fn llava_models_serve_transformers_hidden_states() {
 #[test]
 fn pixtral_serves_transformers_hidden_states() {
     serve_and_compare(&pixtral_models(), &["pixtral-hub"]);
+}
+
+/// LLaVA-OneVision's released template, with the `{% generation %}` tags
+/// transformers uses for assistant masks, in `tokenizer_config.json` (as
+/// hub checkpoints carry it): the server starts (it used to stop with
+/// "unknown statement generation") and embeds exactly as with the same
+/// template without the tags.
+#[test]
+fn a_onevision_checkpoint_with_generation_tags_in_its_tokenizer_config_serves() {
+    let template_file = workspace_root()
+        .join("embed-server/tests/data/chat_templates/llava-onevision/chat_template.json");
+    let released: Value = serde_json::from_slice(&std::fs::read(template_file).unwrap()).unwrap();
+    let tagged = released["chat_template"].as_str().unwrap().to_string();
+    assert!(tagged.contains("{% generation %}"));
+    let untagged = tagged
+        .replace("{% generation %}", "")
+        .replace("{% endgeneration %}", "");
+    let dir = llava_models();
+    let image = file_b64(&dir.join("wide.png"));
+    let mut embeddings = Vec::new();
+    for (name, template) in [("tagged", &tagged), ("untagged", &untagged)] {
+        let model =
+            std::env::temp_dir().join(format!("promptlam-onevision-{name}-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&model);
+        copy_dir(&dir.join("llava_onevision"), &model);
+        for file in ["chat_template.json", "chat_template.jinja"] {
+            let _ = std::fs::remove_file(model.join(file));
+        }
+        let config_path = model.join("tokenizer_config.json");
+        let mut config: Value = std::fs::read(&config_path)
+            .ok()
+            .and_then(|b| serde_json::from_slice(&b).ok())
+            .unwrap_or_else(|| json!({}));
+        config["chat_template"] = json!(template);
+        std::fs::write(&config_path, serde_json::to_vec_pretty(&config).unwrap()).unwrap();
+
+        let server = Server::start(&["--model", model.to_str().unwrap()]);
+        assert_eq!(server.get_json("/info")["model"]["promptable"], true);
+        let client = reqwest::blocking::Client::new();
+        let r = client
+            .post(server.url("/v1/embed"))
+            .json(&json!({"items": [{"image": image, "prompt": "Focus on the arm."}]}))
+            .send()
+            .unwrap();
+        assert_eq!(r.status().as_u16(), 200, "{name}");
+        let body: Value = r.json().unwrap();
+        embeddings.push(vector(&body["data"][0]["embedding"]));
+        drop(server);
+        let _ = std::fs::remove_dir_all(&model);
+    }
+    assert!(!embeddings[0].is_empty());
+    assert_eq!(embeddings[0], embeddings[1]);
 }
 
 /// Each of `models` (folders of `dir`) served: its wide and tall cases, as

@@ -4,14 +4,15 @@
 //!
 //! The template is the Jinja text transformers renders in
 //! `apply_chat_template`; like text-generation-inference we render it with
-//! minijinja, set up as transformers sets up jinja2 (`trim_blocks`,
-//! `lstrip_blocks`, loop controls, `tojson`, `raise_exception`, Python
-//! string methods). Every prompt is ONE user turn whose content is the image
-//! then the text, with `add_generation_prompt=True`.
+//! minijinja, set up as transformers sets up jinja2 (see [`super::chat_jinja`]:
+//! `trim_blocks`, `lstrip_blocks`, loop controls, `{% generation %}`, its
+//! `tojson`, `raise_exception`, `strftime_now`, Python string methods). Every
+//! prompt is ONE user turn whose content is the image then the text, with
+//! `add_generation_prompt=True`.
 
 use std::path::{Path, PathBuf};
 
-use minijinja::{Environment, ErrorKind, context};
+use minijinja::{Environment, context};
 use serde::Serialize;
 
 use super::{ModelError, Result, read_json};
@@ -177,17 +178,7 @@ impl ChatTemplate {
     }
 
     fn build(path: PathBuf, text: String, bos_token: String, eos_token: String) -> Result<Self> {
-        let mut env = Environment::new();
-        env.set_trim_blocks(true);
-        env.set_lstrip_blocks(true);
-        env.set_unknown_method_callback(minijinja_contrib::pycompat::unknown_method_callback);
-        env.add_function(
-            "raise_exception",
-            |message: String| -> std::result::Result<String, minijinja::Error> {
-                Err(minijinja::Error::new(ErrorKind::InvalidOperation, message))
-            },
-        );
-        env.add_template_owned("chat", text)
+        let env = super::chat_jinja::environment("chat", &text)
             .map_err(|e| bad(&path, format!("the chat template does not parse: {e:#}")))?;
         Ok(Self {
             env,
@@ -206,10 +197,6 @@ impl ChatTemplate {
 
     /// One user turn of the image, then `prompt`, ready for the assistant.
     pub fn render_user_turn(&self, prompt: &str) -> Result<String> {
-        let template = self
-            .env
-            .get_template("chat")
-            .map_err(|e| ModelError::InvalidInput(e.to_string()))?;
         let rendered = match &self.text_image {
             Some(marker) => {
                 let content = format!("{marker}{prompt}");
@@ -217,25 +204,53 @@ impl ChatTemplate {
                     role: "user",
                     content: &content,
                 }];
-                template.render(context! {
-                    messages => messages,
-                    add_generation_prompt => true,
-                    bos_token => self.bos_token,
-                    eos_token => self.eos_token,
-                })
+                self.render(minijinja::Value::from_serialize(messages), true)
             }
-            None => template.render(context! {
-                messages => Self::typed_turn(prompt),
-                add_generation_prompt => true,
-                bos_token => self.bos_token,
-                eos_token => self.eos_token,
-            }),
+            None => self.render(
+                minijinja::Value::from_serialize(Self::typed_turn(prompt)),
+                true,
+            ),
         };
         rendered.map_err(|e| {
             ModelError::InvalidInput(format!(
                 "the chat template of {} does not render one user turn: {e:#}",
                 self.path.display()
             ))
+        })
+    }
+
+    /// Any conversation (`messages` as transformers takes them), rendered
+    /// as transformers' `render_jinja_template` renders it: `tools` and
+    /// `documents` are None, the special tokens are variables.
+    pub fn render_messages(
+        &self,
+        messages: &serde_json::Value,
+        add_generation_prompt: bool,
+    ) -> Result<String> {
+        self.render(
+            minijinja::Value::from_serialize(messages),
+            add_generation_prompt,
+        )
+        .map_err(|e| {
+            ModelError::InvalidInput(format!(
+                "the chat template of {} does not render: {e:#}",
+                self.path.display()
+            ))
+        })
+    }
+
+    fn render(
+        &self,
+        messages: minijinja::Value,
+        add_generation_prompt: bool,
+    ) -> std::result::Result<String, minijinja::Error> {
+        self.env.get_template("chat")?.render(context! {
+            messages => messages,
+            tools => (),
+            documents => (),
+            add_generation_prompt => add_generation_prompt,
+            bos_token => self.bos_token,
+            eos_token => self.eos_token,
         })
     }
 

@@ -13,6 +13,7 @@
 
 pub mod causal_lm;
 pub mod chat;
+mod chat_jinja;
 mod chat_vlm;
 pub mod clip;
 mod cpu_ops;
