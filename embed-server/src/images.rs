@@ -1,9 +1,15 @@
 //! Decoding request images safely: base64 or data URIs (JSON) and raw bytes
 //! (multipart), with limits on encoded size and on decoded pixels so a
-//! small file cannot expand into gigabytes (decompression bombs).
+//! small file cannot expand into gigabytes (decompression bombs), a JPEG
+//! structure check so a truncated upload is refused (see [`jpeg`]), and the
+//! EXIF orientation applied as transformers' `load_image` applies it
+//! (`PIL.ImageOps.exif_transpose`) to the base64 images and files a
+//! processor is given, so a portrait photo is upright.
 
 use base64::Engine;
-use image::{DynamicImage, ImageFormat, ImageReader, Limits};
+use image::{DynamicImage, ImageDecoder, ImageFormat, ImageReader, Limits};
+
+mod jpeg;
 
 /// Bounds on one image.
 #[derive(Debug, Clone, Copy)]
@@ -31,6 +37,12 @@ pub enum ImageError {
     MediaType(String),
     #[error("image is {size} bytes encoded; the limit is {limit}")]
     TooLarge { size: usize, limit: usize },
+    #[error("image is {width}x{height}; the limit is {max_side} pixels per side")]
+    SideTooLong {
+        width: u32,
+        height: u32,
+        max_side: u32,
+    },
     #[error(
         "image is {width}x{height} = {pixels} pixels; the limit is {limit} pixels ({max_side} per side)"
     )]
@@ -84,47 +96,54 @@ pub fn decode_image(bytes: &[u8], limits: &ImageLimits) -> Result<DynamicImage, 
     let reader = ImageReader::new(std::io::Cursor::new(bytes))
         .with_guessed_format()
         .map_err(|e| ImageError::Decode(e.to_string()))?;
-    if reader.format() == Some(ImageFormat::Jpeg) && !jpeg_is_complete(bytes) {
-        return Err(ImageError::Decode(
-            "the JPEG ends before its end-of-image marker (truncated upload?)".into(),
-        ));
+    if reader.format() == Some(ImageFormat::Jpeg) {
+        jpeg::check_complete(bytes).map_err(|why| ImageError::Decode(why.describe().into()))?;
     }
     let (width, height) = reader
         .into_dimensions()
         .map_err(|e| ImageError::Decode(e.to_string()))?;
-    let pixels = u64::from(width) * u64::from(height);
-    if pixels > limits.max_pixels || width > limits.max_side || height > limits.max_side {
-        return Err(ImageError::TooManyPixels {
+    // The side limit first: a 20000x100 strip is refused for its side,
+    // not for a pixel count it does not exceed.
+    if width > limits.max_side || height > limits.max_side {
+        return Err(ImageError::SideTooLong {
             width,
             height,
-            pixels,
-            limit: limits.max_pixels,
             max_side: limits.max_side,
         });
+    }
+    let pixels = u64::from(width) * u64::from(height);
+    let too_many = || ImageError::TooManyPixels {
+        width,
+        height,
+        pixels,
+        limit: limits.max_pixels,
+        max_side: limits.max_side,
+    };
+    if pixels > limits.max_pixels {
+        return Err(too_many());
     }
     let mut reader = ImageReader::new(std::io::Cursor::new(bytes))
         .with_guessed_format()
         .map_err(|e| ImageError::Decode(e.to_string()))?;
+    let max_alloc = limits.max_pixels.saturating_mul(16);
     let mut decode_limits = Limits::default();
     decode_limits.max_image_width = Some(limits.max_side);
     decode_limits.max_image_height = Some(limits.max_side);
-    decode_limits.max_alloc = Some(limits.max_pixels.saturating_mul(16));
+    decode_limits.max_alloc = Some(max_alloc);
     reader.limits(decode_limits);
-    reader
-        .decode()
-        .map_err(|e| ImageError::Decode(e.to_string()))
-}
-
-/// Whether a JPEG has its end-of-image marker (`FF D9`) after its first
-/// start-of-scan (`FF DA`). The decoder fills a truncated scan with grey
-/// instead of failing; a whole file always ends its scans with EOI (inside
-/// entropy-coded data `FF` is always followed by `00` or a restart marker).
-fn jpeg_is_complete(bytes: &[u8]) -> bool {
-    let marker = |m: u8| bytes.windows(2).position(|w| w == [0xFF, m]);
-    match marker(0xDA) {
-        Some(sos) => bytes[sos..].windows(2).any(|w| w == [0xFF, 0xD9]),
-        None => false,
+    let decode = |e: image::ImageError| ImageError::Decode(e.to_string());
+    let mut decoder = reader.into_decoder().map_err(decode)?;
+    // What `ImageReader::decode` checks and `into_decoder` does not: the
+    // pixel buffer fits the allocation limit.
+    if decoder.total_bytes() > max_alloc {
+        return Err(too_many());
     }
+    // As exif_transpose: the orientation tag of EXIF (JPEG APP1, PNG eXIf,
+    // WebP, TIFF) turns and flips the pixels; a file without one is as is.
+    let orientation = decoder.orientation().map_err(decode)?;
+    let mut image = DynamicImage::from_decoder(decoder).map_err(decode)?;
+    image.apply_orientation(orientation);
+    Ok(image)
 }
 
 #[cfg(test)]
@@ -242,6 +261,46 @@ mod tests {
         });
         bytes[29..33].copy_from_slice(&(!crc).to_be_bytes());
         let err = decode_image(&bytes, &ImageLimits::default()).unwrap_err();
+        assert!(matches!(err, ImageError::SideTooLong { .. }), "{err}");
+    }
+
+    /// Pillow's camera-style file (tests/data/jpeg/exif_thumbnail.jpg,
+    /// 96x64 with EXIF orientation 6, "rotate 90 CW") decodes upright as
+    /// exif_transpose gives it, 64x96; the same pixels without the tag stay
+    /// 96x64, and the turned image is them rotated.
+    #[test]
+    fn exif_orientation_is_applied_as_exif_transpose_does() {
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("tests/data/jpeg/exif_thumbnail.jpg");
+        let bytes = std::fs::read(path).unwrap();
+        let img = decode_image(&bytes, &ImageLimits::default()).unwrap();
+        assert_eq!((img.width(), img.height()), (64, 96));
+        let raw = ImageReader::new(std::io::Cursor::new(&bytes))
+            .with_guessed_format()
+            .unwrap()
+            .decode()
+            .unwrap();
+        assert_eq!((raw.width(), raw.height()), (96, 64));
+        assert_eq!(img.to_rgb8(), raw.rotate90().to_rgb8());
+    }
+
+    /// A long strip within the pixel budget but over the side limit is
+    /// refused naming the side limit; a square over the budget names the
+    /// pixel count.
+    #[test]
+    fn the_limit_that_refuses_an_image_is_the_one_named() {
+        let limits = ImageLimits {
+            max_pixels: 3_000,
+            max_side: 100,
+            ..ImageLimits::default()
+        };
+        let err = decode_image(&png(200, 10), &limits).unwrap_err();
+        assert_eq!(
+            err.to_string(),
+            "image is 200x10; the limit is 100 pixels per side"
+        );
+        let err = decode_image(&png(60, 60), &limits).unwrap_err();
         assert!(matches!(err, ImageError::TooManyPixels { .. }), "{err}");
+        assert!(err.to_string().contains("60x60 = 3600 pixels"), "{err}");
     }
 }

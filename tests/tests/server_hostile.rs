@@ -8,7 +8,7 @@ use std::net::TcpStream;
 use std::time::{Duration, Instant};
 
 use base64::Engine;
-use promptlam_tests::{Server, png_b64, tiny_models};
+use promptlam_tests::{Server, png_b64, tiny_models, workspace_root};
 use serde_json::{Value, json};
 
 const KEY: &str = "k3y";
@@ -300,6 +300,140 @@ fn bad_input_gets_the_envelope_and_every_request_is_counted() {
             "{series} < {at_least} in\n{text}"
         );
     }
+}
+
+/// `jpeg` with a comment segment right after SOI that holds a whole
+/// start-of-scan ... end-of-image pair, as a byte scan would misread.
+fn jpeg_with_marker_comment(jpeg: &[u8]) -> Vec<u8> {
+    let payload = b"\xFF\xDA\x00\x08 not a scan \xFF\xD9";
+    let mut out = jpeg[..2].to_vec();
+    out.extend_from_slice(&[0xFF, 0xFE]);
+    out.extend_from_slice(&u16::try_from(payload.len() + 2).unwrap().to_be_bytes());
+    out.extend_from_slice(payload);
+    out.extend_from_slice(&jpeg[2..]);
+    out
+}
+
+/// Truncated JPEGs are found by walking their segments, so marker bytes
+/// inside a comment or an EXIF thumbnail do not pass a cut file (which the
+/// decoder would fill with grey); whole camera-style and progressive files
+/// (Pillow's, tests/data/jpeg) pass. A long strip over the side limit is
+/// refused naming the side limit.
+#[test]
+fn jpegs_are_walked_segment_by_segment_and_limits_are_named() {
+    let server = dinov2(&[]);
+    let client = client();
+    let url = server.url("/v1/embed");
+    let b64 = |b: &[u8]| base64::engine::general_purpose::STANDARD.encode(b);
+    let item = |bytes: &[u8]| json!({"items": [{"image": b64(bytes)}], "layer": -1});
+    let data = workspace_root().join("embed-server/tests/data/jpeg");
+    let exif = std::fs::read(data.join("exif_thumbnail.jpg")).expect("exif_thumbnail.jpg");
+    let progressive = std::fs::read(data.join("progressive.jpg")).expect("progressive.jpg");
+    let trap = jpeg_with_marker_comment(&jpeg_bytes());
+    let cases: Vec<(&str, Vec<u8>, u16)> = vec![
+        ("comment with FF DA .. FF D9, whole", trap.clone(), 200),
+        (
+            "comment with FF DA .. FF D9, cut in the scan",
+            trap[..trap.len() * 2 / 3].to_vec(),
+            400,
+        ),
+        ("EXIF thumbnail (Pillow), whole", exif.clone(), 200),
+        (
+            "EXIF thumbnail, main scan cut",
+            exif[..exif.len() - 300].to_vec(),
+            400,
+        ),
+        (
+            "EXIF thumbnail, cut inside the EXIF",
+            exif[..200].to_vec(),
+            400,
+        ),
+        (
+            "progressive with restarts (Pillow), whole",
+            progressive.clone(),
+            200,
+        ),
+        (
+            "progressive, cut in its scans",
+            progressive[..progressive.len() * 2 / 3].to_vec(),
+            400,
+        ),
+    ];
+    for (what, bytes, want) in &cases {
+        let (status, got) = post(&client, &url, &item(bytes));
+        assert_eq!(status, *want, "{what}: {got}");
+        if *want != 200 {
+            assert_eq!(got["error"]["param"], "items[0].image", "{what}: {got}");
+            let message = got["error"]["message"].as_str().unwrap();
+            assert!(message.contains("JPEG"), "{what}: {message}");
+        }
+    }
+
+    // 20000x100 is 2 Mpx, far under the pixel limit: the side is the reason.
+    let strip = {
+        let img = image::RgbImage::from_pixel(20_000, 100, image::Rgb([10, 20, 30]));
+        let mut bytes = Vec::new();
+        img.write_to(
+            &mut std::io::Cursor::new(&mut bytes),
+            image::ImageFormat::Png,
+        )
+        .expect("encode PNG");
+        bytes
+    };
+    let (status, got) = post(&client, &url, &item(&strip));
+    assert_eq!(status, 400, "{got}");
+    let message = got["error"]["message"].as_str().unwrap();
+    assert!(
+        message.contains("20000x100") && message.contains("16384 pixels per side"),
+        "{message}"
+    );
+    assert!(!message.contains("= 2000000 pixels"), "{message}");
+}
+
+/// A `dimensions` the model cannot give is refused (422) before any image
+/// is decoded: no item is preprocessed, and a broken image in the same
+/// request is not what the client hears about.
+#[test]
+fn dimensions_are_checked_before_any_image_is_decoded() {
+    let server = dinov2(&[]);
+    let client = client();
+    let url = server.url("/v1/embeddings");
+    let info: Value = client
+        .get(server.url("/info"))
+        .send()
+        .unwrap()
+        .json()
+        .unwrap();
+    let width = info["model"]["hidden_size"].as_u64().unwrap();
+    let png = format!("data:image/png;base64,{}", png_b64(24, 20, 3));
+    let cut = {
+        let bytes = promptlam_tests::png_bytes(24, 20, 3);
+        let half = &bytes[..bytes.len() / 2];
+        format!(
+            "data:image/png;base64,{}",
+            base64::engine::general_purpose::STANDARD.encode(half)
+        )
+    };
+    let before = metric(&metrics(&server), "embed_server_items_preprocessed_total");
+    for input in [&png, &cut] {
+        let (status, got) = post(
+            &client,
+            &url,
+            &json!({"input": [input], "dimensions": width + 1}),
+        );
+        assert_eq!(status, 422, "{got}");
+        assert_eq!(got["error"]["param"], "dimensions", "{got}");
+        let message = got["error"]["message"].as_str().unwrap();
+        assert!(message.contains(&format!("have {width}")), "{message}");
+    }
+    let after = metric(&metrics(&server), "embed_server_items_preprocessed_total");
+    assert_eq!(after, before, "a refused request preprocessed its images");
+    let (status, got) = post(
+        &client,
+        &url,
+        &json!({"input": [&png], "dimensions": width}),
+    );
+    assert_eq!(status, 200, "{got}");
 }
 
 #[test]
