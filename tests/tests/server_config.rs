@@ -52,6 +52,34 @@ fn api_key_guards_everything_but_health_and_metrics() {
     }
 }
 
+/// An empty key (`--api-key "$UNSET"`) is refused at start-up instead of
+/// silently serving without authentication, from the flag and the env.
+#[test]
+fn an_empty_api_key_is_refused_at_start_up() {
+    let models = tiny_models();
+    let model = models.join("dinov2");
+    for (args, env) in [
+        (vec!["--api-key", ""], vec![]),
+        (vec!["--api-key", "  "], vec![]),
+        (vec![], vec![("EMBED_SERVER_API_KEY", "")]),
+    ] {
+        let out = std::process::Command::new(bin_path("embed-server"))
+            .args(["--port", "0", "--model", model.to_str().unwrap()])
+            .args(&args)
+            .envs(env.iter().copied())
+            .output()
+            .unwrap();
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        // clap may treat an empty env var as unset; then the server starts
+        // without a key, as with no option at all, and would not exit.
+        assert!(!out.status.success(), "{args:?} {env:?} started: {stderr}");
+        assert!(
+            stderr.contains("--api-key") && stderr.contains("empty"),
+            "{args:?} {env:?}: {stderr}"
+        );
+    }
+}
+
 #[test]
 fn hub_ids_load_from_the_cache_offline_at_a_branch_or_a_commit() {
     let models = tiny_models();

@@ -167,6 +167,13 @@ async fn main() -> anyhow::Result<()> {
         .with_writer(std::io::stderr)
         .init();
     let args = Args::parse();
+    // An empty key would turn authentication off without a word: whoever
+    // passed `--api-key "$UNSET_VAR"` meant to protect the server.
+    if args.api_key.as_deref().is_some_and(|k| k.trim().is_empty()) {
+        anyhow::bail!(
+            "--api-key (or EMBED_SERVER_API_KEY) is empty: that would serve without authentication; give a non-empty key, or leave the option out to serve without one"
+        );
+    }
     if args.openapi {
         print!("{}", http::openapi_json());
         return Ok(());

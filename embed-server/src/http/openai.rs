@@ -286,19 +286,9 @@ async fn embeddings_inner(
         tracing::debug!(user, "embeddings request");
     }
     let items = request.items()?;
-    let output = service.embed(items, pooling.to_service()?).await?;
-    if let Some(d) = request.dimensions
-        && d != output.hidden_size
-    {
-        return Err(ApiError::new(
-            ErrorKind::Unprocessable,
-            format!(
-                "dimensions={d}, but this model's vectors have {} (no truncation is done)",
-                output.hidden_size
-            ),
-        )
-        .with_param("dimensions"));
-    }
+    let mut options = pooling.to_service()?;
+    options.dimensions = request.dimensions;
+    let output = service.embed(items, options).await?;
     let encoding = match request.encoding_format {
         EncodingFormat::Float => Encoding::Float,
         EncodingFormat::Base64 => Encoding::Base64,

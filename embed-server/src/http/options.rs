@@ -135,6 +135,7 @@ impl PoolingOptions {
                 .collect(),
             max_new_tokens: self.max_new_tokens,
             listed: true,
+            dimensions: None,
         })
     }
 }

@@ -49,6 +49,9 @@ pub struct EmbedOptions {
     /// Whether the outputs came as a list (`outputs`), which names the
     /// fields at fault `outputs[j].layer` rather than `layer`.
     pub listed: bool,
+    /// The vector width the client requires (OpenAI's `dimensions`),
+    /// checked with the rest of the request before any image is decoded.
+    pub dimensions: Option<usize>,
 }
 
 impl EmbedOptions {
@@ -58,6 +61,7 @@ impl EmbedOptions {
             outputs: vec![output],
             max_new_tokens,
             listed: false,
+            dimensions: None,
         }
     }
 
@@ -443,7 +447,18 @@ impl EmbeddingService {
             }
             plans.push(ItemPlan::new(outputs, max_new_tokens));
         }
-        Ok((plans, width.unwrap_or(info.hidden_size)))
+        let width = width.unwrap_or(info.hidden_size);
+        if let Some(d) = options.dimensions
+            && d != width
+        {
+            return Err(ServiceError::unprocessable(
+                "dimensions",
+                format!(
+                    "dimensions={d}, but this model's vectors have {width} (no truncation is done)"
+                ),
+            ));
+        }
+        Ok((plans, width))
     }
 
     /// The hidden-state count and vector width of item `i`: an item without
