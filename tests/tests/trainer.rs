@@ -61,3 +61,54 @@ fn cuda_backend_is_loaded_when_its_libraries_are_reachable() {
         assert!(init.contains("NVIDIA driver"), "{with}");
     }
 }
+
+/// `trainer report` over a folder where one run has finished and another
+/// is still going (config.toml only): the finished one is reported, the
+/// other listed as unfinished in report.md, report.json and on stderr.
+#[test]
+fn report_reports_finished_runs_and_lists_unfinished_ones() {
+    let root = std::env::temp_dir().join(format!("promptlam-report-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&root);
+    let write = |path: &std::path::Path, text: &str| {
+        std::fs::create_dir_all(path.parent().unwrap()).unwrap();
+        std::fs::write(path, text).unwrap();
+    };
+    let done = root.join("runs/reach-s0");
+    write(&done.join("config.toml"), "[general]\nseed = 0\n");
+    write(
+        &done.join("lam_summary.json"),
+        r#"{"steps": 2, "final_fdm_loss": 1.0, "final_probe_mse": 0.5}"#,
+    );
+    write(
+        &done.join("metrics.jsonl"),
+        "{\"stage\":\"lam\",\"step\":1,\"fdm_loss\":1.0,\"probe_mse\":0.6}\n{\"stage\":\"lam\",\"step\":2,\"fdm_loss\":1.0,\"probe_mse\":0.5}\n",
+    );
+    let running = root.join("runs/reach-s1");
+    write(&running.join("config.toml"), "[general]\nseed = 1\n");
+    let out_dir = root.join("report");
+    let out = Command::new(bin_path("trainer"))
+        .args(["report", "--runs"])
+        .arg(root.join("runs"))
+        .arg("--out")
+        .arg(&out_dir)
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{stderr}");
+    assert!(
+        stderr.contains("unfinished") && stderr.contains("reach-s1"),
+        "{stderr}"
+    );
+    let summary: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(summary["runs"].as_array().unwrap().len(), 1, "{summary}");
+    assert_eq!(
+        summary["unfinished"][0]["dir"], "../runs/reach-s1",
+        "{summary}"
+    );
+    let md = std::fs::read_to_string(out_dir.join("report.md")).unwrap();
+    assert!(
+        md.contains("Unfinished runs") && md.contains("reach-s1"),
+        "{md}"
+    );
+    std::fs::remove_dir_all(&root).unwrap();
+}

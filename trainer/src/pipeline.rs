@@ -223,9 +223,9 @@ impl Stages {
     /// [`Stages::train_and_eval`], then the run's report in `RUN_DIR/report`.
     pub fn all(&self, emit: &mut dyn FnMut(serde_json::Value)) -> Result<PathBuf, PipelineError> {
         self.train_and_eval(emit)?;
-        let results = crate::report::collect_runs(std::slice::from_ref(&self.options.run_dir))?;
+        let collected = crate::report::collect_runs(std::slice::from_ref(&self.options.run_dir))?;
         let out = self.options.run_dir.join("report");
-        crate::report::write_report(&results, &out)?;
+        crate::report::write_report(&collected, &out)?;
         Ok(out)
     }
 }

@@ -5,7 +5,8 @@
 //! (longest name first, so `runs/door-open/s0` gives `door-open`), else the
 //! folder's name. A run needs `lam_summary.json` (with `metrics.jsonl`) or
 //! `eval.json`; in `eval.json` a missing `method`, `task` or `seed` is the
-//! run's.
+//! run's. A run folder with neither has not finished: it is listed as
+//! unfinished and left out, so a report can be made while runs go on.
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
@@ -94,9 +95,31 @@ pub fn method_name(architecture: LamArchitecture, target: &FdmTarget) -> String 
     }
 }
 
+/// A run folder that has not finished: no `lam_summary.json` and no
+/// `eval.json` yet.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Unfinished {
+    pub dir: PathBuf,
+    /// Why it counts as unfinished, for the report and the terminal.
+    pub why: &'static str,
+}
+
+/// What [`collect_runs`] found: the finished runs, and the unfinished ones
+/// the report leaves out (and lists).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Collected {
+    pub runs: Vec<RunResult>,
+    pub unfinished: Vec<Unfinished>,
+}
+
+/// Why a run folder without results is unfinished.
+const UNFINISHED: &str =
+    "lam_summary.json and eval.json are missing: the run has not finished (or never started)";
+
 /// Finds every run folder in or under `roots` (a root may be a run folder
-/// itself) and reads its results, ordered by folder.
-pub fn collect_runs(roots: &[PathBuf]) -> Result<Vec<RunResult>, ReportError> {
+/// itself) and reads its results, ordered by folder. Unfinished folders are
+/// set apart; with none finished, that is an error naming them.
+pub fn collect_runs(roots: &[PathBuf]) -> Result<Collected, ReportError> {
     let mut dirs = Vec::new();
     for root in roots {
         find_run_dirs(root, 0, &mut dirs)?;
@@ -109,12 +132,22 @@ pub fn collect_runs(roots: &[PathBuf]) -> Result<Vec<RunResult>, ReportError> {
             roots: roots.to_vec(),
         });
     }
-    let runs = dirs
-        .iter()
-        .map(|d| read_run(d))
-        .collect::<Result<Vec<_>, _>>()?;
+    let mut runs = Vec::new();
+    let mut unfinished = Vec::new();
+    for dir in &dirs {
+        match read_run(dir)? {
+            Some(run) => runs.push(run),
+            None => unfinished.push(Unfinished {
+                dir: dir.clone(),
+                why: UNFINISHED,
+            }),
+        }
+    }
+    if runs.is_empty() {
+        return Err(ReportError::NoFinishedRuns { unfinished });
+    }
     check_unique(&runs)?;
-    Ok(runs)
+    Ok(Collected { runs, unfinished })
 }
 
 /// How deep below a root run folders are looked for.
@@ -148,7 +181,8 @@ fn find_run_dirs(dir: &Path, depth: usize, out: &mut Vec<PathBuf>) -> Result<(),
     Ok(())
 }
 
-fn read_run(dir: &Path) -> Result<RunResult, ReportError> {
+/// The results of the run in `dir`; `None` when it has none yet.
+fn read_run(dir: &Path) -> Result<Option<RunResult>, ReportError> {
     let folder = RunFolder::open(dir)?;
     let lam_config = &folder.config.lam;
     let mut method = method_name(lam_config.architecture, &lam_config.target);
@@ -174,12 +208,7 @@ fn read_run(dir: &Path) -> Result<RunResult, ReportError> {
             })
         }
         None if evals.is_some() => None,
-        None => {
-            return Err(ReportError::Missing {
-                path: folder.path(run_folder::LAM_SUMMARY),
-                why: "a run folder needs lam_summary.json or eval.json (has the run finished?)",
-            });
-        }
+        None => return Ok(None),
     };
     let task = task.unwrap_or_else(|| task_from_path(dir));
     let seed = folder.config.general.seed;
@@ -194,14 +223,14 @@ fn read_run(dir: &Path) -> Result<RunResult, ReportError> {
             success_rate: e.success_rate,
         })
         .collect();
-    Ok(RunResult {
+    Ok(Some(RunResult {
         dir: dir.to_path_buf(),
         method,
         task,
         seed,
         lam,
         evals,
-    })
+    }))
 }
 
 /// The method and seed of a saved config (absent keys take the config's
@@ -389,12 +418,12 @@ mod tests {
             r#"{"task": "push", "steps": 2, "final_fdm_loss": 1.0, "final_probe_mse": 0.5}"#,
             &metrics(1..=2, |_| 1.0),
         );
-        assert_eq!(read_run(&dir).unwrap().task, "push");
+        assert_eq!(read_run(&dir).unwrap().unwrap().task, "push");
         write(
             &dir.join("lam_summary.json"),
             r#"{"steps": 2, "final_fdm_loss": 1.0, "final_probe_mse": 0.5}"#,
         );
-        assert_eq!(read_run(&dir).unwrap().task, "reach");
+        assert_eq!(read_run(&dir).unwrap().unwrap().task, "reach");
     }
 
     #[test]
@@ -408,7 +437,7 @@ mod tests {
             r#"{"steps": 2, "final_fdm_loss": 1.0, "final_probe_mse": 0.5}"#,
             &metrics(1..=2, |_| 1.0),
         );
-        assert!(read_run(&dir).is_ok());
+        assert!(read_run(&dir).unwrap().is_some());
 
         let cases = [
             ("lam_summary.json", "{\"steps\": 2,", "lam_summary.json"),
@@ -447,11 +476,14 @@ mod tests {
             "{err}"
         );
         std::fs::remove_file(dir.join("lam_summary.json")).unwrap();
+        // Only an unfinished run: nothing to report, and it is named.
         let err = collect_runs(std::slice::from_ref(&tmp.0))
             .unwrap_err()
             .to_string();
         assert!(
-            err.contains("lam_summary.json") && err.contains("missing"),
+            err.contains("no finished runs")
+                && err.contains("push-s0")
+                && err.contains("lam_summary.json"),
             "{err}"
         );
 
@@ -483,7 +515,7 @@ mod tests {
             &dir.join("eval.json"),
             r#"{"num_labeled_trajectories": 8, "success_rate": 0.5}"#,
         );
-        let runs = collect_runs(std::slice::from_ref(&tmp.0)).unwrap();
+        let runs = collect_runs(std::slice::from_ref(&tmp.0)).unwrap().runs;
         assert_eq!(runs.len(), 1);
         assert_eq!(runs[0].lam, None);
         let expected = EvalResult {
@@ -538,8 +570,36 @@ mod tests {
         assert_eq!(
             collect_runs(&[root.clone(), root.join("reach")])
                 .unwrap()
+                .runs
                 .len(),
             1
+        );
+    }
+
+    /// A run still training (config.toml only) does not stop the report of
+    /// the finished ones; it is listed as unfinished.
+    #[test]
+    fn unfinished_runs_are_set_apart_not_fatal() {
+        let tmp = TempDir::new("unfinished");
+        let summary = r#"{"steps": 2, "final_fdm_loss": 1.0, "final_probe_mse": 0.5}"#;
+        fake_run(
+            &tmp.0.join("reach-s0"),
+            "",
+            0,
+            summary,
+            &metrics(1..=2, |_| 1.0),
+        );
+        let running = tmp.0.join("reach-s1");
+        write(&running.join("config.toml"), "[general]\nseed = 1\n");
+        let collected = collect_runs(std::slice::from_ref(&tmp.0)).unwrap();
+        assert_eq!(collected.runs.len(), 1);
+        assert_eq!(collected.runs[0].seed, 0);
+        assert_eq!(
+            collected.unfinished,
+            vec![Unfinished {
+                dir: running,
+                why: UNFINISHED
+            }]
         );
     }
 }

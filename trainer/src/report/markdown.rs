@@ -151,6 +151,12 @@ pub(crate) fn markdown(summary: &Summary) -> String {
             opt(r.final_fdm_loss)
         );
     }
+    if !summary.unfinished.is_empty() {
+        let _ = writeln!(md, "\n## Unfinished runs (left out)\n");
+        for u in &summary.unfinished {
+            let _ = writeln!(md, "- {}: {}", cell(&u.dir.display().to_string()), u.why);
+        }
+    }
     md
 }
 

@@ -27,7 +27,9 @@ pub use crate::run_folder::Curves;
 use crate::run_folder::FolderError;
 pub use aggregate::{Row, Table};
 use aggregate::{Score, group, probe_curves};
-pub use collect::{EvalResult, LamResult, RunResult, collect_runs, method_name};
+pub use collect::{
+    Collected, EvalResult, LamResult, RunResult, Unfinished, collect_runs, method_name,
+};
 use markdown::markdown;
 pub(crate) use markdown::{cell, num};
 use stats::Bootstrap;
@@ -64,6 +66,9 @@ pub enum ReportError {
 
     #[error("no run folders (folders with a config.toml) under {}", list_paths(.roots))]
     NoRuns { roots: Vec<PathBuf> },
+
+    #[error("no finished runs to report; unfinished: {}", list_unfinished(.unfinished))]
+    NoFinishedRuns { unfinished: Vec<Unfinished> },
 
     #[error("could not draw {path}: {message}")]
     Plot { path: PathBuf, message: String },
@@ -113,6 +118,14 @@ fn relative_to(path: &Path, base: &Path) -> PathBuf {
     rel
 }
 
+fn list_unfinished(unfinished: &[Unfinished]) -> String {
+    let names: Vec<String> = unfinished
+        .iter()
+        .map(|u| format!("{} ({})", u.dir.display(), u.why))
+        .collect();
+    names.join(", ")
+}
+
 fn list_paths(paths: &[PathBuf]) -> String {
     let names: Vec<String> = paths.iter().map(|p| p.display().to_string()).collect();
     names.join(", ")
@@ -132,6 +145,14 @@ pub struct RunRow {
     pub final_fdm_loss: Option<f64>,
 }
 
+/// A run folder left out of the report because it has not finished.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct UnfinishedRow {
+    /// Relative to the report's folder, as [`RunRow::dir`].
+    pub dir: PathBuf,
+    pub why: String,
+}
+
 /// What [`write_report`] wrote; also `report.json`.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct Summary {
@@ -144,18 +165,27 @@ pub struct Summary {
     /// The colour of each method in the plots.
     pub colours: BTreeMap<String, String>,
     pub runs: Vec<RunRow>,
+    /// Run folders left out: not finished yet.
+    pub unfinished: Vec<UnfinishedRow>,
     pub evals: Vec<EvalResult>,
 }
 
-/// Writes `report.md`, `report.json` and the plots into `out_dir`, with
-/// rliable's 50 000 bootstrap replicates and seed 0.
-pub fn write_report(runs: &[RunResult], out_dir: &Path) -> Result<Summary, ReportError> {
-    write_report_with(runs, out_dir, &Bootstrap::default())
+/// Writes `report.md`, `report.json` and the plots of the finished runs
+/// into `out_dir` (the unfinished ones listed), with rliable's 50 000
+/// bootstrap replicates and seed 0.
+pub fn write_report(collected: &Collected, out_dir: &Path) -> Result<Summary, ReportError> {
+    write_report_with(
+        &collected.runs,
+        &collected.unfinished,
+        out_dir,
+        &Bootstrap::default(),
+    )
 }
 
 /// [`write_report`] with the given bootstrap.
 pub fn write_report_with(
     runs: &[RunResult],
+    unfinished: &[Unfinished],
     out_dir: &Path,
     bootstrap: &Bootstrap,
 ) -> Result<Summary, ReportError> {
@@ -289,6 +319,13 @@ pub fn write_report_with(
                 final_fdm_loss: r.final_fdm_loss(),
             })
             .collect(),
+        unfinished: unfinished
+            .iter()
+            .map(|u| UnfinishedRow {
+                dir: relative_to(&u.dir, out_dir),
+                why: u.why.to_string(),
+            })
+            .collect(),
         evals,
     };
     let json = serde_json::to_vec_pretty(&summary).map_err(|source| ReportError::Json {
@@ -359,7 +396,12 @@ mod tests {
         );
         write(&runs_dir.join("notes/readme.txt"), "not a run");
 
-        let runs = collect_runs(std::slice::from_ref(&runs_dir)).unwrap();
+        write(
+            &runs_dir.join("reach-s9/config.toml"),
+            "[general]\nseed = 9\n",
+        );
+        let collected = collect_runs(std::slice::from_ref(&runs_dir)).unwrap();
+        let runs = &collected.runs;
         assert_eq!(runs.len(), 2);
         let (lapo, vlm) = (&runs[0], &runs[1]);
         assert_eq!(
@@ -387,7 +429,19 @@ mod tests {
             confidence: 0.95,
             seed: 1,
         };
-        let summary = write_report_with(&runs, &out, &boot).unwrap();
+        let summary = write_report_with(runs, &collected.unfinished, &out, &boot).unwrap();
+        assert_eq!(
+            summary.unfinished,
+            vec![UnfinishedRow {
+                dir: PathBuf::from("../runs/reach-s9"),
+                why: collected.unfinished[0].why.to_string(),
+            }]
+        );
+        let md = std::fs::read_to_string(out.join("report.md")).unwrap();
+        assert!(
+            md.contains("## Unfinished runs (left out)") && md.contains("../runs/reach-s9"),
+            "{md}"
+        );
         let probe = &summary.tables[0];
         assert_eq!(probe.metric, "final_probe_mse");
         let rows: Vec<(&str, usize, f64, f64, f64)> = probe
@@ -474,6 +528,7 @@ mod tests {
         let tmp = TempDir::new("strata");
         let summary = write_report_with(
             &runs,
+            &[],
             &tmp.0,
             &Bootstrap {
                 reps: 300,

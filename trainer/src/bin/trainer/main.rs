@@ -108,7 +108,8 @@ enum Command {
     /// IQM and 95% stratified-bootstrap CIs over tasks x seeds, as tables
     /// (report.md, report.json) and PNG plots.
     Report {
-        /// Run folders, or folders holding run folders.
+        /// Run folders, or folders holding run folders; unfinished ones (no
+        /// lam_summary.json or eval.json yet) are listed and left out.
         #[arg(long = "runs", required = true, num_args = 1..)]
         runs: Vec<PathBuf>,
         #[arg(long)]
@@ -245,9 +246,19 @@ fn main() -> anyhow::Result<()> {
             );
         }
         Command::Report { runs, out } => {
-            let results = promptlam_trainer::report::collect_runs(&runs)?;
-            let summary = promptlam_trainer::report::write_report(&results, &out)?;
-            tracing::info!(runs = results.len(), out = %out.display(), "report written");
+            let collected = promptlam_trainer::report::collect_runs(&runs)?;
+            let summary = promptlam_trainer::report::write_report(&collected, &out)?;
+            if !collected.unfinished.is_empty() {
+                eprintln!(
+                    "left out {} unfinished run(s) (listed in {}):",
+                    collected.unfinished.len(),
+                    out.join("report.md").display()
+                );
+                for u in &collected.unfinished {
+                    eprintln!("  {}: {}", u.dir.display(), u.why);
+                }
+            }
+            tracing::info!(runs = collected.runs.len(), unfinished = collected.unfinished.len(), out = %out.display(), "report written");
             println!("{}", serde_json::to_string_pretty(&summary)?);
         }
         Command::BenchLam {
