@@ -16,6 +16,7 @@ Usage: .venv/bin/python benches/molmo_memory_bench.py CKPT_DIR [BIN]
 
 import base64
 import json
+import os
 import re
 import subprocess
 import sys
@@ -72,7 +73,7 @@ def main() -> None:
     load_s = time.perf_counter() - started
     try:
         rss = status(proc.pid, "VmRSS")
-        image = base64.b64encode((ROOT / "../shared/fixtures/molmo/images/frame_128x128.png").read_bytes()).decode()
+        image = base64.b64encode((Path(os.environ.get("PROMPTLAM_MOLMO_FIXTURES", ROOT / ".deps/fixtures/molmo")) / "images/frame_128x128.png").read_bytes()).decode()
         item = [{"image": image, "prompt": PROMPT}]
         peaks = {}
         for name, body in [

@@ -14,7 +14,7 @@ alternating rounds on one server process:
 
 Usage: .venv/bin/python benches/molmo_passes_bench.py BIN_DIR [ROUNDS]
 (BIN_DIR holds embed-server, trainer and promptlam-env, e.g. target/release;
-fixtures from $PROMPTLAM_MOLMO_FIXTURES, default ../shared/fixtures/molmo).
+fixtures from $PROMPTLAM_MOLMO_FIXTURES, default .deps/fixtures/molmo, unpacked by `make setup`).
 Prints one JSON object.
 """
 
@@ -32,7 +32,7 @@ import urllib.request
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
-FIXTURES = Path(os.environ.get("PROMPTLAM_MOLMO_FIXTURES", ROOT / "../shared/fixtures/molmo"))
+FIXTURES = Path(os.environ.get("PROMPTLAM_MOLMO_FIXTURES", ROOT / ".deps/fixtures/molmo"))
 PROMPT = "Do not describe background features. Focus on the robot arm and the drawer."
 ENV = {**os.environ, "NO_COLOR": "1", "RUST_LOG": "warn"}
 

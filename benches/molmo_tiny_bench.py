@@ -6,7 +6,7 @@ paper's best prompt each, several in flight) per fixture image, stops the
 server with SIGTERM and reads its peak RSS. Prints one JSON object.
 
 Usage: .venv/bin/python benches/molmo_tiny_bench.py [REQUESTS] [CONCURRENCY]
-(fixtures from $PROMPTLAM_MOLMO_FIXTURES, default ../shared/fixtures/molmo)
+(fixtures from $PROMPTLAM_MOLMO_FIXTURES, default .deps/fixtures/molmo, unpacked by `make setup`)
 """
 
 import base64
@@ -23,7 +23,7 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
-FIXTURES = Path(os.environ.get("PROMPTLAM_MOLMO_FIXTURES", ROOT / "../shared/fixtures/molmo"))
+FIXTURES = Path(os.environ.get("PROMPTLAM_MOLMO_FIXTURES", ROOT / ".deps/fixtures/molmo"))
 PROMPT = "Do not describe background features. Focus on the robot arm and the drawer."
 IMAGES = ["frame_128x128.png", "synth_640x480.png"]
 

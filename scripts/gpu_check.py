@@ -131,7 +131,7 @@ def prepare(args):
             if script not in made:
                 made[script] = tmp / script.removesuffix(".py")
                 sh([PYTHON, ROOT / "tests/parity" / script, made[script]], stdout=subprocess.DEVNULL)
-        fixtures = Path(os.environ.get("PROMPTLAM_MOLMO_FIXTURES", ROOT / "../shared/fixtures/molmo"))
+        fixtures = Path(os.environ.get("PROMPTLAM_MOLMO_FIXTURES", ROOT / ".deps/fixtures/molmo"))
         sources = {
             "clip": made["make_tiny_models.py"] / "clip",
             "siglip": made["make_tiny_models.py"] / "siglip",

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
-FIXTURES = Path(os.environ.get("PROMPTLAM_MOLMO_FIXTURES", ROOT / "../shared/fixtures/molmo"))
+FIXTURES = Path(os.environ.get("PROMPTLAM_MOLMO_FIXTURES", ROOT / ".deps/fixtures/molmo"))
 
 # Molmo-7B-D-0924's config.json (remote code; the vision side is hard-coded
 # there: CLIP ViT-L/14-336 without its last block, vit_layers [-2, -9]).

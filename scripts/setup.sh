@@ -192,6 +192,23 @@ setup_cuda() {
   stamp_write cuda "$spec"
 }
 
+# The Molmo golden fixtures (tiny random models run by the HF remote code,
+# their inputs and outputs; tests/fixtures/molmo.tar.xz, README inside),
+# unpacked into .deps/fixtures/molmo, where the Molmo tests read them.
+setup_molmo_fixtures() {
+  local archive="$ROOT/tests/fixtures/molmo.tar.xz" spec
+  spec="$(sha256sum "$archive" | cut -d' ' -f1)"
+  stamp_ok molmo-fixtures "$spec" && [[ -f "$DEPS/fixtures/molmo/cases.json" ]] && return
+  log "unpacking the Molmo fixtures into .deps/fixtures/molmo"
+  rm -rf "$DEPS/fixtures/molmo.tmp" && mkdir -p "$DEPS/fixtures/molmo.tmp"
+  "$PYTHON" -c 'import sys, tarfile; tarfile.open(sys.argv[1]).extractall(sys.argv[2])' \
+    "$archive" "$DEPS/fixtures/molmo.tmp"
+  rm -rf "$DEPS/fixtures/molmo"
+  mv "$DEPS/fixtures/molmo.tmp/molmo" "$DEPS/fixtures/molmo"
+  rm -rf "$DEPS/fixtures/molmo.tmp"
+  stamp_write molmo-fixtures "$spec"
+}
+
 main() {
   mkdir -p "$DEPS"
   setup_apt
@@ -202,6 +219,7 @@ main() {
   setup_clients
   setup_family_refs
   setup_cuda
+  setup_molmo_fixtures
   log "ready (.deps, .venv)"
 }
 

@@ -1,6 +1,6 @@
 //! Parity with the Molmo v1 HF remote code on the golden fixtures in
-//! `$PROMPTLAM_MOLMO_FIXTURES` (default `<repo>/../shared/fixtures/molmo`;
-//! see its README): tiny random models with the real geometry, run by the
+//! `$PROMPTLAM_MOLMO_FIXTURES` (default `<repo>/.deps/fixtures/molmo`, which
+//! `make setup` unpacks from `tests/fixtures/molmo.tar.xz`; see its README): tiny random models with the real geometry, run by the
 //! reference on CPU in `f32`.
 //!
 //! Checked: the processor's outputs for every image (ids and
@@ -24,12 +24,10 @@ const TOL: f32 = 1e-4;
 fn fixtures() -> PathBuf {
     let dir = std::env::var_os("PROMPTLAM_MOLMO_FIXTURES")
         .map(PathBuf::from)
-        .unwrap_or_else(|| {
-            Path::new(env!("CARGO_MANIFEST_DIR")).join("../../shared/fixtures/molmo")
-        });
+        .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../.deps/fixtures/molmo"));
     assert!(
         dir.join("README.md").is_file(),
-        "Molmo fixtures not found at {} (set PROMPTLAM_MOLMO_FIXTURES)",
+        "Molmo fixtures not found at {}: run `make setup` (it unpacks tests/fixtures/molmo.tar.xz), or set PROMPTLAM_MOLMO_FIXTURES",
         dir.display()
     );
     dir

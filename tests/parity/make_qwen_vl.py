@@ -17,7 +17,7 @@ Writes, with the .venv transformers (PIL image processor, eager attention):
   qwen2_5_vl-hub/   the same in the hub layout
   lora/             a PEFT LoRA adapter on qwen2_vl/ (adapter_config.json +
                     adapter_model.safetensors), as VLM2Vec-V2 ships on Qwen2-VL-2B
-  tokenizer-real/   the real Qwen2 vocabulary (../shared/fixtures) with the
+  tokenizer-real/   the real Qwen2 vocabulary (the Molmo fixtures') with the
                     Qwen2-VL special tokens and the Qwen2-VL chat template
   refs/             <model>__<image>__<prompt>.safetensors: pixel_values,
                     image_grid_thw, input_ids, hidden_states.<i> (every entry),
@@ -33,6 +33,7 @@ the tokenizer is trained here.
 """
 
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -57,7 +58,8 @@ from make_tiny_models import perturb  # seeded noise on every parameter
 
 SEED = 4321
 ROOT = Path(__file__).resolve().parents[2]
-FIXTURES = ROOT.parent / "shared" / "fixtures"
+# The Molmo fixtures (`make setup` unpacks tests/fixtures/molmo.tar.xz).
+MOLMO_FIXTURES = Path(os.environ.get("PROMPTLAM_MOLMO_FIXTURES", ROOT / ".deps" / "fixtures" / "molmo"))
 MAX_NEW_TOKENS = 6
 
 # Qwen2-VL's added tokens and their ids in the real vocabulary.
@@ -307,12 +309,12 @@ def write_hub_layout(src: Path, dst: Path, template: str) -> None:
 def test_images() -> dict:
     """Non-square inputs: the MetaWorld frame, a small image upscaled to
     min_pixels, a wide one and a large one downscaled to max_pixels."""
-    frame = Image.open(FIXTURES / "molmo" / "images" / "frame_128x128.png").convert("RGB")
+    frame = Image.open(MOLMO_FIXTURES / "images" / "frame_128x128.png").convert("RGB")
     rng = np.random.default_rng(7)
     yy, xx = np.mgrid[0:45, 0:31]
     small = np.stack([(xx * 8) % 256, (yy * 5) % 256, ((xx * yy) * 3) % 256], -1).astype(np.uint8)
     wide = rng.integers(0, 256, (60, 150, 3), dtype=np.uint8)
-    big = np.asarray(Image.open(FIXTURES / "molmo" / "images" / "synth_320x240.png").convert("RGB"))
+    big = np.asarray(Image.open(MOLMO_FIXTURES / "images" / "synth_320x240.png").convert("RGB"))
     return {
         "frame": frame,
         "small": Image.fromarray(small),
@@ -359,7 +361,7 @@ def reference(model, processor, image, prompt: str, want_generation: bool) -> di
 
 def real_tokenizer(out: Path) -> dict:
     """The real Qwen2 vocabulary with Qwen2-VL's special tokens at their ids."""
-    spec = json.loads((FIXTURES / "molmo" / "tokenizer-real" / "tokenizer.json").read_text())
+    spec = json.loads((MOLMO_FIXTURES / "tokenizer-real" / "tokenizer.json").read_text())
     kept = [a for a in spec["added_tokens"] if a["id"] < REAL_FIRST_SPECIAL_ID]
     for i, content in enumerate(SPECIAL_TOKENS):
         kept.append(

@@ -280,15 +280,16 @@ impl Server {
 }
 
 /// The Molmo golden fixtures (`$PROMPTLAM_MOLMO_FIXTURES`, default
-/// `<repo>/../shared/fixtures/molmo`); panics when they are missing, so a
+/// `<repo>/.deps/fixtures/molmo`, which `make setup` unpacks from
+/// `tests/fixtures/molmo.tar.xz`); panics when they are missing, so a
 /// checkout without them fails loudly instead of skipping.
 pub fn molmo_fixtures() -> PathBuf {
     let dir = std::env::var_os("PROMPTLAM_MOLMO_FIXTURES")
         .map(PathBuf::from)
-        .unwrap_or_else(|| workspace_root().join("../shared/fixtures/molmo"));
+        .unwrap_or_else(|| workspace_root().join(".deps/fixtures/molmo"));
     assert!(
         dir.join("README.md").is_file() && dir.join("cases.json").is_file(),
-        "Molmo fixtures not found at {} (set PROMPTLAM_MOLMO_FIXTURES)",
+        "Molmo fixtures not found at {}: run `make setup` (it unpacks tests/fixtures/molmo.tar.xz), or set PROMPTLAM_MOLMO_FIXTURES",
         dir.display()
     );
     dir

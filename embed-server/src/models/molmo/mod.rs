@@ -598,16 +598,17 @@ mod tests {
         shared::<MolmoProcessor>();
     };
 
-    /// `$PROMPTLAM_MOLMO_FIXTURES`, default `<repo>/../shared/fixtures/molmo`.
+    /// `$PROMPTLAM_MOLMO_FIXTURES`, default `<repo>/.deps/fixtures/molmo`
+    /// (`make setup` unpacks it from `tests/fixtures/molmo.tar.xz`).
     fn fixtures() -> std::path::PathBuf {
         let dir = std::env::var_os("PROMPTLAM_MOLMO_FIXTURES")
             .map(std::path::PathBuf::from)
             .unwrap_or_else(|| {
-                Path::new(env!("CARGO_MANIFEST_DIR")).join("../../shared/fixtures/molmo")
+                Path::new(env!("CARGO_MANIFEST_DIR")).join("../.deps/fixtures/molmo")
             });
         assert!(
             dir.join("README.md").is_file(),
-            "Molmo fixtures not found at {} (set PROMPTLAM_MOLMO_FIXTURES)",
+            "Molmo fixtures not found at {}: run `make setup` (it unpacks tests/fixtures/molmo.tar.xz), or set PROMPTLAM_MOLMO_FIXTURES",
             dir.display()
         );
         dir
