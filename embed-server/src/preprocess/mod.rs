@@ -48,7 +48,7 @@ pub enum PreprocessError {
     #[error("invalid preprocessor config: {0}")]
     Config(String),
     #[error(
-        "unsupported resample filter {0} (supported: 1 lanczos, 2 bilinear, 3 bicubic, 4 box, 5 hamming)"
+        "unsupported resample filter {0} (supported: 0 nearest, 1 lanczos, 2 bilinear, 3 bicubic, 4 box, 5 hamming)"
     )]
     UnsupportedResample(u8),
     #[error("image of {width}x{height} pixels is empty")]
@@ -492,7 +492,7 @@ mod tests {
     fn bad_configs_are_errors() {
         for bad in [
             r#"{"image_processor_type": "ViTImageProcessor"}"#,
-            r#"{"resample": 0}"#,
+            r#"{"resample": 6}"#,
             r#"{"size": {"shortest_edge": 10, "longest_edge": 20}}"#,
             r#"{"size": {"height": 10}}"#,
             r#"{"image_mean": [0.5, 0.5]}"#,

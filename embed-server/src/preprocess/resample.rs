@@ -1,14 +1,22 @@
-//! Pillow's convolution resampling for 8-bit images (`ImagingResample` in
-//! `libImaging/Resample.c`), ported so that a resize here gives the same bytes
-//! as `PIL.Image.resize` does for the HF image processors.
+//! Pillow's resampling for 8-bit RGB images, ported so that a resize here
+//! gives the same bytes as `PIL.Image.resize` does for the HF image
+//! processors, at any pair of sizes (checked against Pillow 13 on random
+//! sizes, up and down, by `tests/pillow_resize.rs`).
 //!
-//! The algorithm: two separable passes, each rounding back to `u8`, in the
-//! order Pillow 13 picks (see [`resize`]); a horizontal pass that comes first
-//! covers only the rows the vertical pass reads. A pass is skipped when its
-//! size does not change. Per output pixel the filter is stretched by the
-//! downscale factor (that is the antialiasing), its taps are normalised to sum
-//! to one in `f64`, then turned into fixed-point integers with 22 fractional
-//! bits, and the sum starts at one half for rounding.
+//! The convolution filters (`ImagingResample` in `libImaging/Resample.c`):
+//! two separable passes, each rounding back to `u8`, in the order Pillow 13
+//! picks (see [`resize`]); a horizontal pass that comes first covers only the
+//! rows the vertical pass reads. A pass is skipped when its size does not
+//! change. Per output pixel the filter is stretched by the downscale factor
+//! (that is the antialiasing), its taps are normalised to sum to one in
+//! `f64`, then turned into fixed-point integers with 22 fractional bits, and
+//! the sum starts at one half for rounding.
+//!
+//! NEAREST is not a convolution: Pillow runs it as an affine transform
+//! (`ImagingScaleAffine` in `libImaging/Geometry.c`) whose source coordinate
+//! starts at half a step and is advanced by adding the step in `f64`, then
+//! truncated. The accumulated sum rounds differently from `(i + 0.5) * step`
+//! for many size pairs, so it is reproduced as it is.
 
 use std::ops::Range;
 
@@ -16,10 +24,11 @@ use image::RgbImage;
 
 use super::PreprocessError;
 
-/// The convolution filters of `PIL.Image.Resampling` (NEAREST is not a
-/// convolution filter and is not supported).
+/// The filters of `PIL.Image.Resampling` that HF processors name (Pillow
+/// 13's MKS2013 and MKS2021, codes 6 and 7, are not supported).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Filter {
+    Nearest,
     Box,
     Bilinear,
     Hamming,
@@ -31,6 +40,7 @@ impl Filter {
     /// The filter for PIL's integer code, as HF stores it in `resample`.
     pub fn from_pil_code(code: u8) -> Result<Self, PreprocessError> {
         match code {
+            0 => Ok(Self::Nearest),
             1 => Ok(Self::Lanczos),
             2 => Ok(Self::Bilinear),
             3 => Ok(Self::Bicubic),
@@ -40,17 +50,21 @@ impl Filter {
         }
     }
 
-    fn support(self) -> f64 {
-        match self {
+    /// The convolution kernel's support, or `None` for NEAREST.
+    fn support(self) -> Option<f64> {
+        Some(match self {
+            Self::Nearest => return None,
             Self::Box => 0.5,
             Self::Bilinear | Self::Hamming => 1.0,
             Self::Bicubic => 2.0,
             Self::Lanczos => 3.0,
-        }
+        })
     }
 
     fn eval(self, x: f64) -> f64 {
         match self {
+            // Never evaluated: NEAREST has no support (see `support`).
+            Self::Nearest => 0.0,
             Self::Box => {
                 if x > -0.5 && x <= 0.5 {
                     1.0
@@ -116,11 +130,12 @@ struct Coeffs {
     weights: Vec<i32>,
 }
 
-/// `precompute_coeffs` + `normalize_coeffs_8bpc` for the box `[0, in_size)`.
-fn precompute(in_size: usize, out_size: usize, filter: Filter) -> Coeffs {
+/// `precompute_coeffs` + `normalize_coeffs_8bpc` for the box `[0, in_size)`
+/// of a convolution filter whose kernel has `support`.
+fn precompute(in_size: usize, out_size: usize, filter: Filter, support: f64) -> Coeffs {
     let scale = in_size as f64 / out_size as f64;
     let filterscale = scale.max(1.0);
-    let support = filter.support() * filterscale;
+    let support = support * filterscale;
     let ksize = support.ceil() as usize * 2 + 1;
     let mut start = Vec::with_capacity(out_size);
     let mut len = Vec::with_capacity(out_size);
@@ -222,6 +237,51 @@ fn vertical(
     out
 }
 
+/// `ImagingScaleAffine`'s source index for every output index along one
+/// axis: the position starts at half a step and the step is added, in `f64`
+/// (the step is `(double)(float)in_size / out_size`, as Pillow's box is
+/// `float`); `None` where it falls outside the source (Pillow leaves such
+/// pixels zero, which no size pair reaches in practice).
+fn nearest_indices(in_size: usize, out_size: usize) -> Vec<Option<usize>> {
+    let step = f64::from(in_size as f32) / out_size as f64;
+    let mut pos = step * 0.5;
+    (0..out_size)
+        .map(|_| {
+            // C's COORD(): -1 below zero, else truncation toward zero.
+            let index = (pos >= 0.0).then(|| pos as usize).filter(|&i| i < in_size);
+            pos += step;
+            index
+        })
+        .collect()
+}
+
+/// NEAREST: the window `rows` x `cols` of the `out` (width, height) resize
+/// of `src` (`size` = (width, height), rows `stride` pixels long).
+fn nearest(
+    src: &[u8],
+    stride: usize,
+    size: (usize, usize),
+    out: (usize, usize),
+    rows: Range<usize>,
+    cols: Range<usize>,
+) -> Vec<u8> {
+    let xs = nearest_indices(size.0, out.0);
+    let ys = nearest_indices(size.1, out.1);
+    let mut data = Vec::with_capacity(rows.len() * cols.len() * 3);
+    for y in rows {
+        for x in cols.clone() {
+            match (ys[y], xs[x]) {
+                (Some(sy), Some(sx)) => {
+                    let at = (sy * stride + sx) * 3;
+                    data.extend_from_slice(&src[at..at + 3]);
+                }
+                _ => data.extend_from_slice(&[0; 3]),
+            }
+        }
+    }
+    data
+}
+
 /// Resize an RGB image to `width` x `height` exactly as Pillow 13's
 /// `Image.resize((width, height), resample=filter)` does for mode "RGB".
 ///
@@ -277,13 +337,16 @@ pub(crate) fn resize_window(
             height: rows.len() as u32,
         });
     }
+    let src = image.as_raw();
+    let Some(support) = filter.support() else {
+        return Ok(nearest(src, in_w, (in_w, in_h), (out_w, out_h), rows, cols));
+    };
     let need_horizontal = out_w != in_w;
     let need_vertical = out_h != in_h;
     let shrink_h = in_h as i64 - out_h as i64;
     let shrink_w = in_w as i64 - out_w as i64;
     let horizontal_first = !(shrink_h > 0 && shrink_h > shrink_w * 2);
 
-    let src = image.as_raw();
     Ok(match (need_horizontal, need_vertical) {
         (false, false) => rows
             .flat_map(|y| {
@@ -293,13 +356,20 @@ pub(crate) fn resize_window(
             })
             .collect(),
         (true, false) => {
-            let horiz = precompute(in_w, out_w, filter);
+            let horiz = precompute(in_w, out_w, filter, support);
             horizontal(src, in_w, 0, rows.start, rows.len(), &horiz, cols)
         }
-        (false, true) => vertical(src, in_w, 0, &precompute(in_h, out_h, filter), rows, cols),
+        (false, true) => vertical(
+            src,
+            in_w,
+            0,
+            &precompute(in_h, out_h, filter, support),
+            rows,
+            cols,
+        ),
         (true, true) => {
-            let horiz = precompute(in_w, out_w, filter);
-            let vert = precompute(in_h, out_h, filter);
+            let horiz = precompute(in_w, out_w, filter, support);
+            let vert = precompute(in_h, out_h, filter, support);
             if horizontal_first {
                 // Only the source rows the vertical pass reads.
                 let first = vert.start[rows.start];
@@ -334,6 +404,7 @@ mod tests {
     fn constant_image_stays_constant() {
         let img = RgbImage::from_pixel(17, 9, image::Rgb([200, 3, 77]));
         for filter in [
+            Filter::Nearest,
             Filter::Box,
             Filter::Bilinear,
             Filter::Hamming,
@@ -380,8 +451,10 @@ mod tests {
 
     #[test]
     fn unsupported_codes_are_errors() {
-        assert!(Filter::from_pil_code(0).is_err());
+        assert_eq!(Filter::from_pil_code(0).unwrap(), Filter::Nearest);
+        // Pillow 13's MKS2013 and MKS2021.
         assert!(Filter::from_pil_code(6).is_err());
+        assert!(Filter::from_pil_code(7).is_err());
         assert_eq!(Filter::from_pil_code(3).unwrap(), Filter::Bicubic);
         assert!(resize(&RgbImage::new(0, 3), 2, 2, Filter::Bicubic).is_err());
     }
