@@ -300,13 +300,37 @@ pub fn molmo_fixtures() -> PathBuf {
 /// library).
 pub fn safetensors_f32(path: &std::path::Path, name: &str) -> Vec<f32> {
     let bytes = std::fs::read(path).unwrap_or_else(|e| panic!("read {}: {e}", path.display()));
+    let (header, data) = safetensors_parts(&bytes, path);
+    f32_tensor(&header, data, name, path)
+}
+
+/// Every float32 tensor of a `.safetensors` file, flattened, by name (the
+/// file read once; see [`safetensors_f32`]).
+pub fn safetensors_all_f32(path: &Path) -> std::collections::HashMap<String, Vec<f32>> {
+    let bytes = std::fs::read(path).unwrap_or_else(|e| panic!("read {}: {e}", path.display()));
+    let (header, data) = safetensors_parts(&bytes, path);
+    header
+        .as_object()
+        .expect("a JSON object header")
+        .keys()
+        .filter(|name| *name != "__metadata__")
+        .map(|name| (name.clone(), f32_tensor(&header, data, name, path)))
+        .collect()
+}
+
+/// The JSON header and the data section of a `.safetensors` file's bytes.
+fn safetensors_parts<'a>(bytes: &'a [u8], path: &Path) -> (serde_json::Value, &'a [u8]) {
     let header_len = u64::from_le_bytes(bytes[..8].try_into().expect("8 bytes")) as usize;
-    let header: serde_json::Value =
-        serde_json::from_slice(&bytes[8..8 + header_len]).expect("safetensors header");
+    let header = serde_json::from_slice(&bytes[8..8 + header_len])
+        .unwrap_or_else(|e| panic!("{}: safetensors header: {e}", path.display()));
+    (header, &bytes[8 + header_len..])
+}
+
+fn f32_tensor(header: &serde_json::Value, data: &[u8], name: &str, path: &Path) -> Vec<f32> {
     let entry = &header[name];
     assert_eq!(entry["dtype"], "F32", "{name} in {}", path.display());
     let range = |i: usize| entry["data_offsets"][i].as_u64().expect("data_offsets") as usize;
-    bytes[8 + header_len + range(0)..8 + header_len + range(1)]
+    data[range(0)..range(1)]
         .chunks_exact(4)
         .map(|c| f32::from_le_bytes(c.try_into().expect("4 bytes")))
         .collect()
