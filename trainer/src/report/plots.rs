@@ -405,9 +405,28 @@ pub fn distributions(
     y_desc: &str,
     groups: &[Group],
 ) -> Result<(), ReportError> {
+    distributions_with_lines(path, text, title, y_desc, groups, &[])
+}
+
+/// [`distributions`] with reference scores as labelled horizontal lines
+/// across the chart (the paper's Fig. 3a: LAPO with and without
+/// distractors over the VLMs' boxes).
+pub fn distributions_with_lines(
+    path: &Path,
+    text: Text,
+    title: &str,
+    y_desc: &str,
+    groups: &[Group],
+    lines: &[Ranked],
+) -> Result<(), ReportError> {
     render(path, |root| {
         let n = groups.len().max(1);
-        let (y_lo, y_hi) = extent(groups.iter().flat_map(|g| g.values.iter().copied()));
+        let (y_lo, y_hi) = extent(
+            groups
+                .iter()
+                .flat_map(|g| g.values.iter().copied())
+                .chain(lines.iter().map(|l| l.value)),
+        );
         let mut chart = builder(root, text, title)
             .build_cartesian_2d(-0.5..n as f64 - 0.5, padded(y_lo, y_hi))?;
         let labels: Vec<&str> = groups.iter().map(|g| g.label.as_str()).collect();
@@ -455,7 +474,22 @@ pub fn distributions(
                 Circle::new((x + dx, v), 4, c.filled())
             }))?;
         }
-        Ok(())
+        for line in lines {
+            let c = colour(line.colour);
+            let drawn = chart.draw_series(std::iter::once(PathElement::new(
+                vec![(-0.5, line.value), (n as f64 - 0.5, line.value)],
+                c.stroke_width(3),
+            )))?;
+            if text.is_on() {
+                drawn.label(line.label.as_str()).legend(move |(x, y)| {
+                    PathElement::new(vec![(x, y), (x + 24, y)], c.stroke_width(3))
+                });
+            }
+        }
+        if lines.is_empty() {
+            return Ok(());
+        }
+        legend(&mut chart, text)
     })
 }
 

@@ -18,9 +18,9 @@ pub struct Collected {
     pub missing: usize,
 }
 
-/// Reads every planned run's summary in `out` and writes `sweep.csv`,
-/// `sweep.md` and the plots there.
-pub fn collect(out: &Path) -> Result<Collected, SweepError> {
+/// Every planned run's summary in `out`, as the plan's rows (unranked):
+/// a finished run is its task's cell, an unfinished one is absent.
+pub fn read_rows(out: &Path) -> Result<(plan::SweepPlan, Vec<Row>, Collected), SweepError> {
     let plan = plan::read(out)?;
     let mut rows: Vec<Row> = plan
         .header
@@ -48,6 +48,13 @@ pub fn collect(out: &Path) -> Result<Collected, SweepError> {
             None => found.missing += 1,
         }
     }
+    Ok((plan, rows, found))
+}
+
+/// Reads every planned run's summary in `out` and writes `sweep.csv`,
+/// `sweep.md` and the plots there.
+pub fn collect(out: &Path) -> Result<Collected, SweepError> {
+    let (plan, mut rows, found) = read_rows(out)?;
     rank(&mut rows);
     let mut notes = plan.header.notes.clone();
     if found.missing > 0 {

@@ -13,11 +13,19 @@
 //! `trainer sweep` is the three in a row.
 
 pub mod collect;
+pub mod compare;
+mod compare_text;
+pub mod cross_model;
 pub mod latent_size;
+pub mod model;
+pub mod models;
 pub mod plan;
 pub mod run;
 
 pub use collect::{Collected, collect};
+pub use compare::{CompareOptions, Compared, compare};
+pub use model::{ModelKind, ModelRecord};
+pub use models::{ModelSource, ModelsOptions, run_models};
 pub use plan::{PlanOptions, PlannedRun, SweepPlan, UnivlaKeys, plan};
 pub use run::{RunTally, run};
 
@@ -367,6 +375,14 @@ pub fn markdown(rows: &[Row], tasks: &[String], notes: &[String]) -> String {
     for note in notes {
         let _ = writeln!(out, "{note}\n");
     }
+    out.push_str(&markdown_table(rows, tasks));
+    out
+}
+
+/// The ranked table alone, under its one-line explanation (also a section
+/// of `sweep compare`'s `compare.md`).
+pub fn markdown_table(rows: &[Row], tasks: &[String]) -> String {
+    let mut out = String::new();
     out.push_str(
         "Ranked by the mean over tasks of the final action-probe MSE (lower is better). \
          LAPO references and baselines in bold.\n\n",
@@ -451,27 +467,35 @@ pub fn write_outputs(
         "probe MSE",
         &groups,
     )?;
-    let ranked = |reference: bool| -> Vec<Ranked> {
-        rows.iter()
-            .filter(|r| r.is_reference() == reference)
-            .filter_map(|r| {
-                r.mean().filter(|m| m.is_finite()).map(|value| Ranked {
-                    label: r.label(),
-                    colour: colour_of(r),
-                    value,
-                })
-            })
-            .collect()
-    };
     plots::ranking(
         &dir.join("ranking.png"),
         text,
         "ranking of hyperparameter combinations (mean over tasks)",
         "probe MSE",
-        &ranked(false),
-        &ranked(true),
+        &ranked(rows, false, colour_of),
+        &ranked(rows, true, colour_of),
     )?;
     Ok(())
+}
+
+/// The ranking plot's bars (`reference` false: the combinations, in the
+/// rows' order) or lines (true: references and baselines), by mean over
+/// tasks; rows without a finite mean are left out.
+pub(crate) fn ranked(
+    rows: &[Row],
+    reference: bool,
+    colour_of: impl Fn(&Row) -> usize,
+) -> Vec<Ranked> {
+    rows.iter()
+        .filter(|r| r.is_reference() == reference)
+        .filter_map(|r| {
+            r.mean().filter(|m| m.is_finite()).map(|value| Ranked {
+                label: r.label(),
+                colour: colour_of(r),
+                value,
+            })
+        })
+        .collect()
 }
 
 #[cfg(test)]

@@ -8,6 +8,7 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
+use super::model::ModelRecord;
 use super::{Combination, GridSpec, RowKind, SweepError, expand};
 use crate::config::{Config, FdmTarget, Preset};
 use crate::encode::{
@@ -43,6 +44,11 @@ pub struct PlanOptions {
     pub concurrency: usize,
     /// The served model has random weights: the table says so.
     pub random_weights: bool,
+    /// The served model is an embedding VLM (the server cannot tell).
+    pub embedding_vlm: bool,
+    /// The model's name in cross-model tables (default: the last
+    /// component of its name).
+    pub label: Option<String>,
     /// The UniVLA baseline's stored keys; `None` leaves it out.
     pub univla: Option<UnivlaKeys>,
     /// Add the OTTER baseline: LAPO+VLM (`preset`) trained on OTTER's
@@ -112,6 +118,10 @@ pub struct PlannedRun {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct PlanHeader {
     pub model: String,
+    /// The served model's identity and kind, for `sweep compare`; absent
+    /// from plans written before it was recorded (they read as unknown).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub served: Option<ModelRecord>,
     /// Paragraphs above the table.
     pub notes: Vec<String>,
     /// The table's task columns, in order.
@@ -320,6 +330,11 @@ pub fn plan(options: &PlanOptions) -> Result<SweepPlan, SweepError> {
     let plan = SweepPlan {
         header: PlanHeader {
             model: model.name.clone(),
+            served: Some(ModelRecord::new(
+                &model,
+                options.embedding_vlm,
+                options.label.as_deref(),
+            )),
             notes,
             tasks: tasks.into_iter().map(|t| t.0).collect(),
             rows,
@@ -459,6 +474,7 @@ pub(crate) mod tests {
         SweepPlan {
             header: PlanHeader {
                 model: "m".into(),
+                served: None,
                 notes: vec!["a note".into()],
                 tasks: vec!["reach".into(), "push".into()],
                 rows: vec![
@@ -474,6 +490,34 @@ pub(crate) mod tests {
             },
             runs,
         }
+    }
+
+    /// Plans record their model for `sweep compare`; plans written before
+    /// the record read back without it.
+    #[test]
+    fn the_model_record_is_written_and_old_plans_still_read() {
+        let out = std::env::temp_dir().join(format!("sweep-plan-record-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&out);
+        let mut plan = two_task_plan();
+        plan.header.served = Some(ModelRecord {
+            name: "org/m".into(),
+            revision: Some("abc".into()),
+            model_type: "molmo".into(),
+            hidden_size: 8,
+            kind: crate::sweep::ModelKind::Generative,
+            label: "m".into(),
+        });
+        write(&out, &plan).unwrap();
+        let header: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(out.join(PLAN_FILE)).unwrap()).unwrap();
+        assert_eq!(header["served"]["kind"], "generative");
+        assert_eq!(header["served"]["revision"], "abc");
+        assert_eq!(read(&out).unwrap(), plan);
+        let mut old = header.clone();
+        old.as_object_mut().unwrap().remove("served");
+        std::fs::write(out.join(PLAN_FILE), old.to_string()).unwrap();
+        assert_eq!(read(&out).unwrap().header.served, None);
+        std::fs::remove_dir_all(&out).unwrap();
     }
 
     #[test]

@@ -1,5 +1,5 @@
-//! `trainer sweep [plan|run|collect]` and `trainer latent-size`: their
-//! options and how each step reports.
+//! `trainer sweep [plan|run|collect|compare|models]` and `trainer
+//! latent-size`: their options and how each step reports.
 
 use std::path::PathBuf;
 
@@ -7,6 +7,7 @@ use clap::Subcommand;
 
 use promptlam_trainer::config::{FdmTarget, Preset};
 use promptlam_trainer::prompts::PromptSpec;
+use promptlam_trainer::report::stats::Bootstrap;
 use promptlam_trainer::{DeviceChoice, sweep};
 
 use crate::args::{EncodeArgs, bar};
@@ -52,11 +53,51 @@ enum SweepStep {
         #[arg(long)]
         out: PathBuf,
     },
+    /// Compare sweeps of several models (one folder each, made anywhere):
+    /// each model's probe distribution and best combination per task
+    /// ranked, pairwise and by kind, every combination ranked
+    /// (compare.md, CSVs, PNGs in --out). Unfinished runs are empty cells.
+    Compare {
+        /// The sweep folders, one per model.
+        #[arg(long, num_args = 1.., required = true)]
+        sweeps: Vec<PathBuf>,
+        /// Folder for the tables and figures.
+        #[arg(long)]
+        out: PathBuf,
+        #[command(flatten)]
+        compare: CompareSettings,
+    },
+    /// Sweep a list of models in turn on this machine (starting
+    /// embed-server on each and stopping it after, or on servers already
+    /// running) into OUT/<model>/, then compare them into OUT. Finished
+    /// models are skipped, partial ones resumed.
+    Models(Box<ModelsArgs>),
 }
 
 /// `trainer sweep`'s and `trainer sweep plan`'s options.
 #[derive(clap::Args)]
 struct SweepArgs {
+    /// An embed-server URL; repeat to spread the encoding over replicas.
+    #[arg(long = "server", value_name = "URL", required = true)]
+    servers: Vec<String>,
+    /// Folder for runs/<task>/<key>/ and the table and plots.
+    #[arg(long)]
+    out: PathBuf,
+    /// The served model is an embedding VLM (VLM2Vec, E5-V, UniME; the
+    /// server cannot tell): `sweep compare` groups it with them.
+    #[arg(long)]
+    embedding_vlm: bool,
+    /// The model's name in `sweep compare`'s tables and figures (default:
+    /// the last component of its name).
+    #[arg(long)]
+    label: Option<String>,
+    #[command(flatten)]
+    settings: SweepSettings,
+}
+
+/// What every model's sweep is made of: tasks, grid, training.
+#[derive(clap::Args)]
+struct SweepSettings {
     /// A task's dataset with distractors (repeat, one per task).
     #[arg(long = "dataset", required = true)]
     datasets: Vec<PathBuf>,
@@ -64,12 +105,6 @@ struct SweepArgs {
     /// without-distractors reference (repeat; matched by task).
     #[arg(long = "clean-dataset")]
     clean_datasets: Vec<PathBuf>,
-    /// An embed-server URL; repeat to spread the encoding over replicas.
-    #[arg(long = "server", value_name = "URL", required = true)]
-    servers: Vec<String>,
-    /// Folder for runs/<task>/<key>/ and the table and plots.
-    #[arg(long)]
-    out: PathBuf,
     /// `all` (the paper's eight templates) or template numbers/names, e.g. 1,3,best.
     #[arg(long, default_value = "all")]
     prompts: String,
@@ -126,6 +161,102 @@ struct SweepArgs {
     /// e.g. a shorter text for a text tower with few positions.
     #[arg(long, requires = "otter")]
     otter_prompt: Option<PromptSpec>,
+}
+
+/// `trainer sweep compare`'s and `trainer sweep models`' bootstrap.
+#[derive(clap::Args)]
+struct CompareSettings {
+    /// Compare on the tasks every sweep has, instead of refusing sweeps
+    /// whose tasks differ (the output names the tasks left out).
+    #[arg(long)]
+    common_tasks: bool,
+    /// Bootstrap replicates of the confidence intervals.
+    #[arg(long, default_value_t = 50_000)]
+    bootstrap_reps: usize,
+}
+
+impl CompareSettings {
+    fn bootstrap(&self) -> Bootstrap {
+        Bootstrap {
+            reps: self.bootstrap_reps,
+            ..Bootstrap::default()
+        }
+    }
+}
+
+/// `trainer sweep models`' options.
+#[derive(clap::Args)]
+struct ModelsArgs {
+    /// A model to start `embed-server --model` on (a folder or hub id);
+    /// repeat, one per model.
+    #[arg(long = "model", value_name = "PATH")]
+    models: Vec<String>,
+    /// An embedding VLM (VLM2Vec, E5-V, UniME) to start embed-server on.
+    #[arg(long = "embedding-vlm", value_name = "PATH")]
+    embedding_vlms: Vec<String>,
+    /// An embed-server already running, one model per URL.
+    #[arg(long = "server", value_name = "URL")]
+    servers: Vec<String>,
+    /// An embed-server already running an embedding VLM.
+    #[arg(long = "embedding-vlm-server", value_name = "URL")]
+    embedding_vlm_servers: Vec<String>,
+    /// The embed-server binary (default: the one beside this trainer).
+    #[arg(long)]
+    embed_server: Option<PathBuf>,
+    /// One more argument for every embed-server started, e.g.
+    /// --server-arg=--device --server-arg=cuda (repeatable).
+    #[arg(long = "server-arg", value_name = "ARG", allow_hyphen_values = true)]
+    server_args: Vec<String>,
+    /// Seconds a started embed-server may take to load its model.
+    #[arg(long, default_value_t = 1800)]
+    ready_timeout_secs: u64,
+    /// Folder for one sweep folder per model (OUT/<model>/) and the
+    /// comparison.
+    #[arg(long)]
+    out: PathBuf,
+    #[command(flatten)]
+    compare: CompareSettings,
+    #[command(flatten)]
+    settings: SweepSettings,
+}
+
+impl ModelsArgs {
+    fn options(&self) -> anyhow::Result<sweep::ModelsOptions> {
+        let start = |embedding_vlm| {
+            move |model: &String| sweep::ModelSource::Start {
+                model: model.clone(),
+                embedding_vlm,
+            }
+        };
+        let running = |embedding_vlm| {
+            move |url: &String| sweep::ModelSource::Running {
+                url: url.clone(),
+                embedding_vlm,
+            }
+        };
+        let models = self
+            .models
+            .iter()
+            .map(start(false))
+            .chain(self.embedding_vlms.iter().map(start(true)))
+            .chain(self.servers.iter().map(running(false)))
+            .chain(self.embedding_vlm_servers.iter().map(running(true)))
+            .collect();
+        let embed_server = match &self.embed_server {
+            Some(path) => path.clone(),
+            None => std::env::current_exe()?.with_file_name("embed-server"),
+        };
+        Ok(sweep::ModelsOptions {
+            models,
+            embed_server,
+            server_args: self.server_args.clone(),
+            ready_timeout: std::time::Duration::from_secs(self.ready_timeout_secs),
+            sweep: self.settings.options(Vec::new(), self.out.clone())?,
+            device: self.settings.device.resolve()?,
+            common_tasks: self.compare.common_tasks,
+            bootstrap: self.compare.bootstrap(),
+        })
+    }
 }
 
 /// `trainer latent-size`'s options.
@@ -188,11 +319,22 @@ impl LatentSizeArgs {
 
 impl SweepArgs {
     fn options(&self) -> anyhow::Result<sweep::PlanOptions> {
+        let mut options = self
+            .settings
+            .options(self.servers.clone(), self.out.clone())?;
+        options.embedding_vlm = self.embedding_vlm;
+        options.label = self.label.clone();
+        Ok(options)
+    }
+}
+
+impl SweepSettings {
+    fn options(&self, servers: Vec<String>, out: PathBuf) -> anyhow::Result<sweep::PlanOptions> {
         Ok(sweep::PlanOptions {
             datasets: self.datasets.clone(),
             clean_datasets: self.clean_datasets.clone(),
-            servers: self.servers.clone(),
-            out: self.out.clone(),
+            servers,
+            out,
             grid: sweep::GridSpec {
                 prompts: sweep::parse_prompts(&self.prompts)?,
                 layers: sweep::parse_list("layers", &self.layers)?,
@@ -206,6 +348,8 @@ impl SweepArgs {
             batch_size: self.batch_size,
             concurrency: self.concurrency,
             random_weights: self.random_weights,
+            embedding_vlm: false,
+            label: None,
             univla: self
                 .univla_features
                 .clone()
@@ -243,14 +387,31 @@ fn print_tally(tally: &sweep::RunTally) {
     );
 }
 
+fn print_compared(compared: &sweep::Compared, out: &std::path::Path) {
+    for note in &compared.notes {
+        println!("{}", note.replace("**", ""));
+    }
+    println!(
+        "{} models ranked by their best combination per task ({}); {} of {} runs finished; \
+         tables and figures in {}",
+        compared.models.len(),
+        compared.models.join(" < "),
+        compared.finished,
+        compared.runs,
+        out.join("compare.md").display()
+    );
+}
+
 pub(crate) fn run_sweep(command: &SweepCommand) -> anyhow::Result<()> {
     match &command.step {
         None => {
             let Some(args) = &command.all else {
-                anyhow::bail!("give the sweep's options, or a step: plan, run or collect");
+                anyhow::bail!(
+                    "give the sweep's options, or a step: plan, run, collect, compare or models"
+                );
             };
             let options = args.options()?;
-            let device = args.device.resolve()?;
+            let device = args.settings.device.resolve()?;
             let plan = sweep::plan(&options)?;
             print_plan(&plan);
             let indices: Vec<usize> = (0..plan.runs.len()).collect();
@@ -258,7 +419,7 @@ pub(crate) fn run_sweep(command: &SweepCommand) -> anyhow::Result<()> {
             sweep::collect(&options.out)?;
             print_tally(&tally);
             println!("; table in {}", options.out.join("sweep.md").display());
-            if args.random_weights {
+            if args.settings.random_weights {
                 println!("numbers come from random weights and mean nothing");
             }
         }
@@ -284,6 +445,34 @@ pub(crate) fn run_sweep(command: &SweepCommand) -> anyhow::Result<()> {
             let tally = sweep::run(out, &indices, servers, device.resolve()?)?;
             print_tally(&tally);
             println!();
+        }
+        Some(SweepStep::Compare {
+            sweeps,
+            out,
+            compare,
+        }) => {
+            let compared = sweep::compare(&sweep::CompareOptions {
+                sweeps: sweeps.clone(),
+                out: out.clone(),
+                common_tasks: compare.common_tasks,
+                bootstrap: compare.bootstrap(),
+            })?;
+            print_compared(&compared, out);
+        }
+        Some(SweepStep::Models(args)) => {
+            let options = args.options()?;
+            let done = sweep::run_models(&options)?;
+            for model in &done.models {
+                match &model.tally {
+                    Some(tally) => {
+                        print!("{}: ", model.slug);
+                        print_tally(tally);
+                        println!();
+                    }
+                    None => println!("{}: every run finished before; skipped", model.slug),
+                }
+            }
+            print_compared(&done.compared, &args.out);
         }
         Some(SweepStep::Collect { out }) => {
             let found = sweep::collect(out)?;
