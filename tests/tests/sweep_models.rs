@@ -32,7 +32,7 @@ fn sweep_models(out: &Path, data: &[(&str, &Path)], models: &[(&str, String)]) -
         cmd.arg(flag).arg(path);
     }
     for (flag, model) in models {
-        cmd.args([flag, model]);
+        cmd.arg(flag).arg(model);
     }
     for set in [
         "general.frame_stack=2",
