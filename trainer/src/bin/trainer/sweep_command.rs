@@ -21,6 +21,10 @@ pub(crate) struct SweepCommand {
     /// The one-command sweep's options (absent with a step).
     #[command(flatten)]
     all: Option<SweepArgs>,
+    /// Kept beside `all` (not inside it): clap fills an optional
+    /// flattened struct only from its own arguments.
+    #[command(flatten)]
+    settings: Option<SweepSettings>,
 }
 
 #[derive(Subcommand)]
@@ -28,7 +32,7 @@ enum SweepStep {
     /// Write every run of the sweep as one line of JSON (OUT/plan.jsonl:
     /// what to encode, what to train, where) and the table's layout
     /// (OUT/plan.json). Asks the server for its model; trains nothing.
-    Plan(Box<SweepArgs>),
+    Plan(Box<PlanArgs>),
     /// Do the planned runs at --index: finished ones are skipped, partial
     /// ones resumed; any number of processes may run at once.
     Run {
@@ -91,6 +95,13 @@ struct SweepArgs {
     /// the last component of its name).
     #[arg(long)]
     label: Option<String>,
+}
+
+/// `trainer sweep plan`'s options: the model's and the sweep's.
+#[derive(clap::Args)]
+struct PlanArgs {
+    #[command(flatten)]
+    args: SweepArgs,
     #[command(flatten)]
     settings: SweepSettings,
 }
@@ -318,10 +329,8 @@ impl LatentSizeArgs {
 }
 
 impl SweepArgs {
-    fn options(&self) -> anyhow::Result<sweep::PlanOptions> {
-        let mut options = self
-            .settings
-            .options(self.servers.clone(), self.out.clone())?;
+    fn options(&self, settings: &SweepSettings) -> anyhow::Result<sweep::PlanOptions> {
+        let mut options = settings.options(self.servers.clone(), self.out.clone())?;
         options.embedding_vlm = self.embedding_vlm;
         options.label = self.label.clone();
         Ok(options)
@@ -405,13 +414,13 @@ fn print_compared(compared: &sweep::Compared, out: &std::path::Path) {
 pub(crate) fn run_sweep(command: &SweepCommand) -> anyhow::Result<()> {
     match &command.step {
         None => {
-            let Some(args) = &command.all else {
+            let (Some(args), Some(settings)) = (&command.all, &command.settings) else {
                 anyhow::bail!(
                     "give the sweep's options, or a step: plan, run, collect, compare or models"
                 );
             };
-            let options = args.options()?;
-            let device = args.settings.device.resolve()?;
+            let options = args.options(settings)?;
+            let device = settings.device.resolve()?;
             let plan = sweep::plan(&options)?;
             print_plan(&plan);
             let indices: Vec<usize> = (0..plan.runs.len()).collect();
@@ -419,12 +428,13 @@ pub(crate) fn run_sweep(command: &SweepCommand) -> anyhow::Result<()> {
             sweep::collect(&options.out)?;
             print_tally(&tally);
             println!("; table in {}", options.out.join("sweep.md").display());
-            if args.settings.random_weights {
+            if settings.random_weights {
                 println!("numbers come from random weights and mean nothing");
             }
         }
-        Some(SweepStep::Plan(args)) => {
-            let plan = sweep::plan(&args.options()?)?;
+        Some(SweepStep::Plan(plan_args)) => {
+            let (args, settings) = (&plan_args.args, &plan_args.settings);
+            let plan = sweep::plan(&args.options(settings)?)?;
             print_plan(&plan);
             println!(
                 "{} runs planned in {}; do them with `trainer sweep run --out {} --index 0..{}`",
