@@ -564,7 +564,10 @@ mod tests {
         let year = render("{{ strftime_now('%Y') }}", minijinja::context! {});
         let n: i32 = year.parse().unwrap();
         assert!((2024..3000).contains(&n), "{year}");
-        assert_eq!(render("{{ strftime_now('%%') }}", minijinja::context! {}), "%");
+        assert_eq!(
+            render("{{ strftime_now('%%') }}", minijinja::context! {}),
+            "%"
+        );
     }
 
     #[test]
