@@ -248,7 +248,9 @@ fn nearest_indices(in_size: usize, out_size: usize) -> Vec<Option<usize>> {
     (0..out_size)
         .map(|_| {
             // C's COORD(): -1 below zero, else truncation toward zero.
-            let index = (pos >= 0.0).then(|| pos as usize).filter(|&i| i < in_size);
+            let index = (pos >= 0.0)
+                .then_some(pos as usize)
+                .filter(|&i| i < in_size);
             pos += step;
             index
         })
