@@ -39,6 +39,14 @@ pub struct BatchLimits {
     pub max_cost: usize,
 }
 
+impl BatchLimits {
+    /// Whether an item of `cost` joins a batch of `items` costing `total`
+    /// (the first item always does).
+    fn admits(&self, items: usize, total: usize, cost: usize) -> bool {
+        items == 0 || (items < self.max_items && total.saturating_add(cost) <= self.max_cost)
+    }
+}
+
 /// One item's answer, with where its time went.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Done<O> {
@@ -140,28 +148,7 @@ impl<I: Send + 'static, O: Send + 'static> Queue<I, O> {
             .name("inference".into())
             .spawn(move || {
                 while let Some(batch) = next_batch(&worker_shared, limits) {
-                    let started = Instant::now();
-                    let cost = batch.iter().map(|e| e.cost).sum();
-                    let (inputs, replies): (Vec<I>, Vec<_>) = batch
-                        .into_iter()
-                        .map(|e| (e.input, (e.respond, started - e.enqueued)))
-                        .unzip();
-                    let items = inputs.len();
-                    let outputs = run(inputs);
-                    let inference = started.elapsed();
-                    for ((reply, queued), output) in replies.into_iter().zip(outputs) {
-                        // A caller that left just drops its answer.
-                        let _ = reply.send(Ok(Done {
-                            output,
-                            queued,
-                            inference,
-                        }));
-                    }
-                    on_batch(BatchStats {
-                        items,
-                        cost,
-                        seconds: inference.as_secs_f64(),
-                    });
+                    on_batch(run_entries(batch, &mut run));
                 }
             })?;
         Ok((
@@ -242,6 +229,27 @@ impl<I: Send + 'static, O: Send + 'static> Queue<I, O> {
         receivers
     }
 
+    /// Takes the queued items `eligible` accepts (oldest first, as many as
+    /// `limits` allow), runs them with `run` on the calling thread and
+    /// answers each; the others stay queued in order. The inference thread
+    /// calls it between the steps of a long batch, so that quick items need
+    /// not wait for all of it. `None` when nothing was taken.
+    pub fn run_now(
+        &self,
+        limits: BatchLimits,
+        eligible: impl Fn(&I) -> bool,
+        run: impl FnOnce(Vec<I>) -> Vec<O>,
+    ) -> Option<BatchStats> {
+        let batch = {
+            let mut state = match self.shared.pending.lock() {
+                Ok(s) => s,
+                Err(poisoned) => poisoned.into_inner(),
+            };
+            take_eligible(&mut state.entries, limits, eligible)
+        };
+        (!batch.is_empty()).then(|| run_entries(batch, run))
+    }
+
     /// Stops accepting; the inference thread finishes what is queued, then exits.
     pub fn close(&self) {
         if let Ok(mut s) = self.shared.pending.lock() {
@@ -249,6 +257,65 @@ impl<I: Send + 'static, O: Send + 'static> Queue<I, O> {
         }
         self.shared.wake.notify_all();
     }
+}
+
+/// Runs `batch` and answers each of its items.
+fn run_entries<I, O>(batch: Vec<Entry<I, O>>, run: impl FnOnce(Vec<I>) -> Vec<O>) -> BatchStats {
+    let started = Instant::now();
+    let cost = batch.iter().map(|e| e.cost).sum();
+    let (inputs, replies): (Vec<I>, Vec<_>) = batch
+        .into_iter()
+        .map(|e| (e.input, (e.respond, started - e.enqueued)))
+        .unzip();
+    let items = inputs.len();
+    let outputs = run(inputs);
+    let inference = started.elapsed();
+    for ((reply, queued), output) in replies.into_iter().zip(outputs) {
+        // A caller that left just drops its answer.
+        let _ = reply.send(Ok(Done {
+            output,
+            queued,
+            inference,
+        }));
+    }
+    BatchStats {
+        items,
+        cost,
+        seconds: inference.as_secs_f64(),
+    }
+}
+
+/// The oldest live entries `eligible` accepts that fit one batch, taken
+/// out of `entries` (abandoned ones dropped, expired eligible ones
+/// answered); the rest keep their order.
+fn take_eligible<I, O>(
+    entries: &mut VecDeque<Entry<I, O>>,
+    limits: BatchLimits,
+    eligible: impl Fn(&I) -> bool,
+) -> Vec<Entry<I, O>> {
+    let now = Instant::now();
+    let mut batch = Vec::new();
+    let mut cost = 0;
+    let mut full = false;
+    let mut kept = VecDeque::with_capacity(entries.len());
+    while let Some(e) = entries.pop_front() {
+        if e.respond.is_closed() {
+            continue;
+        }
+        if full || !eligible(&e.input) {
+            kept.push_back(e);
+        } else if e.deadline <= now {
+            let _ = e.respond.send(Err(QueueError::DeadlineExceeded));
+        } else if limits.admits(batch.len(), cost, e.cost) {
+            cost += e.cost;
+            batch.push(e);
+        } else {
+            full = true;
+            kept.push_back(e);
+        }
+    }
+    *entries = kept;
+    batch
 }
 
 /// Waits for work and takes the next batch; `None` once closed and drained.
@@ -272,9 +339,7 @@ fn next_batch<I, O>(shared: &Shared<I, O>, limits: BatchLimits) -> Option<Vec<En
                 }
                 continue;
             }
-            let fits = batch.is_empty()
-                || (batch.len() < limits.max_items && cost + front.cost <= limits.max_cost);
-            if !fits {
+            if !limits.admits(batch.len(), cost, front.cost) {
                 break;
             }
             if let Some(e) = state.entries.pop_front() {
@@ -424,6 +489,63 @@ mod tests {
             vec![3],
             "items 1 and 2 were skipped"
         );
+    }
+
+    #[tokio::test]
+    async fn run_now_serves_eligible_items_while_the_thread_is_busy() {
+        let (q, _h) = Queue::start(
+            10,
+            limits(8),
+            |xs: Vec<u32>| {
+                std::thread::sleep(Duration::from_millis(200));
+                xs.into_iter().map(|x| x * 2).collect()
+            },
+            |_| {},
+        )
+        .unwrap();
+        let far = Instant::now() + Duration::from_secs(10);
+        let blocker = q.push(q.try_admit(1).unwrap(), vec![(0, 1)], far);
+        tokio::time::sleep(Duration::from_millis(20)).await;
+        let rest = q.push(
+            q.try_admit(4).unwrap(),
+            vec![(2, 1), (3, 1), (4, 1), (5, 1)],
+            far,
+        );
+        let started = Instant::now();
+        let stats = q
+            .run_now(
+                limits(8),
+                |x| x % 2 == 1,
+                |xs| xs.iter().map(|x| x * 10).collect(),
+            )
+            .unwrap();
+        assert_eq!(stats.items, 2);
+        let mut rest = rest.into_iter();
+        let (two, three, four, five) = (
+            rest.next().unwrap(),
+            rest.next().unwrap(),
+            rest.next().unwrap(),
+            rest.next().unwrap(),
+        );
+        assert_eq!(three.await.unwrap().unwrap().output, 30);
+        assert_eq!(five.await.unwrap().unwrap().output, 50);
+        assert!(
+            started.elapsed() < Duration::from_millis(100),
+            "the odd items did not wait for the busy thread"
+        );
+        assert!(
+            q.run_now(limits(8), |x| x % 2 == 1, |xs| xs).is_none(),
+            "nothing eligible is left"
+        );
+        assert_eq!(
+            two.await.unwrap().unwrap().output,
+            4,
+            "the others keep their turn"
+        );
+        assert_eq!(four.await.unwrap().unwrap().output, 8);
+        for rx in blocker {
+            rx.await.unwrap().unwrap();
+        }
     }
 
     #[tokio::test]

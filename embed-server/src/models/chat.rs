@@ -14,7 +14,7 @@ use std::path::{Path, PathBuf};
 use minijinja::{Environment, ErrorKind, context};
 use serde::Serialize;
 
-use super::{ModelError, Result, read_json};
+use super::{ImageMarkers, ModelError, Result, read_json};
 
 /// Where a checkpoint keeps its template, in the order transformers looks.
 const TEMPLATE_FILES: [&str; 3] = [
@@ -266,6 +266,9 @@ pub struct ImagePrompter {
     /// The image token's text, which a string-content template's
     /// placeholder becomes before tokenising.
     image_token: String,
+    /// What a prompt must not hold: the image token, the template's
+    /// placeholder, and the family's own layout tokens ([`Self::reserve`]).
+    markers: ImageMarkers,
 }
 
 impl ImagePrompter {
@@ -299,7 +302,8 @@ impl ImagePrompter {
     /// image `marker` with text of its own before tokenising (Aya-Vision's
     /// `<image>`): the template must render the marker.
     pub fn load_expanding(dir: &Path, image_token_id: u32, marker: &str) -> Result<Self> {
-        let prompter = Self::open(dir, image_token_id, None)?;
+        let mut prompter = Self::open(dir, image_token_id, None)?;
+        prompter.markers.extend([marker]);
         if !prompter
             .template
             .render_user_turn("Describe the image.")?
@@ -333,12 +337,38 @@ impl ImagePrompter {
                         "the image token id {image_token_id} is not in the vocabulary"
                     ),
                 })?;
+        let markers = ImageMarkers::new(
+            [Some(image_token.as_str()), text_image]
+                .into_iter()
+                .flatten(),
+        );
         Ok(Self {
             template,
             tokenizer,
             image_token_id,
             image_token,
+            markers,
         })
+    }
+
+    /// What a prompt must not hold ([`ImageMarkers`]).
+    pub fn markers(&self) -> &ImageMarkers {
+        &self.markers
+    }
+
+    /// Adds the family's own image-layout strings to [`Self::markers`].
+    pub fn reserve<S: Into<String>>(&mut self, strings: impl IntoIterator<Item = S>) {
+        self.markers.extend(strings);
+    }
+
+    /// Adds the text of the vocabulary's tokens `ids` (layout tokens the
+    /// family places around an image) to [`Self::markers`].
+    pub fn reserve_ids(&mut self, ids: impl IntoIterator<Item = u32>) {
+        let strings: Vec<String> = ids
+            .into_iter()
+            .filter_map(|id| self.tokenizer.id_to_token(id))
+            .collect();
+        self.markers.extend(strings);
     }
 
     /// The ids of one user turn (image, then `prompt`), each image token

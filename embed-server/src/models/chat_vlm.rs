@@ -12,8 +12,8 @@ use image::DynamicImage;
 use super::decoder::{Decoder, KvCache, RopeAngles, SeqIndex};
 use super::greedy::{self, Generated, GreedyDecoder};
 use super::{
-    Answer, BatchHiddenStates, EmbedModel, ModelError, ModelInfo, Prepared, Result, Taps, Tower,
-    expect_language, image_and_prompt, language_item,
+    Answer, BatchHiddenStates, EmbedModel, ImageMarkers, ModelError, ModelInfo, Prepared, Result,
+    Taps, Tower, expect_language, image_and_prompt, language_item,
 };
 
 /// The language side every chat VLM holds: the shared decoder and what
@@ -39,6 +39,10 @@ pub trait ChatVlm: Sized {
     /// One item: the image and the prompt through the family's processor
     /// and chat template.
     fn process(&self, image: &DynamicImage, prompt: &str) -> Result<Self::Input>;
+    /// The strings its processor reads as image layout
+    /// ([`EmbedModel::image_markers`]): every chat VLM places its image by
+    /// a placeholder in the rendered text.
+    fn markers(&self) -> &ImageMarkers;
     /// Tokens of an item's prompt, image tokens included.
     fn seq_len(input: &Self::Input) -> usize;
     /// Hidden state 0 `[B, S, D]` of the right-padded `batch`, its rotary
@@ -113,6 +117,14 @@ where
         let input = ChatVlm::process(self, image, prompt)?;
         let len = M::seq_len(&input);
         language_item(input, len, self.lm().max_positions)
+    }
+
+    fn image_markers(&self) -> &ImageMarkers {
+        self.markers()
+    }
+
+    fn max_prompt_tokens(&self) -> usize {
+        self.lm().max_positions
     }
 
     fn forward(&self, tower: Tower, batch: &[&M::Input], taps: &Taps) -> Result<BatchHiddenStates> {

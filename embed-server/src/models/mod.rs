@@ -22,6 +22,7 @@ pub mod greedy;
 mod layers;
 pub mod llava;
 pub mod lora;
+mod markers;
 pub mod molmo;
 pub mod otter;
 pub mod phi3;
@@ -45,6 +46,7 @@ use utoipa::ToSchema;
 
 pub use chat_vlm::{ChatLm, ChatVlm};
 pub use layers::Activation;
+pub use markers::ImageMarkers;
 pub use tokenizer::{TextBatch, TextPadding};
 
 use crate::preprocess::{ImageProcessor, PreprocessError, ProcessorKind};
@@ -113,6 +115,12 @@ pub enum ModelError {
     NoTextAware { model_type: String },
     #[error("model `{model_type}` is an encoder: it cannot generate (use source=prompt)")]
     NotGenerative { model_type: String },
+    /// A prompt holding text the processor would read as an image
+    /// placeholder ([`ImageMarkers`]).
+    #[error(
+        "the prompt contains `{marker}`, which this model's processor reads as an image placeholder (it would get image tokens without an image); remove or rewrite it"
+    )]
+    ImageMarkerInPrompt { marker: String },
     #[error("the prompt has more than the {max_tokens} tokens this model takes; shorten it")]
     PromptTooLong { max_tokens: usize },
     #[error(
@@ -383,6 +391,22 @@ pub trait EmbedModel: Send + Sync + 'static {
         image: Option<&DynamicImage>,
         prompt: Option<&str>,
     ) -> Result<Prepared<Self::Input>>;
+
+    /// The strings this family's processor reads as image layout; the
+    /// service refuses a prompt holding any of them before `prepare`.
+    /// Families whose processor places images by searching the text must
+    /// list theirs; the default (none) is for families without any.
+    fn image_markers(&self) -> &ImageMarkers {
+        ImageMarkers::none()
+    }
+
+    /// The most positions a prompt can fill (its tokens, image tokens
+    /// included, for families that refuse longer ones; the truncation length
+    /// for text towers). The service bounds prompt bytes by it before any
+    /// rendering or tokenising; 0 when the model takes no prompt.
+    fn max_prompt_tokens(&self) -> usize {
+        self.info().text.as_ref().map_or(0, |t| t.max_length)
+    }
 
     /// The tapped hidden states of a batch of prepared items of one tower.
     fn forward(

@@ -8,8 +8,8 @@
 
 use std::future::Future;
 use std::pin::Pin;
-use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, OnceLock};
 use std::time::{Duration, Instant};
 
 use candle_core::DType;
@@ -17,11 +17,13 @@ use image::DynamicImage;
 use tokio::sync::Semaphore;
 
 use super::batch::{Job, run_batch};
-use super::{Embedding, ItemInput, ItemPlan, ServiceError, ServiceLimits, Timings};
+use super::{
+    Embedding, ItemInput, ItemPlan, ServiceError, ServiceLimits, Timings, max_prompt_bytes,
+};
 use crate::images::{ImageError, ImageLimits, decode_image};
 use crate::metrics::Metrics;
 use crate::models::{EmbedModel, ModelError, ModelInfo, Prepared, Taps};
-use crate::queue::{Done, Queue, QueueError, Reply};
+use crate::queue::{BatchLimits, Done, Queue, QueueError, Reply};
 
 /// A loaded model of any family, ready to be started.
 pub trait Servable: Send {
@@ -122,15 +124,29 @@ impl<M: EmbedModel> Servable for M {
         let model: Arc<M> = Arc::from(self);
         let worker_model = model.clone();
         let (batch_metrics, pass_metrics) = (metrics.clone(), metrics.clone());
+        // The inference thread reaches its own queue between generation
+        // steps; the queue exists only once started.
+        let own_queue: Arc<OnceLock<Queue<Job<M::Input>, ItemResult>>> = Arc::default();
+        let worker_queue = own_queue.clone();
         let (queue, handle) = Queue::start(
             limits.max_queued_items,
             limits.batch,
-            move |jobs: Vec<Job<M::Input>>| run_batch(worker_model.as_ref(), jobs, &pass_metrics),
+            move |jobs: Vec<Job<M::Input>>| {
+                let model = worker_model.as_ref();
+                let between = || {
+                    if let Some(queue) = worker_queue.get() {
+                        serve_prompts_now(model, queue, limits.batch, &pass_metrics);
+                    }
+                };
+                run_batch(model, jobs, &pass_metrics, &between)
+            },
             move |stats| {
                 batch_metrics.record_batch(stats.items, Duration::from_secs_f64(stats.seconds))
             },
         )?;
+        let _ = own_queue.set(queue.clone());
         let engine = Typed {
+            max_prompt_bytes: max_prompt_bytes(model.max_prompt_tokens()),
             model,
             queue,
             preprocess: Arc::new(Semaphore::new(limits.preprocess_workers.max(1))),
@@ -148,6 +164,27 @@ struct Typed<M: EmbedModel> {
     preprocess: Arc<Semaphore>,
     metrics: Arc<Metrics>,
     image_limits: ImageLimits,
+    /// Longest prompt taken, in bytes ([`max_prompt_bytes`]).
+    max_prompt_bytes: usize,
+}
+
+/// Between the steps of a generation (on the inference thread): runs and
+/// answers the queued items that generate nothing, so a prompt request sent
+/// during a long answer does not wait for all of it. Their batch holds no
+/// generation, so this never nests.
+fn serve_prompts_now<M: EmbedModel>(
+    model: &M,
+    queue: &Queue<Job<M::Input>, ItemResult>,
+    limits: BatchLimits,
+    metrics: &Metrics,
+) {
+    let quick = |job: &Job<M::Input>| job.plan.answer_taps.is_empty();
+    let stats = queue.run_now(limits, quick, |jobs| {
+        run_batch(model, jobs, metrics, &|| {})
+    });
+    if let Some(stats) = stats {
+        metrics.record_batch(stats.items, Duration::from_secs_f64(stats.seconds));
+    }
 }
 
 impl<M: EmbedModel> Engine for Typed<M> {
@@ -183,6 +220,9 @@ impl<M: EmbedModel> Typed<M> {
         deadline: Instant,
     ) -> EngineOutput {
         let started = Instant::now();
+        for (index, item) in items.iter().enumerate() {
+            check_prompt(self.model.as_ref(), index, item, self.max_prompt_bytes)?;
+        }
         let mut admission = self.queue.try_admit(items.len())?;
         let (ticket, _cancel_on_drop) = Ticket::new(deadline);
         // All items of the request are prepared in parallel on the pool; each
@@ -207,7 +247,7 @@ impl<M: EmbedModel> Typed<M> {
                         return Err(e);
                     }
                     metrics.record_preprocessed();
-                    prepare_item(model.as_ref(), index, item, &limits)
+                    prepare_item(model.as_ref(), index, item, &limits, &ticket)
                 })
                 .await
                 .map_err(|e| ServiceError::Model(format!("preprocessing task failed: {e}")))??;
@@ -224,8 +264,10 @@ impl<M: EmbedModel> Typed<M> {
                     admission.merge(permit);
                 }
                 let cost = prepared.tokens.max(1);
+                let index = queued.len();
                 queued.push((
                     Job {
+                        index,
                         prepared,
                         plan,
                         ticket: ticket.clone(),
@@ -258,12 +300,46 @@ impl<M: EmbedModel> Typed<M> {
     }
 }
 
-/// Decodes one item's image and lets the model prepare it.
+/// Refuses, before any work, a prompt longer than `max_bytes` (422) or
+/// holding text the model's processor reads as an image placeholder (400):
+/// either would cost the request's preprocessing for nothing, and a
+/// placeholder would reach the batch as image tokens without an image.
+fn check_prompt<M: EmbedModel>(
+    model: &M,
+    index: usize,
+    item: &ItemInput,
+    max_bytes: usize,
+) -> Result<(), ServiceError> {
+    let Some(prompt) = &item.prompt else {
+        return Ok(());
+    };
+    let param = Some(format!("items[{index}].prompt"));
+    if prompt.len() > max_bytes {
+        return Err(ServiceError::Unprocessable {
+            param,
+            message: format!(
+                "items[{index}].prompt has {} bytes; this model takes at most {max_bytes} ({} positions x {} bytes, at least {}): shorten it",
+                prompt.len(),
+                model.max_prompt_tokens(),
+                super::PROMPT_BYTES_PER_TOKEN,
+                super::MIN_PROMPT_BYTES,
+            ),
+        });
+    }
+    model
+        .image_markers()
+        .check(prompt)
+        .map_err(|e| ServiceError::from_item(index, "prompt", e))
+}
+
+/// Decodes one item's image and lets the model prepare it, unless its
+/// request has given up in between (decoding a large image takes a while).
 fn prepare_item<M: EmbedModel>(
     model: &M,
     index: usize,
     item: ItemInput,
     limits: &ImageLimits,
+    ticket: &Ticket,
 ) -> Result<Prepared<M::Input>, ServiceError> {
     let image = match &item.image {
         Some(bytes) => Some(decode_image(bytes, limits).map_err(|e| {
@@ -276,6 +352,7 @@ fn prepare_item<M: EmbedModel>(
         })?),
         None => None,
     };
+    ticket.check()?;
     let field = if item.prompt.is_some() {
         "prompt"
     } else {
@@ -311,7 +388,7 @@ pub struct Ticket {
 
 /// Cancels its request's [`Ticket`] when the request's future ends, however
 /// it ends.
-struct CancelOnDrop(Arc<AtomicBool>);
+pub(super) struct CancelOnDrop(Arc<AtomicBool>);
 
 impl Drop for CancelOnDrop {
     fn drop(&mut self) {
@@ -320,7 +397,7 @@ impl Drop for CancelOnDrop {
 }
 
 impl Ticket {
-    fn new(deadline: Instant) -> (Self, CancelOnDrop) {
+    pub(super) fn new(deadline: Instant) -> (Self, CancelOnDrop) {
         let cancelled = Arc::new(AtomicBool::new(false));
         (
             Self {

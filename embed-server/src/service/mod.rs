@@ -83,6 +83,28 @@ pub const DEFAULT_MAX_NEW_TOKENS: usize = 32;
 /// to ask for thousands of tokens.
 pub const DEFAULT_MAX_NEW_TOKENS_LIMIT: usize = 256;
 
+/// Bytes of prompt text allowed per position of the model
+/// ([`max_prompt_bytes`]): far more than any tokenizer's longest token
+/// takes, so a prompt that fits the model always passes.
+pub const PROMPT_BYTES_PER_TOKEN: usize = 64;
+
+/// The floor of [`max_prompt_bytes`], for models with few positions whose
+/// text towers truncate (CLIP's 77): prompts this long are tokenised in
+/// milliseconds.
+pub const MIN_PROMPT_BYTES: usize = 64 * 1024;
+
+/// The most bytes a prompt may have, checked before any rendering or
+/// tokenising (422 above it): `max_prompt_tokens` (the model's positions)
+/// times [`PROMPT_BYTES_PER_TOKEN`], at least [`MIN_PROMPT_BYTES`]. Without
+/// it a prompt of tens of megabytes (within the body limit) would hold a
+/// preprocessing worker for a minute and gigabytes of memory only to be
+/// refused as too long.
+pub fn max_prompt_bytes(max_prompt_tokens: usize) -> usize {
+    max_prompt_tokens
+        .saturating_mul(PROMPT_BYTES_PER_TOKEN)
+        .max(MIN_PROMPT_BYTES)
+}
+
 /// One output, resolved against an item's tower.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct ResolvedOutput {
@@ -211,6 +233,7 @@ impl ServiceError {
             | ModelError::TooManyNewTokens { .. } => Self::Unprocessable { param, message },
             ModelError::Cancelled => Self::Timeout,
             ModelError::InvalidInput(_)
+            | ModelError::ImageMarkerInPrompt { .. }
             | ModelError::UnservableImage(_)
             | ModelError::Preprocess(_) => Self::Invalid { param, message },
             _ => Self::Model(message),

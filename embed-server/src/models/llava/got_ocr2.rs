@@ -142,6 +142,20 @@ impl GotOcr2Processor {
         })
     }
 
+    /// The text of an image's layout that the processor writes: the
+    /// template's placeholder, the start, end and patch tokens and the
+    /// global tile's name (the numbered `TILE_n` names are ordinary words
+    /// the tokenizer splits, so they cannot be told from text).
+    pub fn layout_text(&self) -> [&str; 5] {
+        [
+            &self.image_marker,
+            &self.start,
+            &self.end,
+            &self.patch,
+            &self.tile_global,
+        ]
+    }
+
     /// The patch token's text (`img_patch_token`).
     pub fn patch_token(&self) -> &str {
         &self.patch

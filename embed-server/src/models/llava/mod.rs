@@ -63,7 +63,10 @@ use super::chat_vlm::{ChatLm, ChatVlm};
 use super::decoder::{Decoder, RopeAngles};
 use super::towers::VisionTower;
 use super::weights::LazySafetensors;
-use super::{Activation, ImageSize, ModelError, ModelInfo, Result, Taps, clip, read_json, siglip};
+use super::{
+    Activation, ImageMarkers, ImageSize, ModelError, ModelInfo, Result, Taps, clip, read_json,
+    siglip,
+};
 
 /// One item, processed.
 #[derive(Debug, Clone)]
@@ -294,7 +297,7 @@ impl Llava {
             Some(_) => Some(GotOcr2Processor::load(dir)?),
             None => None,
         };
-        let prompter = match &shuffle_processor {
+        let mut prompter = match &shuffle_processor {
             Some(p) => ImagePrompter::load_expanding(dir, config.image_token_id, &p.image_marker)?,
             None => ImagePrompter::load(dir, config.image_token_id)?,
         };
@@ -344,6 +347,12 @@ impl Llava {
                 None => anyres(VisionEncoder::Siglip(siglip::Tower::load(tower_vb, c)?))?,
             },
         };
+        // The tokens each image path lays out around its features.
+        match &images {
+            ImagePath::Pixtral { processor, .. } => prompter.reserve_ids(processor.layout_ids()),
+            ImagePath::Shuffled { processor, .. } => prompter.reserve(processor.layout_text()),
+            ImagePath::Anyres { .. } => {}
+        }
         let dv = config.vision.hidden_size() * config.feature_layers.len();
         let proj = vb.pp("model.multi_modal_projector");
         let linear = |i, o, vb| {
@@ -882,6 +891,10 @@ fn bilinear(x: &Tensor, (oh, ow): (usize, usize)) -> candle_core::Result<Tensor>
 
 impl ChatVlm for Llava {
     type Input = LlavaInput;
+
+    fn markers(&self) -> &ImageMarkers {
+        self.prompter.markers()
+    }
 
     fn lm(&self) -> &ChatLm {
         &self.lm

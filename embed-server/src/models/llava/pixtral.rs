@@ -130,6 +130,11 @@ impl PixtralProcessor {
         })
     }
 
+    /// The tokens of an image's layout (`[IMG]`, `[IMG_BREAK]`, `[IMG_END]`).
+    pub fn layout_ids(&self) -> [u32; 3] {
+        [self.image_token, self.break_token, self.end_token]
+    }
+
     /// `(height, width)` of the largest image the processor gives.
     pub fn max_size(&self) -> Option<(u32, u32)> {
         self.resize.map(|(fit, _)| fit)

@@ -31,8 +31,9 @@ pub use processor::{MolmoInputs, MolmoProcessor, ProcessorConfig, SpecialTokens,
 
 use super::layers::{Activation, additive_mask};
 use super::{
-    Answer, BatchHiddenStates, EmbedModel, ImageSize, ModelError, ModelInfo, Prepared, Result,
-    Taps, Tower, expect_language, image_and_prompt, language_item, parse_config, read_json,
+    Answer, BatchHiddenStates, EmbedModel, ImageMarkers, ImageSize, ModelError, ModelInfo,
+    Prepared, Result, Taps, Tower, expect_language, image_and_prompt, language_item, parse_config,
+    read_json,
 };
 use connector::Connector;
 use llm::Llm;
@@ -562,6 +563,14 @@ impl EmbedModel for Molmo {
         let inputs = self.process(image, prompt)?;
         let len = inputs.seq_len();
         language_item(inputs, len, self.config.llm.max_position_embeddings)
+    }
+
+    fn image_markers(&self) -> &ImageMarkers {
+        self.processor.markers()
+    }
+
+    fn max_prompt_tokens(&self) -> usize {
+        self.config.llm.max_position_embeddings
     }
 
     fn forward(

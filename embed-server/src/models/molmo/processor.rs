@@ -16,7 +16,7 @@ use serde::Deserialize;
 use tokenizers::Tokenizer;
 
 use super::resize::resize;
-use crate::models::{ModelError, Result, read_json};
+use crate::models::{ImageMarkers, ModelError, Result, read_json};
 
 /// `preprocessor_config.json` of a Molmo checkpoint; absent keys take the
 /// remote code's defaults (the values every released Molmo uses).
@@ -157,7 +157,13 @@ pub struct MolmoProcessor {
     config: ProcessorConfig,
     tokens: SpecialTokens,
     tokenizer: Tokenizer,
+    /// The image tokens' text, which a prompt must not hold: the processor
+    /// counts image positions by these ids.
+    markers: ImageMarkers,
 }
+
+/// The text of Molmo's image tokens: start, end, patch, column end.
+const IMAGE_TOKENS: [&str; 4] = ["<im_start>", "<im_end>", "<im_patch>", "<im_col>"];
 
 /// A normalised, padded image: `h x w x 3` values and the rectangle of real
 /// (non-padding) pixels.
@@ -209,11 +215,12 @@ impl MolmoProcessor {
                 .ok_or_else(|| format!("`{name}` is not in the vocabulary"))
         };
         let eos = id(eos_token)?;
+        let [start, end, patch, col] = IMAGE_TOKENS;
         let tokens = SpecialTokens {
-            im_start: id("<im_start>")?,
-            im_end: id("<im_end>")?,
-            im_patch: id("<im_patch>")?,
-            im_col: id("<im_col>")?,
+            im_start: id(start)?,
+            im_end: id(end)?,
+            im_patch: id(patch)?,
+            im_col: id(col)?,
             bos: bos_token.map_or(Ok(eos), id)?,
             eos,
         };
@@ -222,7 +229,13 @@ impl MolmoProcessor {
             config,
             tokens,
             tokenizer,
+            markers: ImageMarkers::new(IMAGE_TOKENS),
         })
+    }
+
+    /// What a prompt must not hold ([`ImageMarkers`]).
+    pub fn markers(&self) -> &ImageMarkers {
+        &self.markers
     }
 
     pub fn config(&self) -> &ProcessorConfig {

@@ -44,7 +44,7 @@ use super::decoder::{Decoder, RopeAngles};
 use super::greedy;
 use super::lora::{Adapter, LoraInfo};
 use super::weights::LazySafetensors;
-use super::{Answer, ImageSize, ModelError, ModelInfo, Result, Taps, read_json};
+use super::{Answer, ImageMarkers, ImageSize, ModelError, ModelInfo, Result, Taps, read_json};
 use vision::ImageEmbedding;
 
 /// One item, processed.
@@ -376,6 +376,10 @@ impl Phi4Mm {
 
 impl ChatVlm for Phi4Mm {
     type Input = Phi4MmInput;
+
+    fn markers(&self) -> &ImageMarkers {
+        self.prompter.markers()
+    }
 
     fn lm(&self) -> &ChatLm {
         &self.lm

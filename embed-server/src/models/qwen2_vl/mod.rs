@@ -31,9 +31,13 @@ use super::chat_vlm::{ChatLm, ChatVlm};
 use super::decoder::{Decoder, RopeAngles, inverse_frequencies};
 use super::lora::{Adapter, LoraInfo};
 use super::weights::LazySafetensors;
-use super::{ImageSize, ModelError, ModelInfo, Result, read_json};
+use super::{ImageMarkers, ImageSize, ModelError, ModelInfo, Result, read_json};
 use processor::mrope_positions;
 use vision::VisionTower;
+
+/// The Qwen-VL processor's video placeholder (`video_token`), which it
+/// expands like the image's.
+const VIDEO_TOKEN: &str = "<|video_pad|>";
 
 /// One item, processed.
 #[derive(Debug, Clone)]
@@ -121,7 +125,11 @@ impl QwenVl {
                 ),
             });
         }
-        let prompter = ImagePrompter::load(dir, config.image_token_id)?;
+        let mut prompter = ImagePrompter::load(dir, config.image_token_id)?;
+        // `get_rope_index` finds images by their vision-start token, and
+        // the processor expands the video placeholder as it does the image's.
+        prompter.reserve_ids([config.vision_start_token_id]);
+        prompter.reserve([VIDEO_TOKEN]);
         let lazy = LazySafetensors::open(dir)?;
         let new_names = lazy.names().any(|n| n.starts_with("model.visual."));
         let to_file = move |hub: &str| {
@@ -312,6 +320,10 @@ impl QwenVl {
 
 impl ChatVlm for QwenVl {
     type Input = QwenVlInput;
+
+    fn markers(&self) -> &ImageMarkers {
+        self.prompter.markers()
+    }
 
     fn lm(&self) -> &ChatLm {
         &self.lm

@@ -1,0 +1,207 @@
+//! One user's prompt never fails another's: for every chat VLM family with a
+//! tiny checkpoint, a prompt holding one of the family's image placeholders
+//! as text (`<image>`, `<|image_pad|>`, `[IMG]`, Aya's `<|IMG_PATCH|>`,
+//! Phi-4's `<|image_1|>`, Molmo's `<im_patch>`, ...) is refused with 400
+//! naming the string and the item, while requests sent with it, which share
+//! its batches, get 200 and the vectors they get alone — through
+//! `/v1/embed` and `/v1/embeddings`.
+
+use std::path::PathBuf;
+use std::sync::{Arc, Barrier};
+use std::time::Duration;
+
+use promptlam_tests::json_vector as vector;
+use promptlam_tests::{
+    Server, assert_close, aya_vision_models, llava_models, molmo_fixtures, phi4_mm_models,
+    pixtral_models, png_b64, post_json, qwen_vl_models,
+};
+use serde_json::{Value, json};
+
+const FINE: &str = "Focus on the robot arm and the drawer.";
+
+/// `/v1/embed` with one image and `prompt`.
+fn embed_body(image: &str, prompt: &str) -> Value {
+    json!({"items": [{"image": image, "prompt": prompt}], "layer": -1})
+}
+
+/// `/v1/embeddings` with one chat turn of the image and `prompt`.
+fn chat_body(image: &str, prompt: &str) -> Value {
+    json!({
+        "messages": [{"role": "user", "content": [
+            {"type": "image_url", "image_url": {"url": format!("data:image/png;base64,{image}")}},
+            {"type": "text", "text": prompt},
+        ]}],
+        "layer": -1,
+    })
+}
+
+/// One request of the concurrent burst and what it must get.
+struct Case {
+    path: &'static str,
+    body: Value,
+    /// The marker it holds (400 naming it at `param`), or none (200 with
+    /// the vector it gets alone).
+    marker: Option<(String, &'static str)>,
+}
+
+/// Serves `model` and sends, all at once, fine requests and requests whose
+/// prompt holds each of `markers`, on both APIs, one of them generating and
+/// one mixing a fine item with a faulty one.
+fn check_family(model: PathBuf, markers: &[&str]) {
+    let server = Server::start(&["--model", model.to_str().unwrap()]);
+    let client = reqwest::blocking::Client::builder()
+        .timeout(Duration::from_secs(300))
+        .build()
+        .unwrap();
+    let image = png_b64(64, 48, 3);
+    let (embed_url, chat_url) = (server.url("/v1/embed"), server.url("/v1/embeddings"));
+    let (status, alone) = post_json(&client, &embed_url, &embed_body(&image, FINE));
+    assert_eq!(status, 200, "{}: {alone}", model.display());
+    let alone = vector(&alone["data"][0]["embedding"]);
+    let (status, chat_alone) = post_json(&client, &chat_url, &chat_body(&image, FINE));
+    assert_eq!(status, 200, "{}: {chat_alone}", model.display());
+    assert_close(
+        &vector(&chat_alone["data"][0]["embedding"]),
+        &alone,
+        1e-5,
+        1e-5,
+        "/v1/embeddings alone",
+    );
+    let mut cases = Vec::new();
+    for _ in 0..2 {
+        for (path, body) in [
+            ("/v1/embed", embed_body(&image, FINE)),
+            ("/v1/embeddings", chat_body(&image, FINE)),
+        ] {
+            cases.push(Case {
+                path,
+                body,
+                marker: None,
+            });
+        }
+    }
+    for (k, &marker) in markers.iter().enumerate() {
+        let prompt = format!("Describe {marker} the drawer.");
+        let faulty = |param| Some((marker.to_string(), param));
+        cases.push(Case {
+            path: "/v1/embed",
+            body: embed_body(&image, &prompt),
+            marker: faulty("items[0].prompt"),
+        });
+        cases.push(Case {
+            path: "/v1/embeddings",
+            body: chat_body(&image, &prompt),
+            marker: faulty("items[0].prompt"),
+        });
+        if k == 0 {
+            // With `source: generated` the prompt, not max_new_tokens, is at fault.
+            cases.push(Case {
+                path: "/v1/embed",
+                body: json!({"items": [{"image": image, "prompt": prompt}], "layer": -1,
+                    "source": "generated", "max_new_tokens": 2}),
+                marker: faulty("items[0].prompt"),
+            });
+            cases.push(Case {
+                path: "/v1/embed",
+                body: json!({"items": [{"image": image, "prompt": FINE},
+                    {"image": image, "prompt": prompt}], "layer": -1}),
+                marker: faulty("items[1].prompt"),
+            });
+        }
+    }
+    let start = Arc::new(Barrier::new(cases.len()));
+    let replies: Vec<(u16, Value)> = std::thread::scope(|s| {
+        let handles: Vec<_> = cases
+            .iter()
+            .map(|case| {
+                let (client, start) = (client.clone(), start.clone());
+                let url = server.url(case.path);
+                s.spawn(move || {
+                    start.wait();
+                    post_json(&client, &url, &case.body)
+                })
+            })
+            .collect();
+        handles.into_iter().map(|h| h.join().unwrap()).collect()
+    });
+    for (case, (status, reply)) in cases.iter().zip(&replies) {
+        let what = format!("{} {} {}", model.display(), case.path, case.body["items"]);
+        match &case.marker {
+            None => {
+                assert_eq!(*status, 200, "{what}: {reply}");
+                assert_close(
+                    &vector(&reply["data"][0]["embedding"]),
+                    &alone,
+                    1e-4,
+                    1e-4,
+                    &format!("{what}: batched with faulty prompts"),
+                );
+            }
+            Some((marker, param)) => {
+                assert_eq!(*status, 400, "{what} holding {marker}: {reply}");
+                assert_eq!(reply["error"]["param"], *param, "{what}: {reply}");
+                let message = reply["error"]["message"].as_str().unwrap_or_default();
+                assert!(
+                    message.contains(&format!("`{marker}`")) && message.contains(*param),
+                    "{what}: the message names the string and the item: {message}"
+                );
+            }
+        }
+    }
+}
+
+#[test]
+fn qwen_vl_refuses_its_placeholders_in_prompts_alone() {
+    check_family(
+        qwen_vl_models().join("qwen2_5_vl"),
+        &["<|image_pad|>", "<|vision_start|>", "<|video_pad|>"],
+    );
+}
+
+#[test]
+fn llava_next_and_onevision_refuse_image_in_prompts_alone() {
+    check_family(llava_models().join("llava_next-mistral"), &["<image>"]);
+    check_family(llava_models().join("llava_onevision"), &["<image>"]);
+}
+
+#[test]
+fn pixtral_refuses_its_image_tokens_in_prompts_alone() {
+    check_family(
+        pixtral_models().join("pixtral-hub"),
+        &["[IMG]", "[IMG_BREAK]", "[IMG_END]"],
+    );
+}
+
+#[test]
+fn aya_vision_refuses_image_and_its_tile_tokens_in_prompts_alone() {
+    let markers = [
+        "<image>",
+        "<|IMG_PATCH|>",
+        "<|START_OF_IMG|>",
+        "<|END_OF_IMG|>",
+        "TILE_GLOBAL",
+    ];
+    check_family(aya_vision_models().join("aya_vision-hub"), &markers);
+    check_family(aya_vision_models().join("aya_vision-ds3"), &markers);
+}
+
+#[test]
+fn phi4_multimodal_refuses_its_image_tokens_in_prompts_alone_in_both_layouts() {
+    // The tiny tokenizer's image token is `<|endoftext10|>` (the released
+    // checkpoints name theirs in the same vocabulary slot); the hub layout's
+    // turn writes `<|image_1|>`, which the processor expands.
+    for layout in ["native", "hub"] {
+        check_family(
+            phi4_mm_models().join(layout),
+            &["<|image_1|>", "<|endoftext10|>"],
+        );
+    }
+}
+
+#[test]
+fn molmo_refuses_its_image_tokens_in_prompts_alone() {
+    check_family(
+        molmo_fixtures().join("tiny-d"),
+        &["<im_patch>", "<im_start>", "<im_end>", "<im_col>"],
+    );
+}
