@@ -293,6 +293,11 @@ fn take_eligible<I, O>(
     limits: BatchLimits,
     eligible: impl Fn(&I) -> bool,
 ) -> Vec<Entry<I, O>> {
+    // Asked between every step of a generation: most of the time nothing
+    // is eligible, and then the queue is left as it is.
+    if !entries.iter().any(|e| eligible(&e.input)) {
+        return Vec::new();
+    }
     let now = Instant::now();
     let mut batch = Vec::new();
     let mut cost = 0;

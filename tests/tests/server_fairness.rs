@@ -110,8 +110,8 @@ fn a_prompt_request_is_served_during_a_long_generation() {
     let prompt = json!({"items": item});
     let (status, reply) = post_json(&client(), &url, &prompt);
     assert_eq!(status, 200, "{reply}");
+    let started = Instant::now();
     std::thread::scope(|s| {
-        let started = Instant::now();
         let long = s.spawn(|| {
             let r = post_json(&client(), &url, &generate);
             (r, started.elapsed())
