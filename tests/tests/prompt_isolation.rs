@@ -142,7 +142,8 @@ fn check_family(model: PathBuf, markers: &[&str]) {
                 assert_eq!(reply["error"]["param"], *param, "{what}: {reply}");
                 let message = reply["error"]["message"].as_str().unwrap_or_default();
                 assert!(
-                    message.contains(&format!("`{marker}`")) && message.contains(*param),
+                    message.contains(&format!("`{marker}`"))
+                        && message.starts_with(param.trim_end_matches(".prompt")),
                     "{what}: the message names the string and the item: {message}"
                 );
             }
