@@ -6,6 +6,7 @@
 //! envelope), `queue` (admission, batching, the inference thread), `models`
 //! (one file per family) with `preprocess` (the HF image processors), and
 //! `pooling` (layer selection and reduction, shared by all families),
+//! `memory` (items' working-memory estimates and the batch budget),
 //! `service` (validation, the preprocessing pool, one model behind the queue),
 //! `serve` (connections: read timeouts, draining) and `metrics` (Prometheus
 //! series).
@@ -13,6 +14,7 @@
 pub mod http;
 pub mod hub;
 pub mod images;
+pub mod memory;
 pub mod metrics;
 pub mod models;
 pub mod pooling;

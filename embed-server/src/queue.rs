@@ -1,7 +1,9 @@
 //! The request queue and the single inference thread.
 //!
 //! Items wait in one queue; the inference thread takes as many as fit the
-//! batch budget (items and padded cost), runs them, and answers each item on
+//! batch budget (items and padded cost: a batch costs its number of items
+//! times its costliest item, as rows are padded to the longest), runs them,
+//! and answers each item on
 //! its own channel. While a batch runs, new items accumulate, so the next
 //! batch is ready the moment the model is free — no linger timer. Items
 //! whose caller has gone (dropped receiver) or whose deadline has passed are
@@ -25,6 +27,10 @@ pub enum QueueError {
         "{items} items can never fit: this server admits at most {capacity} at once (--max-queued-items; GET /info lists the limits); send smaller requests"
     )]
     NeverFits { items: usize, capacity: usize },
+    #[error(
+        "an item needs an estimated {cost} bytes of working memory, more than this server's batch budget of {budget} bytes (--max-batch-memory; GET /info lists the limits); send a smaller image or prompt"
+    )]
+    TooCostly { cost: usize, budget: usize },
     #[error("the request's deadline passed while it waited")]
     DeadlineExceeded,
     #[error("the server is shutting down")]
@@ -35,8 +41,17 @@ pub enum QueueError {
 #[derive(Debug, Clone, Copy)]
 pub struct BatchLimits {
     pub max_items: usize,
-    /// Sum over items of their cost (e.g. padded tokens).
+    /// Most padded cost of a batch: its items times its costliest item's
+    /// cost (the service's costs are activation bytes). An item costlier
+    /// than this alone is refused ([`QueueError::TooCostly`]).
     pub max_cost: usize,
+}
+
+impl BatchLimits {
+    /// The padded cost of `items` items whose costliest costs `largest`.
+    pub fn padded(items: usize, largest: usize) -> usize {
+        items.saturating_mul(largest)
+    }
 }
 
 /// One item's answer, with where its time went.
@@ -77,6 +92,7 @@ pub struct Queue<I, O> {
     shared: Arc<Shared<I, O>>,
     permits: Arc<Semaphore>,
     capacity: usize,
+    max_cost: usize,
 }
 
 impl<I, O> Clone for Queue<I, O> {
@@ -85,6 +101,7 @@ impl<I, O> Clone for Queue<I, O> {
             shared: self.shared.clone(),
             permits: self.permits.clone(),
             capacity: self.capacity,
+            max_cost: self.max_cost,
         }
     }
 }
@@ -110,6 +127,7 @@ impl Admission {
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct BatchStats {
     pub items: usize,
+    /// Padded cost ([`BatchLimits::padded`]).
     pub cost: usize,
     pub seconds: f64,
 }
@@ -141,7 +159,8 @@ impl<I: Send + 'static, O: Send + 'static> Queue<I, O> {
             .spawn(move || {
                 while let Some(batch) = next_batch(&worker_shared, limits) {
                     let started = Instant::now();
-                    let cost = batch.iter().map(|e| e.cost).sum();
+                    let largest = batch.iter().map(|e| e.cost).max().unwrap_or(0);
+                    let cost = BatchLimits::padded(batch.len(), largest);
                     let (inputs, replies): (Vec<I>, Vec<_>) = batch
                         .into_iter()
                         .map(|e| (e.input, (e.respond, started - e.enqueued)))
@@ -169,6 +188,7 @@ impl<I: Send + 'static, O: Send + 'static> Queue<I, O> {
                 shared,
                 permits: Arc::new(Semaphore::new(capacity)),
                 capacity,
+                max_cost: limits.max_cost,
             },
             handle,
         ))
@@ -206,7 +226,9 @@ impl<I: Send + 'static, O: Send + 'static> Queue<I, O> {
         self.len() == 0
     }
 
-    /// Enqueues admitted items; each answer arrives on its receiver.
+    /// Enqueues admitted items; each answer arrives on its receiver. An item
+    /// that costs more than a whole batch may is answered
+    /// [`QueueError::TooCostly`] at once.
     pub fn push(
         &self,
         mut admission: Admission,
@@ -223,6 +245,12 @@ impl<I: Send + 'static, O: Send + 'static> Queue<I, O> {
             let (tx, rx) = oneshot::channel();
             let permit = admission.0.split(1);
             match permit {
+                Some(_) if cost > self.max_cost => {
+                    let _ = tx.send(Err(QueueError::TooCostly {
+                        cost,
+                        budget: self.max_cost,
+                    }));
+                }
                 Some(permit) if !state.closed => state.entries.push_back(Entry {
                     input,
                     cost,
@@ -260,7 +288,7 @@ fn next_batch<I, O>(shared: &Shared<I, O>, limits: BatchLimits) -> Option<Vec<En
     loop {
         let now = Instant::now();
         let mut batch = Vec::new();
-        let mut cost = 0;
+        let mut largest = 0;
         while let Some(front) = state.entries.front() {
             if front.respond.is_closed() {
                 state.entries.pop_front();
@@ -272,13 +300,14 @@ fn next_batch<I, O>(shared: &Shared<I, O>, limits: BatchLimits) -> Option<Vec<En
                 }
                 continue;
             }
-            let fits = batch.is_empty()
-                || (batch.len() < limits.max_items && cost + front.cost <= limits.max_cost);
+            let padded = BatchLimits::padded(batch.len() + 1, largest.max(front.cost));
+            let fits =
+                batch.is_empty() || (batch.len() < limits.max_items && padded <= limits.max_cost);
             if !fits {
                 break;
             }
             if let Some(e) = state.entries.pop_front() {
-                cost += e.cost;
+                largest = largest.max(e.cost);
                 batch.push(e);
             }
         }
@@ -451,6 +480,46 @@ mod tests {
         handle.join().unwrap();
         let batches: Vec<_> = stats_rx.try_iter().collect();
         assert_eq!(batches.iter().map(|b| b.0).sum::<usize>(), 3);
-        assert!(batches.iter().all(|b| b.1 <= 10 || b.0 == 1), "{batches:?}");
+        assert!(batches.iter().all(|b| b.1 <= 10), "{batches:?}");
+        // Padded: 6 and 3 together cost 2 x 6 = 12, so no batch pairs them.
+        assert_eq!(batches.len(), 3, "{batches:?}");
+    }
+
+    #[tokio::test]
+    async fn an_item_over_the_budget_is_refused_and_the_rest_run() {
+        let (q, _h) = Queue::start(
+            10,
+            BatchLimits {
+                max_items: 10,
+                max_cost: 10,
+            },
+            |xs: Vec<u32>| xs,
+            |_| {},
+        )
+        .unwrap();
+        let rx = q.push(
+            q.try_admit(3).unwrap(),
+            vec![(1, 5), (2, 11), (3, 5)],
+            Instant::now() + Duration::from_secs(5),
+        );
+        let mut got = Vec::new();
+        for r in rx {
+            got.push(r.await.unwrap().map(|d| d.output));
+        }
+        assert_eq!(
+            got,
+            vec![
+                Ok(1),
+                Err(QueueError::TooCostly {
+                    cost: 11,
+                    budget: 10
+                }),
+                Ok(3)
+            ]
+        );
+        assert!(
+            q.try_admit(10).is_ok(),
+            "the refused item's permit came back"
+        );
     }
 }

@@ -34,6 +34,9 @@ pub struct ServingLimits {
     pub max_queued_items: usize,
     /// Items per forward on the model (`--max-batch-size`).
     pub max_batch_size: usize,
+    /// Estimated working memory one batch may use (`--max-batch-memory`);
+    /// an item that alone needs more can never be served (413).
+    pub max_batch_memory_bytes: usize,
     /// Largest `max_new_tokens` (`--max-new-tokens-limit`).
     pub max_new_tokens: usize,
     /// Time a request may take before 504 (`--request-timeout-secs`).
@@ -52,6 +55,7 @@ impl ServingLimits {
             max_items_per_request: crate::http::MAX_ITEMS_PER_REQUEST.min(limits.max_queued_items),
             max_queued_items: limits.max_queued_items,
             max_batch_size: limits.batch.max_items,
+            max_batch_memory_bytes: limits.batch.max_cost,
             max_new_tokens: limits.max_new_tokens,
             request_timeout_secs: limits.request_timeout.as_secs_f64(),
             max_body_bytes: crate::http::MAX_BODY_BYTES,

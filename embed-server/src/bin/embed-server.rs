@@ -58,6 +58,18 @@ struct Args {
     /// Items queued or running at once; beyond it requests get 429.
     #[arg(long, env = "EMBED_SERVER_MAX_QUEUED_ITEMS", default_value_t = 512)]
     max_queued_items: usize,
+    /// Working memory one batch may use beyond the weights (bytes, or with
+    /// a K/M/G/T suffix): a batch takes items while their estimated
+    /// activations (items x the largest item's) fit, and an item that alone
+    /// needs more gets 413. Default: half the memory available (MemAvailable
+    /// or the cgroup's limit, the smaller) once the model is loaded.
+    #[arg(long, env = "EMBED_SERVER_MAX_BATCH_MEMORY", value_parser = embed_server::memory::parse_bytes)]
+    max_batch_memory: Option<usize>,
+    /// Side in pixels of the square grey image the start-up warm-up runs:
+    /// the size clients send (128-px frames), not the processor's largest,
+    /// which for Qwen-VL's released max_pixels would be a 3584-px image.
+    #[arg(long, env = "EMBED_SERVER_WARMUP_IMAGE_SIZE", default_value_t = 128)]
+    warmup_image_size: u32,
     /// Seconds a request may take before it gets 504.
     #[arg(long, env = "EMBED_SERVER_REQUEST_TIMEOUT_SECS", default_value_t = 60)]
     request_timeout_secs: u64,
@@ -113,18 +125,27 @@ fn start_service(
     let model = embed_server::models::load(&source.dir, adapter.as_ref(), &device, dtype)
         .with_context(|| format!("loading the model in {}", source.dir.display()))?;
     let info = model.info().clone();
+    let max_batch_memory = args
+        .max_batch_memory
+        .unwrap_or_else(embed_server::memory::default_budget);
     let started = std::time::Instant::now();
-    model.warm_up(args.max_batch_size.max(1)).with_context(|| {
-        format!(
-            "warm-up forward at the largest batch (--dtype {}; try --dtype f32 if it gives NaN)",
-            args.dtype
+    model
+        .warm_up(
+            args.max_batch_size.max(1),
+            args.warmup_image_size,
+            max_batch_memory,
         )
-    })?;
-    tracing::info!(model_type = %info.model_type, hidden_size = info.hidden_size, layers = info.num_hidden_states, warmup_s = started.elapsed().as_secs_f64(), "model loaded");
+        .with_context(|| {
+            format!(
+                "warm-up forward at the largest batch of {}-px images (--warmup-image-size; --dtype {}; try --dtype f32 if it gives NaN)",
+                args.warmup_image_size, args.dtype
+            )
+        })?;
+    tracing::info!(model_type = %info.model_type, hidden_size = info.hidden_size, layers = info.num_hidden_states, max_batch_memory, warmup_s = started.elapsed().as_secs_f64(), "model loaded");
     let limits = ServiceLimits {
         batch: BatchLimits {
             max_items: args.max_batch_size.max(1),
-            max_cost: usize::MAX,
+            max_cost: max_batch_memory,
         },
         max_queued_items: args.max_queued_items.max(1),
         request_timeout: Duration::from_secs(args.request_timeout_secs.max(1)),

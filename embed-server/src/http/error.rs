@@ -190,6 +190,9 @@ impl From<ServiceError> for ApiError {
             ServiceError::Queue(QueueError::NeverFits { .. }) => {
                 Self::new(ErrorKind::PayloadTooLarge, e.to_string()).with_param("items")
             }
+            ServiceError::Queue(QueueError::TooCostly { .. }) => {
+                Self::new(ErrorKind::PayloadTooLarge, e.to_string())
+            }
             ServiceError::Queue(QueueError::DeadlineExceeded) | ServiceError::Timeout => {
                 Self::new(ErrorKind::Timeout, e.to_string())
             }

@@ -17,9 +17,12 @@
 //! sequence offset and return only the last state, so the blocks are written
 //! here; its `repeat_kv` expands the grouped heads.
 
+use std::ops::Range;
+
 use candle_core::{D, DType, Device, Module, Tensor};
 use candle_nn::{Linear, VarBuilder};
 
+use super::attention::{Mask, TileMask, attend};
 use super::{Activation, Taps};
 
 /// How a decoder's blocks are arranged.
@@ -305,25 +308,6 @@ pub(crate) fn scaled_inverse_frequencies(theta: f64, dim: usize, scaling: RopeSc
     }
 }
 
-/// Eager attention: `q` `[B, H, T, hd]`, `k`/`v` `[B, H, K, hd]`, an
-/// additive `mask` broadcastable to `[B, H, T, K]`; scores and softmax in
-/// `f32`. Returns `[B, H, T, hd]`.
-pub(crate) fn attend(
-    q: &Tensor,
-    k: &Tensor,
-    v: &Tensor,
-    scale: f64,
-    mask: Option<&Tensor>,
-) -> candle_core::Result<Tensor> {
-    let dtype = q.dtype();
-    let mut scores = (q.matmul(&k.t()?)? * scale)?.to_dtype(DType::F32)?;
-    if let Some(mask) = mask {
-        scores = scores.broadcast_add(mask)?;
-    }
-    let probs = candle_nn::ops::softmax_last_dim(&scores)?.to_dtype(dtype)?;
-    probs.matmul(&v.contiguous()?)
-}
-
 /// Where each query and key of a batch sits in its own row's sequence, from
 /// which the causal (and sliding-window) masks follow. Rows are right-padded,
 /// and a decoding step appends keys after every row's padding, so a cache
@@ -371,26 +355,76 @@ impl SeqIndex {
         }
     }
 
-    /// The additive mask `[B, 1, T, K]` of causal attention, within
-    /// `window` positions when given.
-    fn mask(&self, window: Option<usize>, device: &Device) -> candle_core::Result<Tensor> {
+    /// Queries and keys per row.
+    fn dims(&self) -> (usize, usize, usize) {
         let b = self.batch.max(1);
-        let t = self.queries.len() / b;
-        let k = self.keys.len() / b;
-        let mut m = Vec::with_capacity(b * t * k);
+        (b, self.queries.len() / b, self.keys.len() / b)
+    }
+
+    /// The additive mask `[B, 1, T, K]` of causal attention, within
+    /// `window` positions when given, whole (for tests; the layers build it
+    /// per tile through [`CausalMask`]).
+    #[cfg(test)]
+    fn mask(&self, window: Option<usize>, device: &Device) -> candle_core::Result<Tensor> {
+        let (_, t, k) = self.dims();
+        CausalMask::new(self, window, device).tile(0..t, 0..k)
+    }
+}
+
+/// The causal (sliding-window) mask of a [`SeqIndex`], built per tile of
+/// queries and keys so that long sequences never hold a `T × K` mask; the
+/// whole mask, when asked for (short sequences: one attention pass), is
+/// built once and shared by the layers of that window.
+pub(crate) struct CausalMask<'a> {
+    index: &'a SeqIndex,
+    window: Option<usize>,
+    /// `[B * T]`: whether the window applies to the query. A padding query
+    /// past the window of every real key would see none and turn NaN, and
+    /// so would every later layer's keys; it sees the row causally instead
+    /// (its output is never read).
+    windowed: Vec<bool>,
+    device: Device,
+    whole: std::sync::OnceLock<Tensor>,
+}
+
+impl<'a> CausalMask<'a> {
+    pub fn new(index: &'a SeqIndex, window: Option<usize>, device: &Device) -> Self {
+        let (b, t, k) = index.dims();
+        let mut windowed = Vec::with_capacity(b * t);
         for row in 0..b {
-            let keys = &self.keys[row * k..(row + 1) * k];
-            for &q in &self.queries[row * t..(row + 1) * t] {
-                let sees = |window: Option<usize>, key: &Option<usize>| {
-                    key.is_some_and(|j| j <= q && window.is_none_or(|w| q - j < w))
-                };
-                // A padding query past the window of every real key would
-                // see none and turn NaN, and so would every later layer's
-                // keys; it sees the row causally instead (its output is
-                // never read).
-                let window = window.filter(|_| keys.iter().any(|key| sees(window, key)));
-                m.extend(keys.iter().map(|key| {
-                    if sees(window, key) {
+            let mut real: Vec<usize> = index.keys[row * k..(row + 1) * k]
+                .iter()
+                .flatten()
+                .copied()
+                .collect();
+            real.sort_unstable();
+            for &q in &index.queries[row * t..(row + 1) * t] {
+                // The nearest real key at or before `q` decides.
+                let before = real.partition_point(|&j| j <= q);
+                let sees = before > 0 && window.is_some_and(|w| q - real[before - 1] < w);
+                windowed.push(sees);
+            }
+        }
+        Self {
+            index,
+            window,
+            windowed,
+            device: device.clone(),
+            whole: std::sync::OnceLock::new(),
+        }
+    }
+
+    fn build(&self, queries: Range<usize>, keys: Range<usize>) -> candle_core::Result<Tensor> {
+        let (b, t, k) = self.index.dims();
+        let (rows, cols) = (queries.len(), keys.len());
+        let mut m = Vec::with_capacity(b * rows * cols);
+        for row in 0..b {
+            let row_keys = &self.index.keys[row * k..(row + 1) * k][keys.clone()];
+            for qi in queries.clone() {
+                let q = self.index.queries[row * t + qi];
+                let window = self.window.filter(|_| self.windowed[row * t + qi]);
+                m.extend(row_keys.iter().map(|key| {
+                    if key.is_some_and(|j| j <= q && window.is_none_or(|w| q - j < w)) {
                         0f32
                     } else {
                         f32::NEG_INFINITY
@@ -398,7 +432,21 @@ impl SeqIndex {
                 }));
             }
         }
-        Tensor::from_vec(m, (b, 1, t, k), device)
+        Tensor::from_vec(m, (b, 1, rows, cols), &self.device)
+    }
+}
+
+impl TileMask for CausalMask<'_> {
+    fn tile(&self, queries: Range<usize>, keys: Range<usize>) -> candle_core::Result<Tensor> {
+        let (_, t, k) = self.index.dims();
+        if queries == (0..t) && keys == (0..k) {
+            if let Some(m) = self.whole.get() {
+                return Ok(m.clone());
+            }
+            let m = self.build(queries, keys)?;
+            return Ok(self.whole.get_or_init(|| m).clone());
+        }
+        self.build(queries, keys)
     }
 }
 
@@ -574,7 +622,7 @@ impl Attention {
         &self,
         x: &Tensor,
         rope: &RopeAngles,
-        mask: &Tensor,
+        mask: &CausalMask,
         past: Option<&(Tensor, Tensor)>,
     ) -> candle_core::Result<(Tensor, (Tensor, Tensor))> {
         let (b, t, _) = x.dims3()?;
@@ -599,7 +647,7 @@ impl Attention {
         let k = candle_transformers::utils::repeat_kv(k, rep)?;
         let v = candle_transformers::utils::repeat_kv(v, rep)?;
         let scale = (self.head_dim as f64).powf(-0.5);
-        let att = attend(&q, &k, &v, scale, Some(mask))?
+        let att = attend(&q, &k, &v, Some(scale), &Mask::Tiles(mask))?
             .transpose(1, 2)?
             .reshape((b, t, self.heads * self.head_dim))?;
         Ok((self.o_proj.forward(&att)?, present))
@@ -654,7 +702,7 @@ impl Layer {
         &self,
         x: &Tensor,
         rope: &RopeAngles,
-        mask: &Tensor,
+        mask: &CausalMask,
         past: Option<&(Tensor, Tensor)>,
     ) -> candle_core::Result<(Tensor, (Tensor, Tensor))> {
         let normed = self.input_layernorm.forward(x)?;
@@ -747,23 +795,23 @@ impl Decoder {
         taps: &Taps,
     ) -> candle_core::Result<(Vec<Tensor>, Option<Tensor>)> {
         let device = x.device().clone();
-        let mut masks: Vec<(Option<usize>, Tensor)> = Vec::new();
+        // One mask per distinct window, shared by its layers.
+        let mut windows: Vec<Option<usize>> = self.layers.iter().map(|l| l.window).collect();
+        windows.sort_unstable();
+        windows.dedup();
+        let masks: Vec<(Option<usize>, CausalMask)> = windows
+            .into_iter()
+            .map(|w| (w, CausalMask::new(index, w, &device)))
+            .collect();
         run_layers(
             &self.layers,
             x,
             cache,
             taps,
             |x| self.norm.forward(x),
-            |_, layer, x, past| {
-                let mask = match masks.iter().find(|(w, _)| *w == layer.window) {
-                    Some((_, m)) => m.clone(),
-                    None => {
-                        let m = index.mask(layer.window, &device)?;
-                        masks.push((layer.window, m.clone()));
-                        m
-                    }
-                };
-                layer.forward(x, rope, &mask, past)
+            |_, layer, x, past| match masks.iter().find(|(w, _)| *w == layer.window) {
+                Some((_, mask)) => layer.forward(x, rope, mask, past),
+                None => candle_core::bail!("no mask for window {:?}", layer.window),
             },
         )
     }

@@ -6,6 +6,7 @@ use candle_core::{DType, Module, Tensor};
 use candle_nn::{LayerNorm, VarBuilder};
 use serde::Deserialize;
 
+use super::attention::{Mask, attend};
 pub(crate) use super::cpu_ops::Linear;
 use super::{Taps, cpu_ops, run_tapped};
 
@@ -46,7 +47,8 @@ impl Activation {
 }
 
 /// Multi-head self-attention as transformers' eager implementation computes
-/// it: `softmax(q kᵀ · scale + mask) v`, the softmax in `f32`. The three
+/// it: `softmax(q kᵀ · scale + mask) v`, the softmax in `f32`, in tiles
+/// within the score budget ([`attend`]). The three
 /// projections run as one matmul (their weights stacked at load), and the
 /// scale (`head_dim^-0.5` unless [`Attention::unscaled`]) is applied to `q`,
 /// which is smaller than the scores.
@@ -117,14 +119,13 @@ impl Attention {
             None => qkv.get(0)?,
         };
         let (k, v) = (qkv.get(1)?, qkv.get(2)?);
-        let scores = q.matmul(&k.t()?)?;
-        let dtype = scores.dtype();
-        let mut scores = scores.to_dtype(DType::F32)?;
-        if let Some(mask) = mask {
-            scores = scores.broadcast_add(mask)?;
-        }
-        let probs = candle_nn::ops::softmax_last_dim(&scores)?.to_dtype(dtype)?;
-        let ctx = probs.matmul(&v)?.transpose(1, 2)?.reshape((b, t, h * hd))?;
+        let mask = match mask {
+            Some(m) => Mask::Additive(m),
+            None => Mask::None,
+        };
+        let ctx = attend(&q, &k, &v, None, &mask)?
+            .transpose(1, 2)?
+            .reshape((b, t, h * hd))?;
         self.out.forward(&ctx)
     }
 }

@@ -11,6 +11,7 @@
 //! [`load`] reads `config.json` in a model folder and picks the family by its
 //! `model_type`.
 
+pub mod attention;
 pub mod causal_lm;
 pub mod chat;
 mod chat_vlm;
@@ -383,6 +384,27 @@ pub trait EmbedModel: Send + Sync + 'static {
         image: Option<&DynamicImage>,
         prompt: Option<&str>,
     ) -> Result<Prepared<Self::Input>>;
+
+    /// Estimated peak working memory of `item`'s forward beyond the
+    /// weights, in bytes, keeping `kept` hidden states and answering with up
+    /// to `new_tokens` tokens: the batcher's cost against
+    /// `--max-batch-memory` ([`crate::memory::item_bytes`] over the item's
+    /// positions at the model's width, heads of 64 dimensions).
+    fn working_bytes(&self, item: &Prepared<Self::Input>, kept: usize, new_tokens: usize) -> usize {
+        let info = self.info();
+        let cached = if new_tokens > 0 {
+            info.num_hidden_states.saturating_sub(1)
+        } else {
+            0
+        };
+        crate::memory::item_bytes(
+            item.tokens.saturating_add(new_tokens),
+            info.hidden_size,
+            kept,
+            cached,
+            info.hidden_size / 64,
+        )
+    }
 
     /// The tapped hidden states of a batch of prepared items of one tower.
     fn forward(

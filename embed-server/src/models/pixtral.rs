@@ -18,7 +18,8 @@ use candle_core::{Device, Module, Tensor};
 use candle_nn::{Linear, VarBuilder};
 use serde::Deserialize;
 
-use super::decoder::{RmsNorm, RopeAngles, attend, inverse_frequencies};
+use super::attention::{Mask, attend};
+use super::decoder::{RmsNorm, RopeAngles, inverse_frequencies};
 use super::layers::PatchEmbed;
 use super::{Activation, Taps, run_tapped};
 
@@ -153,7 +154,7 @@ impl Block {
         let q = rope.apply(&split(self.q_proj.forward(&y)?)?)?;
         let k = rope.apply(&split(self.k_proj.forward(&y)?)?)?;
         let v = split(self.v_proj.forward(&y)?)?;
-        let att = attend(&q, &k, &v, (hd as f64).powf(-0.5), None)?
+        let att = attend(&q, &k, &v, Some((hd as f64).powf(-0.5)), &Mask::None)?
             .transpose(1, 2)?
             .reshape((b, n, d))?;
         let h = (x + self.o_proj.forward(&att)?)?;

@@ -27,13 +27,19 @@ use crate::queue::{Done, Queue, QueueError, Reply};
 pub trait Servable: Send {
     fn info(&self) -> &ModelInfo;
 
-    /// Runs `batch` copies of a synthetic item (a grey image of the model's
-    /// input size, with [`WARMUP_PROMPT`] for promptable models;
-    /// [`TEXT_WARMUP_PROMPT`] alone for text-only ones) through the
-    /// same `prepare` + `forward` that requests take, so the first request
-    /// does not pay for allocator and kernel set-up, and fails when the
-    /// output is not finite (f16 overflow).
-    fn warm_up(&self, batch: usize) -> Result<(), ModelError>;
+    /// Runs `batch` copies of a synthetic item (a grey `image_side`-pixel
+    /// square, the size users send rather than the processor's largest, with
+    /// [`WARMUP_PROMPT`] for promptable models; [`TEXT_WARMUP_PROMPT`] alone
+    /// for text-only ones) through the same `prepare` + `forward` that
+    /// requests take, so the first request does not pay for allocator and
+    /// kernel set-up, and fails when the output is not finite (f16
+    /// overflow). The batch is cut to what `max_batch_memory` admits.
+    fn warm_up(
+        &self,
+        batch: usize,
+        image_side: u32,
+        max_batch_memory: usize,
+    ) -> Result<(), ModelError>;
 
     /// Starts the inference thread.
     fn into_engine(
@@ -82,11 +88,17 @@ impl<M: EmbedModel> Servable for M {
         EmbedModel::info(self)
     }
 
-    fn warm_up(&self, batch: usize) -> Result<(), ModelError> {
+    fn warm_up(
+        &self,
+        batch: usize,
+        image_side: u32,
+        max_batch_memory: usize,
+    ) -> Result<(), ModelError> {
         let info = EmbedModel::info(self);
+        let side = image_side.max(1);
         let image = DynamicImage::ImageRgb8(image::RgbImage::from_pixel(
-            info.image_size.width as u32,
-            info.image_size.height as u32,
+            side,
+            side,
             image::Rgb([128, 128, 128]),
         ));
         let item = if info.text_only {
@@ -95,7 +107,9 @@ impl<M: EmbedModel> Servable for M {
             self.prepare(Some(&image), info.promptable.then_some(WARMUP_PROMPT))?
         };
         let last = Taps::new([info.num_hidden_states.saturating_sub(1)]);
-        let hidden = self.forward(item.tower, &vec![&item.input; batch.max(1)], &last)?;
+        let cost = self.working_bytes(&item, 1, 0).max(1);
+        let batch = batch.min(max_batch_memory / cost).max(1);
+        let hidden = self.forward(item.tower, &vec![&item.input; batch], &last)?;
         let finite = match hidden.layers.last() {
             Some(last) => last
                 .to_dtype(DType::F32)
@@ -214,6 +228,7 @@ impl<M: EmbedModel> Typed<M> {
                 Ok::<_, ServiceError>((prepared, permit))
             }));
         }
+        let model_ref = self.model.as_ref();
         let collect = async {
             let mut queued = Vec::with_capacity(jobs.len());
             for (job, plan) in jobs.into_iter().zip(plans) {
@@ -223,7 +238,8 @@ impl<M: EmbedModel> Typed<M> {
                 if let Some(permit) = permit {
                     admission.merge(permit);
                 }
-                let cost = prepared.tokens.max(1);
+                let kept = plan.prompt_taps.indices().len() + plan.answer_taps.indices().len();
+                let cost = model_ref.working_bytes(&prepared, kept, plan.max_new_tokens);
                 queued.push((
                     Job {
                         prepared,

@@ -237,7 +237,7 @@ impl Default for ServiceLimits {
         Self {
             batch: BatchLimits {
                 max_items: 32,
-                max_cost: 32 * 1024,
+                max_cost: 4 << 30,
             },
             max_queued_items: 512,
             preprocess_workers: std::thread::available_parallelism().map_or(2, |n| n.get()),

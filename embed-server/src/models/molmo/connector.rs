@@ -2,10 +2,11 @@
 //! concatenated, padding embeddings, 2x2 attention pooling with the window
 //! mean as the query (`attention-meanq`), and the SwiGLU projector.
 
-use candle_core::{D, DType, Module, Tensor};
+use candle_core::{DType, Module, Tensor};
 use candle_nn::{Linear, VarBuilder};
 
 use super::MolmoConfig;
+use crate::models::attention::{Mask, attend};
 
 pub(crate) struct Connector {
     /// `pad_embed` `[2, D_vit·layers]`: row 0 for all-padding patches, row 1
@@ -121,13 +122,10 @@ impl Connector {
         let v = repeat(split(self.wv.forward(kv)?, self.kv_heads, k_len)?)?;
         let dtype = q.dtype();
         let scale = (self.head_dim as f64).powf(-0.5);
-        let scores = (q
-            .to_dtype(DType::F32)?
-            .matmul(&k.to_dtype(DType::F32)?.t()?)?
-            * scale)?;
-        let probs = candle_nn::ops::softmax(&scores, D::Minus1)?.to_dtype(dtype)?;
-        let out = probs
-            .matmul(&v)?
+        // Scores from `f32` queries and keys, as Molmo's pooling computes them.
+        let f32 = |x: &Tensor| x.to_dtype(DType::F32);
+        let out = attend(&f32(&q)?, &f32(&k)?, &f32(&v)?, Some(scale), &Mask::None)?
+            .to_dtype(dtype)?
             .transpose(1, 2)?
             .reshape((w, 1, self.heads * self.head_dim))?;
         self.wo.forward(&out)

@@ -14,6 +14,7 @@ use candle_nn::{Linear, VarBuilder};
 
 use super::{LlmConfig, RopeImpl};
 use crate::models::Taps;
+use crate::models::attention::{Mask, attend};
 pub(crate) use crate::models::decoder::KvCache;
 use crate::models::decoder::{RmsNorm, run_layers};
 
@@ -160,14 +161,14 @@ impl Block {
         let rep = self.heads / self.kv_heads;
         let k = candle_transformers::utils::repeat_kv(k, rep)?;
         let v = candle_transformers::utils::repeat_kv(v, rep)?;
-        let dtype = q.dtype();
         let scale = (self.head_dim as f64).powf(-0.5);
-        let mut scores = (q.matmul(&k.t()?)? * scale)?.to_dtype(DType::F32)?;
-        if let Some(mask) = mask {
-            scores = scores.broadcast_add(mask)?;
-        }
-        let probs = candle_nn::ops::softmax_last_dim(&scores)?.to_dtype(dtype)?;
-        let att = probs.matmul(&v)?.transpose(1, 2)?.reshape((b, t, d))?;
+        let mask = match mask {
+            Some(m) => Mask::Additive(m),
+            None => Mask::None,
+        };
+        let att = attend(&q, &k, &v, Some(scale), &mask)?
+            .transpose(1, 2)?
+            .reshape((b, t, d))?;
         let mut att = self.attn_out.forward(&att)?;
         if self.norm_after {
             att = self.attn_norm.forward(&att)?;

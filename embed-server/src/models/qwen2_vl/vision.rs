@@ -15,7 +15,8 @@ use candle_nn::{LayerNorm, Linear, VarBuilder};
 
 use super::config::{Generation, VisionConfig};
 use crate::models::Activation;
-use crate::models::decoder::{RmsNorm, RopeAngles, attend, inverse_frequencies};
+use crate::models::attention::{Mask, attend};
+use crate::models::decoder::{RmsNorm, RopeAngles, inverse_frequencies};
 
 enum Norm {
     Layer(LayerNorm),
@@ -104,14 +105,7 @@ impl Block {
         let k = rope.apply(&qkv.get(1)?.unsqueeze(0)?)?;
         let v = qkv.get(2)?.unsqueeze(0)?;
         let scale = (hd as f64).powf(-0.5);
-        let parts = segments
-            .iter()
-            .map(|&(start, end)| {
-                let part = |t: &Tensor| t.narrow(2, start, end - start);
-                attend(&part(&q)?, &part(&k)?, &part(&v)?, scale, None)
-            })
-            .collect::<candle_core::Result<Vec<_>>>()?;
-        let att = Tensor::cat(&parts, 2)?
+        let att = attend(&q, &k, &v, Some(scale), &Mask::Segments(segments))?
             .squeeze(0)?
             .transpose(0, 1)?
             .reshape((n, d))?;
