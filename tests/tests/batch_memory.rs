@@ -160,9 +160,10 @@ fn qwen_vl_starts_at_its_released_processor_settings() {
 #[test]
 fn a_burst_of_the_largest_phi4_images_stays_inside_the_budget() {
     let dir = phi4_released();
-    // One 6000×6000 item's estimate is ~130 MiB: the budget admits one
-    // item per batch, so the four run in turn.
-    let budget: u64 = 200 << 20;
+    // One 6000×6000 item's estimate is ~280 MiB (9,700 positions at width
+    // 64, plus the 192 MiB attention workspace): the budget admits one item
+    // per batch (two cost 2 × 280), so the four run in turn.
+    let budget: u64 = 400 << 20;
     let server = Server::start(&[
         "--model",
         dir.to_str().unwrap(),
