@@ -286,7 +286,7 @@ mod tests {
         let keys = k.dim(2).unwrap();
         let whole = attend_within(q, k, v, Some(0.3), mask, usize::MAX).unwrap();
         let row = b * h * keys * 4;
-        for budget in [row * t.min(MIN_QUERY_BLOCK).max(1), b * h * 4 * 64 * 5, 1] {
+        for budget in [row * t.clamp(1, MIN_QUERY_BLOCK), b * h * 4 * 64 * 5, 1] {
             let got = attend_within(q, k, v, Some(0.3), mask, budget).unwrap();
             let d = max_diff(&whole, &got);
             // f32 throughout: the online softmax only reorders the sums.
