@@ -53,9 +53,12 @@ fn proc_status_bytes(pid: u32, field: &str) -> u64 {
         .unwrap_or_else(|| panic!("no {field} in /proc/{pid}/status"))
 }
 
-/// A copy of model folder `from` in a fresh temporary folder, with `edit`
-/// applied to the JSON file `name` in it.
-fn edited_copy(from: &Path, tag: &str, edits: &[(&str, &dyn Fn(&mut Value))]) -> PathBuf {
+/// An edit of one JSON file of a model folder: its name and the change.
+type JsonEdit<'a> = (&'a str, &'a dyn Fn(&mut Value));
+
+/// A copy of model folder `from` in a fresh temporary folder, with each
+/// edit applied to its JSON file in it.
+fn edited_copy(from: &Path, tag: &str, edits: &[JsonEdit]) -> PathBuf {
     let dir = std::env::temp_dir().join(format!(
         "promptlam-batch-memory-{tag}-{}",
         std::process::id()

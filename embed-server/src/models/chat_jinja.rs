@@ -81,12 +81,12 @@ pub fn rewrite_generation_blocks(text: &str) -> Cow<'_, str> {
             let end = body.find("#}").map_or(body.len(), |e| e + 2);
             out.push_str(&from[..2 + end]);
             rest = &body[end..];
-        } else if from.starts_with("{{") {
-            let end = tag_end(&from[2..], "}}").map_or(from.len(), |e| 2 + e);
+        } else if let Some(body) = from.strip_prefix("{{") {
+            let end = tag_end(body, "}}").map_or(from.len(), |e| 2 + e);
             out.push_str(&from[..end]);
             rest = &from[end..];
-        } else if from.starts_with("{%") {
-            let end = tag_end(&from[2..], "%}").map_or(from.len(), |e| 2 + e);
+        } else if let Some(body) = from.strip_prefix("{%") {
+            let end = tag_end(body, "%}").map_or(from.len(), |e| 2 + e);
             let tag = &from[..end];
             match statement_name(tag) {
                 Some((word, at)) if word == "generation" || word == "endgeneration" => {

@@ -360,7 +360,7 @@ mod tests {
         let recorded = tmp.0.join("recorded");
         let summary = r#"{"method":{"kind":"otter","backbone":"resnet","features":"k"},"steps":2,"final_fdm_loss":1.0,"final_probe_mse":0.5}"#;
         fake_run(&recorded, "target = \"embedding:k\"", 1, summary, &metrics);
-        let runs = collect_runs(&[tmp.0.clone()]).unwrap().runs;
+        let runs = collect_runs(std::slice::from_ref(&tmp.0)).unwrap().runs;
         let names: Vec<&str> = runs.iter().map(|r| r.method.as_str()).collect();
         assert_eq!(names, ["LAPO-Twin", "OTTER"]);
     }

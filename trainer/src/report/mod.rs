@@ -27,9 +27,7 @@ pub use crate::run_folder::Curves;
 use crate::run_folder::FolderError;
 pub use aggregate::{Row, Table};
 use aggregate::{Score, group, probe_curves};
-pub use collect::{
-    Collected, EvalResult, LamResult, RunResult, Unfinished, collect_runs,
-};
+pub use collect::{Collected, EvalResult, LamResult, RunResult, Unfinished, collect_runs};
 use markdown::markdown;
 pub(crate) use markdown::{cell, num};
 use stats::Bootstrap;

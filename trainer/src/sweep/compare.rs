@@ -581,6 +581,7 @@ mod tests {
         for (run, probe) in plan.runs.iter().zip(probes) {
             let Some(probe) = probe else { continue };
             let summary = LamSummary {
+                method: None,
                 task: Some(run.task.clone()),
                 distractors_enabled: Some(true),
                 steps: 4,
