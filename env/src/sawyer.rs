@@ -1,7 +1,7 @@
 //! The Sawyer arm under mocap control: what every MT10 task shares.
 //!
-//! Semantics follow metaworld 3.1.1's `SawyerXYZEnv` (the reference; see
-//! `../shared/DESIGN.md` §3): the 4-d action moves the mocap by 1/100 per unit
+//! Semantics follow metaworld 3.1.1's `SawyerXYZEnv` (the reference; the
+//! project's design brief, §3, lists what was checked): the 4-d action moves the mocap by 1/100 per unit
 //! and drives the gripper with `ctrl = [a, -a]`; each step runs 5 physics
 //! steps; the 39-d observation is hand xyz, normalised gripper opening, 14
 //! padded object pos/quat values, the previous step's 18, and the goal.

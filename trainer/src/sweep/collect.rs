@@ -68,11 +68,12 @@ pub fn collect(out: &Path) -> Result<Collected, SweepError> {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use crate::stages::lam::LamSummary;
 
-    fn finish(out: &Path, run: &plan::PlannedRun, probe: f64) {
+    /// Writes the summary `train-lam` leaves for `run` in sweep `out`.
+    pub(crate) fn finish(out: &Path, run: &plan::PlannedRun, probe: f64) {
         let summary = LamSummary {
             method: None,
             task: Some(run.task.clone()),

@@ -543,8 +543,6 @@ fn draw(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::run_folder;
-    use crate::stages::lam::LamSummary;
     use crate::sweep::model::ModelRecord;
     use crate::sweep::plan::{self, SweepPlan};
 
@@ -580,21 +578,7 @@ mod tests {
         plan::write(dir, &plan).unwrap();
         for (run, probe) in plan.runs.iter().zip(probes) {
             let Some(probe) = probe else { continue };
-            let summary = LamSummary {
-                method: None,
-                task: Some(run.task.clone()),
-                distractors_enabled: Some(true),
-                steps: 4,
-                final_fdm_loss: 1.0,
-                final_probe_mse: probe,
-            };
-            let run_dir = dir.join(&run.run_dir);
-            std::fs::create_dir_all(&run_dir).unwrap();
-            std::fs::write(
-                run_dir.join(run_folder::LAM_SUMMARY),
-                serde_json::to_string(&summary).unwrap(),
-            )
-            .unwrap();
+            super::super::collect::tests::finish(dir, run, probe);
         }
         plan
     }
