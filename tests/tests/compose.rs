@@ -72,6 +72,8 @@ impl Stack {
             .arg(workspace_root().join("docker/compose.yaml"))
             .args(["--profile", "replicas"])
             .args(args)
+            // Unset unless `env` names it: compose passes it through.
+            .env_remove("EMBED_SERVER_API_KEY")
             .envs(self.env.iter().map(|(k, v)| (k.as_str(), v.as_str())));
         cmd
     }
@@ -207,17 +209,18 @@ fn compose_stack_serves_drains_restarts_and_survives_a_killed_replica() {
         .unwrap()
         .port();
     let env = |key: Option<&str>| -> Vec<(String, String)> {
+        let key = key.map(|k| ("EMBED_SERVER_API_KEY", k));
         [
             ("EMBED_SERVER_MODEL", REPO_ID),
             ("HF_HUB_OFFLINE", "1"),
             ("EMBED_SERVER_PORT", &port.to_string()),
-            ("EMBED_SERVER_API_KEY", key.unwrap_or("")),
             // One item per forward, so a burst of requests takes a while.
             ("EMBED_SERVER_MAX_BATCH_SIZE", "1"),
             ("PROMPTLAM_HEALTH_INTERVAL", "1s"),
             ("PROMPTLAM_WORK", dir.to_str().unwrap()),
         ]
         .into_iter()
+        .chain(key)
         .map(|(k, v)| (k.to_string(), v.to_string()))
         .collect()
     };
