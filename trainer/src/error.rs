@@ -38,8 +38,23 @@ pub enum TrainerError {
     },
 
     #[error(transparent)]
-    Net(#[from] crate::nets::NetError),
+    Net(#[from] NetError),
 
     #[error(transparent)]
     Torch(#[from] tch::TchError),
+}
+
+/// What went wrong building or running a net.
+#[derive(Debug, thiserror::Error)]
+pub enum NetError {
+    #[error("invalid {net} configuration: {reason}")]
+    Config { net: &'static str, reason: String },
+
+    #[error("{net}: `{input}` must be {expected}, got {got}")]
+    Input {
+        net: &'static str,
+        input: &'static str,
+        expected: String,
+        got: String,
+    },
 }

@@ -16,7 +16,8 @@ use crate::data::Trajectories;
 use crate::encode::{self, Client, ClientError, EncodeError, EncodeOptions, RetryPolicy};
 use crate::report::ReportError;
 use crate::run_folder;
-use crate::stages::{RunDir, StageProgress, bc, decoder, eval, lam};
+use crate::run_folder::LamSummary;
+use crate::stages::{self, RunDir, StageProgress, bc, decoder, eval};
 
 #[derive(Debug, thiserror::Error)]
 pub enum PipelineError {
@@ -114,9 +115,9 @@ impl Stages {
         }
     }
 
-    pub fn lam(&self) -> Result<lam::LamSummary, PipelineError> {
+    pub fn lam(&self) -> Result<LamSummary, PipelineError> {
         let data = self.load(Split::Unlabeled, self.options.limit_trajectories)?;
-        lam::train(
+        stages::train_lam(
             &self.config,
             data,
             &self.run,

@@ -12,8 +12,7 @@ use std::path::{Path, PathBuf};
 use serde::Deserialize;
 
 use crate::TrainerError;
-use crate::config::Config;
-use crate::stages::lam::LamSummary;
+use crate::config::{Config, Method};
 
 /// The resolved config a stage saved; its presence makes a run folder.
 pub const CONFIG: &str = "config.toml";
@@ -162,6 +161,25 @@ pub struct EvalEntry {
     pub num_labeled_trajectories: usize,
     /// In [0, 1].
     pub success_rate: f64,
+}
+
+/// What `train-lam` reports.
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
+pub struct LamSummary {
+    /// What was trained (absent in summaries written before it was
+    /// recorded; a report then reads it from the run's config).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub method: Option<Method>,
+    /// The dataset's task and whether its frames had distractors.
+    pub task: Option<String>,
+    pub distractors_enabled: Option<bool>,
+    pub steps: usize,
+    /// NaN (`null`) when training diverged.
+    #[serde(with = "nan_as_null")]
+    pub final_fdm_loss: f64,
+    /// The action probe's MSE over the whole dataset after training.
+    #[serde(with = "nan_as_null")]
+    pub final_probe_mse: f64,
 }
 
 /// A run folder: its config, and readers of what its stages left.

@@ -41,23 +41,10 @@ pub use idm::Idm;
 pub use trans::{VitFdm, VitIdm};
 pub use univla::{TokenFdm, TokenIdm, TokenInputs};
 
+pub use crate::error::NetError;
+
 /// Colour channels of one frame.
 pub const RGB: i64 = 3;
-
-/// What went wrong building or running a net.
-#[derive(Debug, thiserror::Error)]
-pub enum NetError {
-    #[error("invalid {net} configuration: {reason}")]
-    Config { net: &'static str, reason: String },
-
-    #[error("{net}: `{input}` must be {expected}, got {got}")]
-    Input {
-        net: &'static str,
-        input: &'static str,
-        expected: String,
-        got: String,
-    },
-}
 
 /// Height and width of one frame, in pixels.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

@@ -19,13 +19,14 @@ use tch::{Device, Kind, Tensor, nn};
 use super::train_loop::{self, EpochBatches, Learner, Logged};
 use super::{RunDir, StageProgress};
 use crate::TrainerError;
-use crate::config::{Config, FdmTarget, LamArchitecture, Method};
+use crate::config::{Config, FdmTarget, LamArchitecture};
 use crate::data::{Batch, Trajectories, frames_to_tensor};
 use crate::nets::{
     ActionProbe, FrameSize, Idm, LatentFdm, PixelFdm, TokenFdm, TokenIdm, TokenInputs, VitFdm,
     VitIdm,
 };
 use crate::optim::AdamW;
+use crate::run_folder::LamSummary;
 
 /// The IDM and FDM of one architecture and target.
 pub struct LatentActionModel {
@@ -394,25 +395,6 @@ impl BatchTensors {
     }
 }
 
-/// What `train-lam` reports.
-#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
-pub struct LamSummary {
-    /// What was trained (absent in summaries written before it was
-    /// recorded; a report then reads it from the run's config).
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub method: Option<Method>,
-    /// The dataset's task and whether its frames had distractors.
-    pub task: Option<String>,
-    pub distractors_enabled: Option<bool>,
-    pub steps: usize,
-    /// NaN (`null`) when training diverged.
-    #[serde(with = "crate::run_folder::nan_as_null")]
-    pub final_fdm_loss: f64,
-    /// The action probe's MSE over the whole dataset after training.
-    #[serde(with = "crate::run_folder::nan_as_null")]
-    pub final_probe_mse: f64,
-}
-
 pub const CHECKPOINT: &str = "lam";
 
 /// The LAM and its action probe with their optimisers: what one training
@@ -565,8 +547,8 @@ impl Learner for LamStage<'_> {
     }
 }
 
-/// Trains the LAM on the unlabelled split of `dataset`, into `run` (for
-/// UniVLA both of its stages, [`super::univla::train`]).
+/// Trains the LAPO-style LAM on the unlabelled split of `dataset`, into
+/// `run` ([`super::train_lam`] sends UniVLA to [`super::univla::train`]).
 pub fn train(
     config: &Config,
     data: Arc<Trajectories>,
@@ -574,9 +556,6 @@ pub fn train(
     device: Device,
     progress: &dyn StageProgress,
 ) -> Result<LamSummary, TrainerError> {
-    if let Method::Univla { .. } = config.method()? {
-        return super::univla::train(config, data, run, device, progress);
-    }
     let mut learner = LamLearner::new(config, InputDims::of(&data), data.action_dim, device)?;
     let summary = train_learner(
         &mut learner,

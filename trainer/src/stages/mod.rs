@@ -18,15 +18,32 @@ pub mod univla;
 
 use std::io::Write;
 use std::path::{Path, PathBuf};
-use std::sync::Mutex;
+use std::sync::{Arc, Mutex};
 
-use tch::nn;
+use tch::{Device, nn};
 
 use crate::TrainerError;
-use crate::config::Config;
+use crate::config::{Config, Method};
+use crate::data::Trajectories;
 use crate::io::write_atomic;
 use crate::optim::AdamW;
-use crate::run_folder;
+use crate::run_folder::{self, LamSummary};
+
+/// Trains the latent action model `config`'s method names on the unlabelled
+/// split of `data`, into `run`: UniVLA's two models ([`univla::train`]) or
+/// one LAPO-style LAM ([`lam::train`]).
+pub fn train_lam(
+    config: &Config,
+    data: Arc<Trajectories>,
+    run: &RunDir,
+    device: Device,
+    progress: &dyn StageProgress,
+) -> Result<LamSummary, TrainerError> {
+    match config.method()? {
+        Method::Univla { .. } => univla::train(config, data, run, device, progress),
+        _ => lam::train(config, data, run, device, progress),
+    }
+}
 
 /// Where a stage reports progress (a progress bar in the CLI).
 pub trait StageProgress {
@@ -358,7 +375,7 @@ mod tests {
         let _ = std::fs::remove_dir_all(&dir);
         let config = tiny_stages_config();
         let run = RunDir::open(&dir, &config, false, 2, None).unwrap();
-        lam::train(&config, Arc::new(tiny_data()), &run, Device::Cpu, &Quiet).unwrap();
+        train_lam(&config, Arc::new(tiny_data()), &run, Device::Cpu, &Quiet).unwrap();
         (dir, config)
     }
 

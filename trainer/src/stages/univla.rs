@@ -22,12 +22,13 @@ use std::sync::Arc;
 use tch::{Device, nn};
 
 use super::lam::{
-    self, Epochs, InputDims, InverseModel, LamLearner, LamSummary, LatentActionModel, UnivlaStage,
+    self, Epochs, InputDims, InverseModel, LamLearner, LatentActionModel, UnivlaStage,
 };
 use super::{RunDir, StageProgress};
 use crate::TrainerError;
 use crate::config::Config;
 use crate::data::Trajectories;
+use crate::run_folder::LamSummary;
 
 /// The first stage's checkpoint and metrics name.
 pub const STAGE1_CHECKPOINT: &str = "lam-stage1";

@@ -70,7 +70,7 @@ pub fn collect(out: &Path) -> Result<Collected, SweepError> {
 #[cfg(test)]
 pub(crate) mod tests {
     use super::*;
-    use crate::stages::lam::LamSummary;
+    use crate::run_folder::LamSummary;
 
     /// Writes the summary `train-lam` leaves for `run` in sweep `out`.
     pub(crate) fn finish(out: &Path, run: &plan::PlannedRun, probe: f64) {

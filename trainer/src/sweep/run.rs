@@ -15,7 +15,8 @@ use super::SweepError;
 use super::plan::{self, PlannedRun};
 use crate::encode::{self, Client, RetryPolicy};
 use crate::run_folder;
-use crate::stages::{Quiet, RunDir, lam};
+use crate::run_folder::LamSummary;
+use crate::stages::{self, Quiet, RunDir};
 
 /// What `run` did.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize)]
@@ -164,11 +165,7 @@ fn encode_missing(
     Ok(summary.trajectories_encoded > 0)
 }
 
-fn train(
-    planned: &PlannedRun,
-    dir: &Path,
-    device: tch::Device,
-) -> Result<lam::LamSummary, SweepError> {
+fn train(planned: &PlannedRun, dir: &Path, device: tch::Device) -> Result<LamSummary, SweepError> {
     let data = {
         let _reader = Lock::take(&planned.dataset, false)?;
         crate::pipeline::load_for(
@@ -179,7 +176,7 @@ fn train(
         )?
     };
     let run_dir = RunDir::open(dir, &planned.config, true, planned.checkpoint_every, None)?;
-    lam::train(&planned.config, Arc::new(data), &run_dir, device, &Quiet).map_err(|source| {
+    stages::train_lam(&planned.config, Arc::new(data), &run_dir, device, &Quiet).map_err(|source| {
         crate::pipeline::PipelineError::Stage {
             stage: "train-lam",
             dir: dir.to_path_buf(),
