@@ -5,6 +5,7 @@
 //! Layout follows text-embeddings-inference: `http` (routes, the JSON error
 //! envelope), `queue` (admission, batching, the inference thread), `models`
 //! (one file per family) with `preprocess` (the HF image processors), and
+//! `registry` (which `config.json` loads which family),
 //! `pooling` (layer selection and reduction, shared by all families),
 //! `memory` (items' working-memory estimates and the batch budget),
 //! `service` (validation, the preprocessing pool, one model behind the queue),
@@ -20,6 +21,7 @@ pub mod models;
 pub mod pooling;
 pub mod preprocess;
 pub mod queue;
+pub mod registry;
 pub mod serve;
 pub mod service;
 pub mod state;

@@ -9,7 +9,16 @@
 //! request keeps, and for generation the KV cache; plus, once per item, the
 //! attention workspace its scores can reach.
 
-use crate::models::attention::ATTENTION_WORKSPACE_BYTES;
+/// Bytes of `f32` scores one attention pass or tile may hold (64 MiB;
+/// [`crate::models::attention`] keeps to it). A pass holds
+/// about three tensors of that size at once (scores, their exponentials or
+/// softmax, and the probabilities in the compute dtype), so attention's
+/// working memory stays under [`ATTENTION_WORKSPACE_BYTES`].
+pub const SCORE_BUDGET_BYTES: usize = 64 << 20;
+
+/// Upper bound of the memory one attention call works in beyond its inputs
+/// and output, for the batcher's memory estimate.
+pub const ATTENTION_WORKSPACE_BYTES: usize = 3 * SCORE_BUDGET_BYTES;
 
 /// Width-sized `f32` tensors a layer holds per position at its peak (about
 /// 14 of the hidden width and 4 of an MLP about 4.5 times wider, rounded up;

@@ -19,6 +19,16 @@ pub enum Reduce {
     Last,
 }
 
+impl Reduce {
+    /// Its name in requests.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Mean => "mean",
+            Self::Last => "last",
+        }
+    }
+}
+
 /// Which positions are pooled: those of the `prompt` forward pass (image and
 /// prompt tokens), those of a greedy answer (`generated`, generative models
 /// only), or OTTER's text-aware visual features (`otter`: CLIP checkpoints
@@ -34,6 +44,27 @@ pub enum Source {
 }
 
 impl Source {
+    /// Its name in requests.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Prompt => "prompt",
+            Self::Generated => "generated",
+            Self::Otter => "otter",
+        }
+    }
+
+    /// What its vectors are, and what serves it.
+    pub fn describe(self) -> (&'static str, &'static str) {
+        match self {
+            Self::Prompt => ("the forward pass's positions", "any model"),
+            Self::Generated => ("a greedy answer's positions", "a generative model"),
+            Self::Otter => (
+                "OTTER's text-aware features",
+                "a CLIP checkpoint with both towers",
+            ),
+        }
+    }
+
     /// Whether the positions come from the item's forward pass (not from a
     /// generation).
     pub fn is_forward(self) -> bool {
@@ -121,6 +152,16 @@ mod tests {
     use candle_core::Device;
 
     use super::*;
+
+    #[test]
+    fn names_are_the_request_spellings() {
+        for source in [Source::Prompt, Source::Generated, Source::Otter] {
+            assert_eq!(serde_json::to_value(source).unwrap(), source.name());
+        }
+        for reduce in [Reduce::Mean, Reduce::Last] {
+            assert_eq!(serde_json::to_value(reduce).unwrap(), reduce.name());
+        }
+    }
 
     fn hidden() -> Tensor {
         // Two items, three positions, two dims: item 0 = [[1,2],[3,4],[5,6]].

@@ -25,6 +25,8 @@ use tokio::net::TcpListener;
 use tokio::task::JoinSet;
 use tower::ServiceExt;
 
+use crate::http::BodyTimedOut;
+
 /// How connections are read and drained.
 #[derive(Debug, Clone, Copy)]
 pub struct ServeOptions {
@@ -207,13 +209,6 @@ impl HttpBody for Guarded {
         self.body.size_hint()
     }
 }
-
-/// The request body did not arrive in time.
-#[derive(Debug, thiserror::Error)]
-#[error(
-    "the request body did not arrive within {0:?}; send it faster or raise --client-timeout-secs"
-)]
-pub struct BodyTimedOut(pub Duration);
 
 /// A request body that fails with [`BodyTimedOut`] once `timeout` has passed
 /// since the head arrived.

@@ -10,6 +10,12 @@ use crate::metrics::Metrics;
 use crate::models::ModelInfo;
 use crate::service::EmbeddingService;
 
+/// Largest request body accepted (images are base64 inside JSON).
+pub const MAX_BODY_BYTES: usize = 64 << 20;
+
+/// Most items one request may carry.
+pub const MAX_ITEMS_PER_REQUEST: usize = 256;
+
 /// What `GET /info` reports about this process.
 #[derive(Debug, Clone, Serialize, ToSchema)]
 pub struct ServerInfo {
@@ -52,13 +58,13 @@ impl ServingLimits {
     fn of(service: &EmbeddingService) -> Self {
         let limits = &service.limits;
         Self {
-            max_items_per_request: crate::http::MAX_ITEMS_PER_REQUEST.min(limits.max_queued_items),
+            max_items_per_request: MAX_ITEMS_PER_REQUEST.min(limits.max_queued_items),
             max_queued_items: limits.max_queued_items,
             max_batch_size: limits.batch.max_items,
             max_batch_memory_bytes: limits.batch.max_cost,
             max_new_tokens: limits.max_new_tokens,
             request_timeout_secs: limits.request_timeout.as_secs_f64(),
-            max_body_bytes: crate::http::MAX_BODY_BYTES,
+            max_body_bytes: MAX_BODY_BYTES,
             max_image_bytes: limits.image.max_encoded_bytes,
             max_image_pixels: limits.image.max_pixels,
         }

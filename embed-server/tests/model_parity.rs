@@ -250,7 +250,8 @@ fn load_as(name: &str, dtype: DType) -> Box<dyn Encoder> {
     let device = Device::Cpu;
     let model_type = config["model_type"].as_str().unwrap_or_default();
     // The registry takes the same path.
-    let served = models::load(&dir, None, &device, dtype).unwrap_or_else(|e| panic!("{name}: {e}"));
+    let served = embed_server::registry::load(&dir, None, &device, dtype)
+        .unwrap_or_else(|e| panic!("{name}: {e}"));
     assert_eq!(served.info().model_type, model_type);
     let loaded: models::Result<Box<dyn Encoder>> = match model_type {
         "clip" | "clip_vision_model" => {

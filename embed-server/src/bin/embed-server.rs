@@ -122,7 +122,7 @@ fn start_service(
         .as_deref()
         .map(|dir| embed_server::models::lora::Adapter::load(dir, &source.name))
         .transpose()?;
-    let model = embed_server::models::load(&source.dir, adapter.as_ref(), &device, dtype)
+    let model = embed_server::registry::load(&source.dir, adapter.as_ref(), &device, dtype)
         .with_context(|| format!("loading the model in {}", source.dir.display()))?;
     let info = model.info().clone();
     let max_batch_memory = args

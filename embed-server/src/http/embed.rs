@@ -16,9 +16,7 @@ use super::{ApiError, EmbeddingErrors, ErrorKind};
 use crate::ServerState;
 use crate::images::decode_base64_field;
 use crate::service::{EmbeddingService, ItemInput};
-
-/// Most items one request may carry.
-pub const MAX_ITEMS_PER_REQUEST: usize = 256;
+use crate::state::MAX_ITEMS_PER_REQUEST;
 
 /// One image, one prompt, or (promptable models) both.
 #[derive(Debug, Deserialize, ToSchema)]

@@ -9,10 +9,11 @@ mod openai;
 mod options;
 mod output;
 
-pub use embed::{EmbedData, EmbedResponse, MAX_ITEMS_PER_REQUEST};
+pub use embed::{EmbedData, EmbedResponse};
 pub use error::{ApiError, EmbeddingErrors, ErrorEnvelope, ErrorKind};
 pub use guard::{CLIENT_CLOSED, MAX_HEADER_BYTES, MAX_HEADERS, MAX_URI_BYTES};
-pub use options::{DEFAULT_LAYER, Output, PoolingOptions, WithOptions};
+pub use options::{DEFAULT_LAYER, PoolingOptions, WithOptions};
+pub use output::BodyTimedOut;
 
 use axum::Router;
 use axum::extract::DefaultBodyLimit;
@@ -23,9 +24,7 @@ use utoipa::{Modify, OpenApi};
 use utoipa_swagger_ui::SwaggerUi;
 
 use crate::ServerState;
-
-/// Largest request body accepted (images are base64 inside JSON).
-pub const MAX_BODY_BYTES: usize = 64 << 20;
+use crate::state::MAX_BODY_BYTES;
 
 /// Where the OpenAPI document is served (and what `/docs` reads).
 pub const OPENAPI_PATH: &str = "/api-doc/openapi.json";

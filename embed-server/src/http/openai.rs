@@ -14,13 +14,14 @@ use axum::response::{IntoResponse, Response};
 use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 
-use super::embed::{MAX_ITEMS_PER_REQUEST, service};
+use super::embed::service;
 use super::options::WithOptions;
 use super::output::{EmbeddingValue, Encoding, OutputDtype, encode_item, read_json, respond};
 use super::{ApiError, EmbeddingErrors, ErrorEnvelope, ErrorKind};
 use crate::ServerState;
 use crate::images::decode_base64_field;
 use crate::service::{ItemInput, Timings};
+use crate::state::MAX_ITEMS_PER_REQUEST;
 
 /// A string or a list of strings.
 #[derive(Debug, Deserialize, ToSchema)]

@@ -9,40 +9,15 @@
 //! unknown fields.
 
 use serde::de::{DeserializeOwned, Error as _};
-use serde::{Deserialize, Deserializer, Serialize};
+use serde::{Deserialize, Deserializer};
 use utoipa::ToSchema;
 use utoipa::openapi::RefOr;
 use utoipa::openapi::schema::Schema;
 
 use super::{ApiError, ErrorKind};
 use crate::pooling::{Reduce, Source};
-use crate::service::{EmbedOptions, MAX_OUTPUTS, OutputSpec};
-
-/// The `layer` a request gets when it names none: the next-to-last hidden
-/// state, the paper's best.
-pub const DEFAULT_LAYER: i64 = -2;
-
-fn default_layer() -> i64 {
-    DEFAULT_LAYER
-}
-
-/// One representation: which hidden state, which positions, how pooled.
-#[derive(Debug, Clone, Copy, PartialEq, Deserialize, Serialize, ToSchema)]
-#[serde(deny_unknown_fields)]
-pub struct Output {
-    /// Index into the `hidden_states` tuple (0 = embeddings, negative from
-    /// the end).
-    #[serde(default = "default_layer")]
-    #[schema(default = -2)]
-    pub layer: i64,
-    #[serde(default)]
-    pub source: Source,
-    #[serde(default)]
-    pub reduce: Reduce,
-    /// L2-normalise the vector.
-    #[serde(default)]
-    pub normalize: bool,
-}
+pub use crate::service::DEFAULT_LAYER;
+use crate::service::{EmbedOptions, OutputSpec};
 
 /// How each item's vectors are made.
 #[derive(Debug, Clone, Default, PartialEq, Deserialize, ToSchema)]
@@ -65,7 +40,7 @@ pub struct PoolingOptions {
     /// `reduce` and `normalize`: the response then gives
     /// `data[i].embeddings[j]` for `outputs[j]`.
     #[schema(min_items = 1, max_items = 32)]
-    pub outputs: Option<Vec<Output>>,
+    pub outputs: Option<Vec<OutputSpec>>,
 }
 
 impl PoolingOptions {
@@ -90,7 +65,8 @@ impl PoolingOptions {
     }
 
     /// The service's form; `outputs` together with a single-output field is
-    /// refused, since one would silently win.
+    /// refused, since one would silently win (the service checks the rest,
+    /// their count included).
     pub fn to_service(&self) -> Result<EmbedOptions, ApiError> {
         let Some(outputs) = &self.outputs else {
             return Ok(EmbedOptions::single(
@@ -116,23 +92,9 @@ impl PoolingOptions {
             )
             .with_param(*field));
         }
-        if outputs.is_empty() || outputs.len() > MAX_OUTPUTS {
-            return Err(ApiError::new(
-                ErrorKind::InvalidRequest,
-                format!("`outputs` holds {}; give 1 to {MAX_OUTPUTS}", outputs.len()),
-            )
-            .with_param("outputs"));
-        }
+        // Their count is the service's to check, with the rest.
         Ok(EmbedOptions {
-            outputs: outputs
-                .iter()
-                .map(|o| OutputSpec {
-                    layer: o.layer,
-                    source: o.source,
-                    reduce: o.reduce,
-                    normalize: o.normalize,
-                })
-                .collect(),
+            outputs: outputs.clone(),
             max_new_tokens: self.max_new_tokens,
             listed: true,
             dimensions: None,
@@ -261,8 +223,6 @@ mod tests {
         let both = parse(r#"{"items": [1], "layer": -1, "outputs": [{}]}"#).unwrap();
         let err = both.options.to_service().unwrap_err();
         assert_eq!(err.param.as_deref(), Some("layer"));
-        let none = parse(r#"{"items": [1], "outputs": []}"#).unwrap();
-        assert!(none.options.to_service().is_err());
         let single = parse(r#"{"items": [1]}"#)
             .unwrap()
             .options

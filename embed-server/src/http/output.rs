@@ -1,6 +1,8 @@
 //! What the embedding routes share: reading JSON bodies with enveloped
 //! errors, encoding vectors, and the timing headers.
 
+use std::time::Duration;
+
 use axum::body::Bytes;
 use axum::extract::{FromRequest, Request};
 use axum::http::{HeaderMap, HeaderValue, StatusCode, header};
@@ -13,7 +15,6 @@ use utoipa::ToSchema;
 use super::{ApiError, ErrorKind};
 use crate::ServerState;
 use crate::models::Tower;
-use crate::serve::BodyTimedOut;
 use crate::service::{Embedding, Timings};
 
 /// How vectors are written in the response.
@@ -152,6 +153,13 @@ body_rejection!(
     axum::extract::multipart::MultipartRejection,
     axum::extract::multipart::MultipartError
 );
+
+/// The request body did not arrive in time.
+#[derive(Debug, thiserror::Error)]
+#[error(
+    "the request body did not arrive within {0:?}; send it faster or raise --client-timeout-secs"
+)]
+pub struct BodyTimedOut(pub Duration);
 
 /// A body that could not be read: 408 when it arrived too slowly
 /// ([`BodyTimedOut`]), 413 when over the limit, 400 otherwise.

@@ -27,15 +27,7 @@ use std::ops::Range;
 
 use candle_core::{D, DType, Tensor};
 
-/// Bytes of `f32` scores one pass or tile may hold (64 MiB). A pass holds
-/// about three tensors of that size at once (scores, their exponentials or
-/// softmax, and the probabilities in the compute dtype), so attention's
-/// working memory stays under [`ATTENTION_WORKSPACE_BYTES`].
-pub const SCORE_BUDGET_BYTES: usize = 64 << 20;
-
-/// Upper bound of the memory one attention call works in beyond its inputs
-/// and output, for the batcher's memory estimate.
-pub const ATTENTION_WORKSPACE_BYTES: usize = 3 * SCORE_BUDGET_BYTES;
+use crate::memory::SCORE_BUDGET_BYTES;
 
 /// Queries per block when the keys have to be tiled too: large enough that
 /// the matmuls stay efficient.
@@ -249,6 +241,7 @@ fn online(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::models::test_support::max_diff;
     use candle_core::Device;
 
     /// Deterministic pseudo-random values in `[-2, 2)`.
@@ -264,19 +257,6 @@ mod tests {
             })
             .collect();
         Tensor::from_vec(values, shape, &Device::Cpu).unwrap()
-    }
-
-    fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
-        (a - b)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .max(0)
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap()
     }
 
     /// Whole-pass result vs. query blocks and key tiles: budgets that force

@@ -271,9 +271,38 @@ impl ChatTemplate {
     }
 }
 
+/// How the rendered chat template marks the image, which a family's
+/// processor then expands.
+#[derive(Debug, Clone, Copy)]
+pub enum ImageSlot<'a> {
+    /// The image token itself (Qwen-VL, LLaVA, Pixtral).
+    Token,
+    /// A hub template that takes string content only: the turn is this
+    /// text + the prompt, and the text stands for the image token, as the
+    /// family's processor replaces it (Phi-4-multimodal's `<|image_1|>`).
+    StringContent(&'a str),
+    /// A marker of the template that the processor replaces with text of
+    /// its own before tokenising (Aya-Vision's `<image>`).
+    Marker(&'a str),
+}
+
+/// What one image becomes in the token ids, as the family's processor
+/// gives it; the prompter expands the template's slot with it.
+#[derive(Debug, Clone)]
+pub enum ImageText {
+    /// The image token repeated once per image feature.
+    Repeated(usize),
+    /// The image token replaced by these ids (a layout of image and marker
+    /// tokens, e.g. Pixtral's rows closed by `[IMG_BREAK]`).
+    Ids(Vec<u32>),
+    /// The template's [`ImageSlot::Marker`] replaced by this text, tokenised
+    /// with the rest.
+    Text(String),
+}
+
 /// The text side of a chat VLM's processor: the chat template, the
-/// tokenizer, and the ids that place the image (its placeholder token
-/// repeated once per image feature).
+/// tokenizer, and where the image goes ([`ImageSlot`]), which each item's
+/// [`ImageText`] fills.
 pub struct ImagePrompter {
     template: ChatTemplate,
     tokenizer: tokenizers::Tokenizer,
@@ -281,6 +310,8 @@ pub struct ImagePrompter {
     /// The image token's text, which a string-content template's
     /// placeholder becomes before tokenising.
     image_token: String,
+    /// The template's marker a processor replaces with text, if any.
+    marker: Option<String>,
     /// What a prompt must not hold: the image token, the template's
     /// placeholder, and the family's own layout tokens ([`Self::reserve`]).
     markers: ImageMarkers,
@@ -288,51 +319,14 @@ pub struct ImagePrompter {
 
 impl ImagePrompter {
     /// The template and `tokenizer.json` of the checkpoint in `dir`, whose
-    /// image placeholder token is `image_token_id`.
-    pub fn load(dir: &Path, image_token_id: u32) -> Result<Self> {
-        Self::load_with(dir, image_token_id, None)
-    }
-
-    /// As [`Self::load`], for a family whose hub template takes string
-    /// content only: the turn is then `text_image` + the prompt, and
-    /// `text_image` stands for the image token (as the family's processor
-    /// replaces it).
-    pub fn load_with(dir: &Path, image_token_id: u32, text_image: Option<&str>) -> Result<Self> {
-        let prompter = Self::open(dir, image_token_id, text_image)?;
-        // The template must place the image, or no prompt could carry it.
-        let probe = prompter.ids("Describe the image.", 1)?;
-        if !probe.contains(&image_token_id) {
-            return Err(ModelError::Config {
-                path: dir.to_path_buf(),
-                message: format!(
-                    "the chat template renders no image token (id {}) for an image turn",
-                    image_token_id
-                ),
-            });
-        }
-        Ok(prompter)
-    }
-
-    /// As [`Self::load`], for a processor that replaces the template's
-    /// image `marker` with text of its own before tokenising (Aya-Vision's
-    /// `<image>`): the template must render the marker.
-    pub fn load_expanding(dir: &Path, image_token_id: u32, marker: &str) -> Result<Self> {
-        let mut prompter = Self::open(dir, image_token_id, None)?;
-        prompter.markers.extend([marker]);
-        if !prompter
-            .template
-            .render_user_turn("Describe the image.")?
-            .contains(marker)
-        {
-            return Err(ModelError::Config {
-                path: dir.to_path_buf(),
-                message: format!("the chat template renders no `{marker}` for an image turn"),
-            });
-        }
-        Ok(prompter)
-    }
-
-    fn open(dir: &Path, image_token_id: u32, text_image: Option<&str>) -> Result<Self> {
+    /// image placeholder token is `image_token_id`, with the image in
+    /// `slot`; the template must render that slot for an image turn, or no
+    /// prompt could carry the image.
+    pub fn load(dir: &Path, image_token_id: u32, slot: ImageSlot<'_>) -> Result<Self> {
+        let text_image = match slot {
+            ImageSlot::StringContent(text) => Some(text),
+            _ => None,
+        };
         let template = ChatTemplate::load_with(dir, text_image)?.ok_or_else(|| ModelError::Config {
             path: dir.to_path_buf(),
             message: "no chat template (chat_template.jinja, chat_template.json or tokenizer_config.json's chat_template): a chat VLM checkpoint ships one".into(),
@@ -352,18 +346,44 @@ impl ImagePrompter {
                         "the image token id {image_token_id} is not in the vocabulary"
                     ),
                 })?;
+        let marker = match slot {
+            ImageSlot::Marker(marker) => Some(marker.to_string()),
+            _ => None,
+        };
         let markers = ImageMarkers::new(
-            [Some(image_token.as_str()), text_image]
+            [Some(image_token.as_str()), text_image, marker.as_deref()]
                 .into_iter()
                 .flatten(),
         );
-        Ok(Self {
+        let prompter = Self {
             template,
             tokenizer,
             image_token_id,
             image_token,
+            marker,
             markers,
-        })
+        };
+        let probe = "Describe the image.";
+        let rendered = match &prompter.marker {
+            Some(marker) => prompter
+                .template
+                .render_user_turn(probe)?
+                .contains(marker.as_str()),
+            None => prompter
+                .ids(probe, &ImageText::Repeated(1))?
+                .contains(&image_token_id),
+        };
+        if !rendered {
+            let what = match &prompter.marker {
+                Some(marker) => format!("`{marker}`"),
+                None => format!("image token (id {image_token_id})"),
+            };
+            return Err(ModelError::Config {
+                path: dir.to_path_buf(),
+                message: format!("the chat template renders no {what} for an image turn"),
+            });
+        }
+        Ok(prompter)
     }
 
     /// What a prompt must not hold ([`ImageMarkers`]).
@@ -386,22 +406,28 @@ impl ImagePrompter {
         self.markers.extend(strings);
     }
 
-    /// The ids of one user turn (image, then `prompt`), each image token
-    /// expanded to `image_tokens` copies.
-    pub fn ids(&self, prompt: &str, image_tokens: usize) -> Result<Vec<u32>> {
-        self.ids_with(prompt, &vec![self.image_token_id; image_tokens])
-    }
-
     /// The id of a token of the vocabulary (special tokens included).
     pub fn token_id(&self, token: &str) -> Option<u32> {
         self.tokenizer.token_to_id(token)
     }
 
-    /// The ids of one user turn (image, then `prompt`), each image token
-    /// replaced by `placeholder` (the family's layout of image and marker
-    /// tokens, e.g. Pixtral's rows closed by `[IMG_BREAK]`).
-    pub fn ids_with(&self, prompt: &str, placeholder: &[u32]) -> Result<Vec<u32>> {
+    /// The ids of one user turn (image, then `prompt`), the image's slot
+    /// filled with `image`.
+    pub fn ids(&self, prompt: &str, image: &ImageText) -> Result<Vec<u32>> {
         let mut text = self.template.render_user_turn(prompt)?;
+        let placeholder = match (image, &self.marker) {
+            (ImageText::Text(image_text), Some(marker)) => {
+                let text = text.replace(marker.as_str(), image_text);
+                return Ok(self.encode(&text)?.get_ids().to_vec());
+            }
+            (ImageText::Repeated(n), None) => vec![self.image_token_id; *n],
+            (ImageText::Ids(ids), None) => ids.clone(),
+            _ => {
+                return Err(ModelError::InvalidInput(
+                    "the image text does not match the template's image slot".into(),
+                ));
+            }
+        };
         if let Some(marker) = self.template.text_image() {
             text = text.replace(marker, &self.image_token);
         }
@@ -409,22 +435,12 @@ impl ImagePrompter {
         let mut ids = Vec::with_capacity(encoding.len() + placeholder.len());
         for &id in encoding.get_ids() {
             if id == self.image_token_id {
-                ids.extend_from_slice(placeholder);
+                ids.extend_from_slice(&placeholder);
             } else {
                 ids.push(id);
             }
         }
         Ok(ids)
-    }
-
-    /// The ids of one user turn (image, then `prompt`) with the template's
-    /// image `marker` replaced by `image_text`, tokenised with the rest.
-    pub fn ids_expanded(&self, prompt: &str, marker: &str, image_text: &str) -> Result<Vec<u32>> {
-        let text = self
-            .template
-            .render_user_turn(prompt)?
-            .replace(marker, image_text);
-        Ok(self.encode(&text)?.get_ids().to_vec())
     }
 
     fn encode(&self, text: &str) -> Result<tokenizers::Encoding> {

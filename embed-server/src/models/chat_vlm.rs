@@ -29,6 +29,51 @@ pub struct ChatLm {
     pub(crate) dtype: DType,
 }
 
+impl ChatLm {
+    /// Embeddings (hidden state 0) of a right-padded batch: each row's token
+    /// embeddings with its image features, in order, in place of its
+    /// `image_token`s (as transformers' `masked_scatter`), zero rows after
+    /// it up to the longest row.
+    pub(crate) fn merge_image_features<'a>(
+        &self,
+        rows: impl IntoIterator<Item = (&'a [u32], &'a Tensor)>,
+        image_token: u32,
+    ) -> Result<Tensor> {
+        let rows: Vec<_> = rows.into_iter().collect();
+        let s = rows.iter().map(|(ids, _)| ids.len()).max().unwrap_or(0);
+        let mut merged = Vec::with_capacity(rows.len());
+        for (ids, feats) in rows {
+            let n = ids.len();
+            let count = ids.iter().filter(|&&i| i == image_token).count();
+            if count != feats.dim(0)? {
+                return Err(ModelError::InvalidInput(format!(
+                    "{count} image tokens for {} image features",
+                    feats.dim(0)?
+                )));
+            }
+            // Text embeddings, then the features: each position picks its row.
+            let mut next = n as u32;
+            let index: Vec<u32> = ids
+                .iter()
+                .enumerate()
+                .map(|(i, &id)| {
+                    if id == image_token {
+                        next += 1;
+                        next - 1
+                    } else {
+                        i as u32
+                    }
+                })
+                .collect();
+            let text = self.decoder.embed(ids)?.to_dtype(self.dtype)?;
+            let all = Tensor::cat(&[&text, &feats.to_dtype(self.dtype)?], 0)?;
+            let row = all.index_select(&Tensor::from_vec(index, n, &self.device)?, 0)?;
+            merged.push(row.pad_with_zeros(0, 0, s - n)?);
+        }
+        Ok(Tensor::stack(&merged, 0)?)
+    }
+}
+
 /// A chat VLM over the shared decoder.
 pub trait ChatVlm: Sized {
     type Input;

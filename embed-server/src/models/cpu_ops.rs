@@ -1,26 +1,16 @@
-//! CPU fast paths for the two ops that dominate an encoder tower after its
-//! matmuls, where candle's CPU backend does more passes over memory than the
-//! math needs:
+//! A CPU fast path for the linear layers of an encoder tower, where candle's
+//! CPU backend does more passes over memory than the math needs (the other
+//! one, for activations, is [`super::activation`]).
 //!
-//! * [`Linear`]: candle zero-fills the output, multiplies into it, then adds
-//!   the bias in a second, broadcasting pass that allocates another output.
-//!   Here the output starts as the bias rows and gemm accumulates `x·Wᵀ` onto
-//!   them (the same sums; the last addition may round differently, by one
-//!   ulp, when gemm fuses it into a multiply-add).
-//! * [`apply_activation`]: candle's elementwise ops run on one thread; here
-//!   the same per-element functions run in chunks on candle's rayon threads.
+//! [`Linear`]: candle zero-fills the output, multiplies into it, then adds
+//! the bias in a second, broadcasting pass that allocates another output.
+//! Here the output starts as the bias rows and gemm accumulates `x·Wᵀ` onto
+//! them (the same sums; the last addition may round differently, by one
+//! ulp, when gemm fuses it into a multiply-add).
 //!
 //! Every other device and dtype takes candle's own path.
 
-use candle_core::op::{GeluErf, Relu, Silu, UnaryOpT};
-use candle_core::{CpuStorage, CustomOp1, CustomOp3, DType, Layout, Module, Shape, Tensor};
-use half::{bf16, f16};
-use rayon::prelude::*;
-
-use super::layers::Activation;
-
-/// Elements per rayon task: below this, splitting costs more than it saves.
-const CHUNK: usize = 1 << 14;
+use candle_core::{CpuStorage, CustomOp3, DType, Layout, Module, Shape, Tensor};
 
 /// `x Wᵀ + b` over the last axis, as `candle_nn::Linear` (whose weights and
 /// names it takes), with a fused bias on the CPU in `f32`.
@@ -143,101 +133,11 @@ impl CustomOp3 for BiasMatmul {
     }
 }
 
-/// `act(xs)`: on the CPU in parallel chunks, elsewhere candle's own op.
-pub(crate) fn apply_activation(act: Activation, xs: &Tensor) -> candle_core::Result<Tensor> {
-    if xs.device().is_cpu() {
-        xs.contiguous()?.apply_op1_no_bwd(&ParallelActivation(act))
-    } else {
-        act.forward_on_device(xs)
-    }
-}
-
-struct ParallelActivation(Activation);
-
-/// `x · sigmoid(1.702 x)`.
-fn quick_gelu_f32(x: f32) -> f32 {
-    x / (1.0 + (-1.702 * x).exp())
-}
-
-fn quick_gelu_f64(x: f64) -> f64 {
-    x / (1.0 + (-1.702 * x).exp())
-}
-
-/// One elementwise function per dtype.
-trait Elementwise: Copy + Send + Sync {
-    fn apply(self, act: Activation) -> Self;
-}
-
-macro_rules! elementwise {
-    ($t:ty, $method:ident, $quick:expr) => {
-        impl Elementwise for $t {
-            fn apply(self, act: Activation) -> Self {
-                match act {
-                    Activation::Gelu => GeluErf::$method(self),
-                    Activation::GeluTanh => candle_core::op::Gelu::$method(self),
-                    Activation::QuickGelu => $quick(self),
-                    Activation::Relu => Relu::$method(self),
-                    Activation::Silu => Silu::$method(self),
-                }
-            }
-        }
-    };
-}
-
-elementwise!(f32, f32, quick_gelu_f32);
-elementwise!(f64, f64, quick_gelu_f64);
-elementwise!(f16, f16, |x: f16| f16::from_f32(quick_gelu_f32(x.to_f32())));
-elementwise!(bf16, bf16, |x: bf16| bf16::from_f32(quick_gelu_f32(
-    x.to_f32()
-)));
-
-fn par_map<T: Elementwise>(xs: &[T], act: Activation) -> Vec<T> {
-    xs.par_iter()
-        .with_min_len(CHUNK)
-        .map(|&x| x.apply(act))
-        .collect()
-}
-
-impl CustomOp1 for ParallelActivation {
-    fn name(&self) -> &'static str {
-        "activation"
-    }
-
-    fn cpu_fwd(
-        &self,
-        storage: &CpuStorage,
-        layout: &Layout,
-    ) -> candle_core::Result<(CpuStorage, Shape)> {
-        let Some((start, end)) = layout.contiguous_offsets() else {
-            candle_core::bail!("activation: the input must be contiguous");
-        };
-        let act = self.0;
-        let out = match storage {
-            CpuStorage::F32(v) => CpuStorage::F32(par_map(&v[start..end], act)),
-            CpuStorage::F64(v) => CpuStorage::F64(par_map(&v[start..end], act)),
-            CpuStorage::F16(v) => CpuStorage::F16(par_map(&v[start..end], act)),
-            CpuStorage::BF16(v) => CpuStorage::BF16(par_map(&v[start..end], act)),
-            _ => candle_core::bail!("activation: only float tensors"),
-        };
-        Ok((out, layout.shape().clone()))
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::models::test_support::max_diff;
     use candle_core::Device;
-
-    fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
-        (a - b)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap()
-    }
 
     #[test]
     fn the_fused_linear_equals_candles_to_rounding() {
@@ -283,42 +183,5 @@ mod tests {
         let bad = Linear::new(w, Some(Tensor::zeros(6, DType::F32, &dev).unwrap()));
         let x = Tensor::zeros((2, 5), DType::F32, &dev).unwrap();
         assert!(bad.forward(&x).is_err());
-    }
-
-    #[test]
-    fn parallel_activations_equal_candles_ops_in_every_dtype() {
-        let dev = Device::Cpu;
-        // More elements than one chunk, so several rayon tasks run.
-        let x = Tensor::randn(0f32, 3.0, (3, CHUNK + 17), &dev).unwrap();
-        for act in [
-            Activation::Gelu,
-            Activation::GeluTanh,
-            Activation::QuickGelu,
-            Activation::Relu,
-            Activation::Silu,
-        ] {
-            for dtype in [DType::F32, DType::F64, DType::BF16, DType::F16] {
-                let x = x.to_dtype(dtype).unwrap();
-                let ours = apply_activation(act, &x).unwrap();
-                let reference = act.forward_on_device(&x).unwrap();
-                let diff = max_diff(
-                    &ours.to_dtype(DType::F32).unwrap(),
-                    &reference.to_dtype(DType::F32).unwrap(),
-                );
-                // candle has no QuickGelu: its reference is composed of
-                // three ops (in halves, rounding between them).
-                let tol = match (act, dtype) {
-                    (Activation::QuickGelu, DType::F32 | DType::F64) => 1e-6,
-                    (Activation::QuickGelu, _) => 0.05,
-                    _ => 0.0,
-                };
-                assert!(diff <= tol, "{act:?} {dtype:?}: {diff}");
-            }
-        }
-        // A strided input is made contiguous first.
-        let xt = x.t().unwrap();
-        let a = apply_activation(Activation::Silu, &xt).unwrap();
-        let b = xt.silu().unwrap();
-        assert_eq!(max_diff(&a, &b), 0.0);
     }
 }

@@ -4,10 +4,12 @@
 //! as angles per position (plain RoPE with default, linear or llama3
 //! frequencies, Qwen-VL's M-RoPE, ...), a KV cache
 //! for greedy decoding, and the `hidden_states` tuple tapped layer by layer.
-//! Cohere2 ([`DecoderKind::Cohere2`]) is the same blocks arranged its way:
-//! one bias-free LayerNorm feeding attention and MLP in parallel, RoPE in
-//! the interleaved layout on the sliding-window layers only (its global
-//! layers see no positions), and scaled logits.
+//! How the blocks are arranged is data ([`BlockLayout`]), resolved once from
+//! a family's config: Cohere2 is the same blocks with one bias-free
+//! LayerNorm feeding attention and MLP in parallel, RoPE in the interleaved
+//! layout on the sliding-window layers only (its global layers see no
+//! positions), and scaled logits; the decoder never asks which family it
+//! runs.
 //!
 //! Weight names are those of transformers' Llama/Mistral/Qwen2 modules under
 //! a prefix: `embed_tokens`, `layers.{i}.{input_layernorm,
@@ -25,23 +27,67 @@ use candle_nn::{Linear, VarBuilder};
 use super::attention::{Mask, TileMask, attend};
 use super::{Activation, Taps};
 
-/// How a decoder's blocks are arranged.
+/// The norm of every block and of the final `norm`.
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub enum DecoderKind {
+pub enum NormKind {
+    /// RMSNorm in `f32`, then the weight in the model's dtype.
+    Rms,
+    /// LayerNorm without a bias (Cohere's).
+    BiasFreeLayer,
+}
+
+/// How attention and the MLP meet the residual stream.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Residual {
+    /// `h = x + attn(ln1(x)); h + mlp(ln2(h))`
+    /// (`post_attention_layernorm` before the MLP).
+    Sequential,
+    /// `x + attn(ln(x)) + mlp(ln(x))`, one norm (`input_layernorm`).
+    Parallel,
+}
+
+/// How q and k are rotated: the pairs' layout.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum RopeLayout {
+    /// Dims `i` and `i + rot/2` (`rotate_half`).
+    RotateHalf,
+    /// Dims `2i` and `2i + 1`.
+    Interleaved,
+}
+
+/// Which layers rotate q and k.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum RopeLayers {
+    All(RopeLayout),
+    /// Only the sliding-window layers; full-attention ones see no positions.
+    SlidingOnly(RopeLayout),
+}
+
+/// How a decoder's blocks are built, resolved from a family's config.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct BlockLayout {
+    pub norm: NormKind,
+    pub residual: Residual,
+    pub rope: RopeLayers,
+    /// Logits times this (Cohere's `logit_scale`).
+    pub logit_scale: Option<f64>,
+}
+
+impl BlockLayout {
     /// Llama, Mistral, Qwen2, Phi-3: RMSNorm before attention and before
     /// the MLP, one after the other; rotate-half RoPE on every layer.
-    Llama,
-    /// Cohere2 (`Cohere2DecoderLayer`): `x + attn(ln(x)) + mlp(ln(x))` with
-    /// one LayerNorm without bias (`input_layernorm`, and `norm`);
-    /// interleaved RoPE where a layer slides, none on full-attention layers;
-    /// logits times `logit_scale`.
-    Cohere2 { logit_scale: f64 },
+    pub const LLAMA: Self = Self {
+        norm: NormKind::Rms,
+        residual: Residual::Sequential,
+        rope: RopeLayers::All(RopeLayout::RotateHalf),
+        logit_scale: None,
+    };
 }
 
 /// The shape of a decoder, mapped from each family's own config.
 #[derive(Debug, Clone, PartialEq)]
 pub struct DecoderConfig {
-    pub kind: DecoderKind,
+    pub layout: BlockLayout,
     pub hidden_size: usize,
     pub intermediate_size: usize,
     pub num_attention_heads: usize,
@@ -82,9 +128,9 @@ impl DecoderConfig {
         let mlp = 3 * d * i + bias(self.mlp_bias, 2 * i + d);
         let embed = self.vocab_size * d;
         let head = if self.tie_word_embeddings { 0 } else { embed };
-        let norms = match self.kind {
-            DecoderKind::Llama => 2 * d,
-            DecoderKind::Cohere2 { .. } => d,
+        let norms = match self.layout.residual {
+            Residual::Sequential => 2 * d,
+            Residual::Parallel => d,
         };
         embed + self.sliding_windows.len() * (norms + attention + mlp) + d + head
     }
@@ -142,7 +188,7 @@ impl BiasFreeLayerNorm {
     }
 }
 
-/// A decoder's norm, by [`DecoderKind`].
+/// A decoder's norm, by [`NormKind`].
 pub(crate) enum Norm {
     Rms(RmsNorm),
     Layer(BiasFreeLayerNorm),
@@ -150,9 +196,9 @@ pub(crate) enum Norm {
 
 impl Norm {
     fn load(c: &DecoderConfig, vb: VarBuilder) -> candle_core::Result<Self> {
-        Ok(match c.kind {
-            DecoderKind::Llama => Self::Rms(RmsNorm::load(c.hidden_size, c.rms_norm_eps, vb)?),
-            DecoderKind::Cohere2 { .. } => {
+        Ok(match c.layout.norm {
+            NormKind::Rms => Self::Rms(RmsNorm::load(c.hidden_size, c.rms_norm_eps, vb)?),
+            NormKind::BiasFreeLayer => {
                 Self::Layer(BiasFreeLayerNorm::load(c.hidden_size, c.rms_norm_eps, vb)?)
             }
         })
@@ -580,13 +626,6 @@ struct Attention {
     rope: Option<RopeLayout>,
 }
 
-/// Which dims RoPE pairs.
-#[derive(Debug, Clone, Copy, PartialEq)]
-enum RopeLayout {
-    RotateHalf,
-    Interleaved,
-}
-
 impl Attention {
     fn load(c: &DecoderConfig, window: Option<usize>, vb: VarBuilder) -> candle_core::Result<Self> {
         let (d, hd) = (c.hidden_size, c.head_dim);
@@ -611,9 +650,9 @@ impl Attention {
             heads: c.num_attention_heads,
             kv_heads: c.num_key_value_heads,
             head_dim: hd,
-            rope: match c.kind {
-                DecoderKind::Llama => Some(RopeLayout::RotateHalf),
-                DecoderKind::Cohere2 { .. } => window.map(|_| RopeLayout::Interleaved),
+            rope: match c.layout.rope {
+                RopeLayers::All(layout) => Some(layout),
+                RopeLayers::SlidingOnly(layout) => window.map(|_| layout),
             },
         })
     }
@@ -682,9 +721,9 @@ impl Layer {
                 linear(d, i, c.mlp_bias, mlp.pp("up_proj"))?,
             )
         };
-        let post_attention_layernorm = match c.kind {
-            DecoderKind::Llama => Some(Norm::load(c, vb.pp("post_attention_layernorm"))?),
-            DecoderKind::Cohere2 { .. } => None,
+        let post_attention_layernorm = match c.layout.residual {
+            Residual::Sequential => Some(Norm::load(c, vb.pp("post_attention_layernorm"))?),
+            Residual::Parallel => None,
         };
         Ok(Self {
             input_layernorm: Norm::load(c, vb.pp("input_layernorm"))?,
@@ -755,10 +794,7 @@ impl Decoder {
             layers,
             norm: Norm::load(c, vb.pp("norm"))?,
             lm_head,
-            logit_scale: match c.kind {
-                DecoderKind::Llama => None,
-                DecoderKind::Cohere2 { logit_scale } => Some(logit_scale),
-            },
+            logit_scale: c.layout.logit_scale,
         })
     }
 

@@ -27,7 +27,8 @@ use candle_core::{D, DType, Device, Module, Tensor};
 use candle_nn::{LayerNorm, VarBuilder};
 use serde::Deserialize;
 
-use super::layers::{Activation, Attention, Linear, PatchEmbed};
+use super::Activation;
+use super::layers::{Attention, Linear, PatchEmbed};
 use super::towers::{Model, Towers};
 use super::{
     ModelError, ModelInfo, Result, Taps, load_processor, load_weights, parse_config, run_tapped,

@@ -4,47 +4,10 @@
 
 use candle_core::{DType, Module, Tensor};
 use candle_nn::{LayerNorm, VarBuilder};
-use serde::Deserialize;
 
 use super::attention::{Mask, attend};
 pub(crate) use super::cpu_ops::Linear;
-use super::{Taps, cpu_ops, run_tapped};
-
-/// HF's `hidden_act` names (`ACT2FN`) for the activations these families use.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
-pub enum Activation {
-    /// `gelu`: the exact, erf-based GELU.
-    #[serde(rename = "gelu")]
-    Gelu,
-    /// `gelu_pytorch_tanh` / `gelu_new` / `gelu_fast`: the tanh approximation.
-    #[serde(rename = "gelu_pytorch_tanh", alias = "gelu_new", alias = "gelu_fast")]
-    GeluTanh,
-    /// `quick_gelu`: `x * sigmoid(1.702 x)`.
-    #[serde(rename = "quick_gelu")]
-    QuickGelu,
-    #[serde(rename = "relu")]
-    Relu,
-    #[serde(rename = "silu", alias = "swish")]
-    Silu,
-}
-
-impl Activation {
-    /// On the CPU in parallel chunks ([`cpu_ops`]), elsewhere candle's ops.
-    pub fn forward(self, xs: &Tensor) -> candle_core::Result<Tensor> {
-        cpu_ops::apply_activation(self, xs)
-    }
-
-    /// candle's own ops, on any device.
-    pub(crate) fn forward_on_device(self, xs: &Tensor) -> candle_core::Result<Tensor> {
-        match self {
-            Self::Gelu => xs.gelu_erf(),
-            Self::GeluTanh => xs.gelu(),
-            Self::QuickGelu => xs * candle_nn::ops::sigmoid(&(xs * 1.702)?)?,
-            Self::Relu => xs.relu(),
-            Self::Silu => xs.silu(),
-        }
-    }
-}
+use super::{Activation, Taps, run_tapped};
 
 /// Multi-head self-attention as transformers' eager implementation computes
 /// it: `softmax(q kᵀ · scale + mask) v`, the softmax in `f32`, in tiles

@@ -23,8 +23,8 @@
 
 use candle_core::{D, DType, Device, Module, Tensor};
 use candle_nn::{LayerNorm, Linear, VarBuilder};
-use serde::Serialize;
-use utoipa::ToSchema;
+
+use super::OtterInfo;
 
 /// OTTER's `first_k_tokens`: text positions that weight the patches.
 pub const TEXT_TOKENS: usize = 15;
@@ -34,18 +34,6 @@ pub const TEMPERATURE: f64 = 0.07;
 
 /// `clip.tokenize` pads with token id 0.
 const PAD_ID: u32 = 0;
-
-/// What `source: otter` gives, for `/info`.
-#[derive(Debug, Clone, PartialEq, Serialize, ToSchema)]
-pub struct OtterInfo {
-    /// Width of the features: CLIP's joint space (`projection_dim`).
-    pub projection_dim: usize,
-    /// Text-token rows averaged: OTTER's 15 first positions, or all the text
-    /// tower takes when fewer.
-    pub text_tokens: usize,
-    /// The softmax temperature over patches.
-    pub temperature: f64,
-}
 
 /// The sizes [`TextAware::load`] needs from a CLIP config.
 pub(crate) struct TextAwareDims {

@@ -13,8 +13,8 @@ use candle_core::Device;
 use serde::Deserialize;
 
 use super::Activation;
-use super::causal_lm::OneOrMany;
-use super::decoder::{DecoderConfig, DecoderKind, RopeAngles};
+use super::decoder::{BlockLayout, DecoderConfig, RopeAngles};
+use super::text::OneOrMany;
 
 #[derive(Debug, Clone, Default, Deserialize)]
 struct RawRope {
@@ -151,7 +151,7 @@ impl Phi3Config {
         }
         let n = t.num_hidden_layers.unwrap_or(32);
         let decoder = DecoderConfig {
-            kind: DecoderKind::Llama,
+            layout: BlockLayout::LLAMA,
             hidden_size,
             intermediate_size: t.intermediate_size.unwrap_or(8192),
             num_attention_heads: heads,

@@ -25,7 +25,8 @@ use candle_nn::{Embedding, Linear, RmsNorm, VarBuilder};
 use image::DynamicImage;
 use serde::{Deserialize, Serialize};
 
-use super::layers::{Activation, Attention, additive_mask};
+use super::Activation;
+use super::layers::{Attention, additive_mask};
 use super::tokenizer::{TextTokenizer, text_inputs};
 use super::{
     BatchHiddenStates, EmbedModel, ImageSize, ModelError, ModelInfo, Prepared, Result, Taps,

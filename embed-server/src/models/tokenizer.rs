@@ -4,21 +4,9 @@
 use std::path::Path;
 
 use candle_core::{DType, Device, Tensor};
-use serde::Serialize;
 use tokenizers::{Tokenizer, TruncationParams};
 
-use super::{ModelError, Result, read_json};
-
-/// How a batch of prompts is padded (always on the right), mirroring how each
-/// family is used with transformers.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, utoipa::ToSchema)]
-#[serde(rename_all = "snake_case")]
-pub enum TextPadding {
-    /// To the longest prompt of the batch (`padding=True`): CLIP.
-    Longest,
-    /// To `max_length` (`padding="max_length"`), as SigLIP was trained.
-    MaxLength,
-}
+use super::{ModelError, Result, TextPadding, read_json};
 
 /// Token ids and padding mask for a batch of prompts, both `u32` `[B, L]` on
 /// the CPU; `lengths[b]` counts the real tokens of prompt `b`.

@@ -8,7 +8,6 @@
 
 use std::future::Future;
 use std::pin::Pin;
-use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, OnceLock};
 use std::time::{Duration, Instant};
 
@@ -18,7 +17,7 @@ use tokio::sync::Semaphore;
 
 use super::batch::{Job, run_batch};
 use super::{
-    Embedding, ItemInput, ItemPlan, ServiceError, ServiceLimits, Timings, max_prompt_bytes,
+    Embedding, ItemInput, ItemPlan, ServiceError, ServiceLimits, Ticket, Timings, max_prompt_bytes,
 };
 use crate::images::{ImageError, ImageLimits, decode_image};
 use crate::metrics::Metrics;
@@ -392,47 +391,4 @@ async fn join_in_order(
         });
     }
     out
-}
-
-/// Whether a request still wants its work: not cancelled (failed, or its
-/// client gone) and not past its deadline. Shared by its jobs and items.
-#[derive(Debug, Clone)]
-pub struct Ticket {
-    deadline: Instant,
-    cancelled: Arc<AtomicBool>,
-}
-
-/// Cancels its request's [`Ticket`] when the request's future ends, however
-/// it ends.
-pub(super) struct CancelOnDrop(Arc<AtomicBool>);
-
-impl Drop for CancelOnDrop {
-    fn drop(&mut self) {
-        self.0.store(true, Ordering::SeqCst);
-    }
-}
-
-impl Ticket {
-    pub(super) fn new(deadline: Instant) -> (Self, CancelOnDrop) {
-        let cancelled = Arc::new(AtomicBool::new(false));
-        (
-            Self {
-                deadline,
-                cancelled: cancelled.clone(),
-            },
-            CancelOnDrop(cancelled),
-        )
-    }
-
-    pub fn is_live(&self) -> bool {
-        !self.cancelled.load(Ordering::SeqCst) && Instant::now() < self.deadline
-    }
-
-    fn check(&self) -> Result<(), ServiceError> {
-        if self.is_live() {
-            Ok(())
-        } else {
-            Err(ServiceError::Timeout)
-        }
-    }
 }

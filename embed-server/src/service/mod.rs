@@ -10,17 +10,22 @@
 
 mod batch;
 mod engine;
+mod ticket;
 
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
+use serde::{Deserialize, Serialize};
+use utoipa::ToSchema;
+
 use crate::images::ImageLimits;
 use crate::metrics::Metrics;
-use crate::models::{ModelError, ModelInfo, Taps, Tower};
+use crate::models::{ModelError, ModelInfo, SourceRule, Taps, Tower};
 use crate::pooling::{Reduce, Source, layer_index};
 use crate::queue::{BatchLimits, QueueError};
 
-pub use engine::{Engine, Servable, Ticket};
+pub use engine::{Engine, Servable};
+pub use ticket::Ticket;
 
 /// One item of a request: an image, a prompt, or both (promptable models).
 #[derive(Debug, Clone, Default)]
@@ -30,13 +35,33 @@ pub struct ItemInput {
     pub prompt: Option<String>,
 }
 
-/// One representation a request asks for, of every item.
-#[derive(Debug, Clone, Copy, PartialEq)]
+/// The `layer` a request gets when it names none: the next-to-last hidden
+/// state, the paper's best.
+pub const DEFAULT_LAYER: i64 = -2;
+
+fn default_layer() -> i64 {
+    DEFAULT_LAYER
+}
+
+// The HTTP routes read it as it is (an entry of `outputs`; the single form
+// fills one from `layer`, `source`, `reduce`, `normalize`); its doc is the
+// OpenAPI schema's description.
+/// One representation: which hidden state, which positions, how pooled.
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize, Serialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+#[schema(as = Output)]
 pub struct OutputSpec {
-    /// Index into the `hidden_states` tuple; negative counts from the end.
+    /// Index into the `hidden_states` tuple (0 = embeddings, negative from
+    /// the end).
+    #[serde(default = "default_layer")]
+    #[schema(default = -2)]
     pub layer: i64,
+    #[serde(default)]
     pub source: Source,
+    #[serde(default)]
     pub reduce: Reduce,
+    /// L2-normalise the vector.
+    #[serde(default)]
     pub normalize: bool,
 }
 
@@ -337,20 +362,12 @@ impl EmbeddingService {
         options: &EmbedOptions,
     ) -> Result<(Vec<ItemPlan>, usize), ServiceError> {
         let info = &self.info;
-        if options.outputs.is_empty() {
-            return Err(ServiceError::unprocessable(
-                "outputs",
-                "`outputs` must hold at least one output",
-            ));
-        }
-        if options.outputs.len() > MAX_OUTPUTS {
-            return Err(ServiceError::unprocessable(
-                "outputs",
-                format!(
-                    "{} outputs; at most {MAX_OUTPUTS} per request",
-                    options.outputs.len()
-                ),
-            ));
+        let count = options.outputs.len();
+        if count == 0 || count > MAX_OUTPUTS {
+            return Err(ServiceError::Invalid {
+                param: Some("outputs".into()),
+                message: format!("`outputs` holds {count}; give 1 to {MAX_OUTPUTS}"),
+            });
         }
         let generates = options
             .outputs
@@ -367,43 +384,7 @@ impl EmbeddingService {
                 ),
             ));
         }
-        let otter = options
-            .outputs
-            .iter()
-            .position(|o| o.source == Source::Otter);
-        let mut otter_width = None;
-        if let Some(j) = otter {
-            let Some(features) = &info.otter else {
-                return Err(ServiceError::unprocessable(
-                    options.param(j, "source"),
-                    format!(
-                        "source=otter (OTTER's text-aware features) needs a CLIP checkpoint with both towers; `{}` has none",
-                        info.model_type
-                    ),
-                ));
-            };
-            otter_width = Some(features.projection_dim);
-            if let Some(k) = options
-                .outputs
-                .iter()
-                .position(|o| o.source != Source::Otter)
-            {
-                return Err(ServiceError::unprocessable(
-                    options.param(k, "source"),
-                    "source=otter takes an image with its prompt, every other source one or the other: ask for them in separate requests",
-                ));
-            }
-            if let Some(k) = options
-                .outputs
-                .iter()
-                .position(|o| o.reduce != Reduce::Mean)
-            {
-                return Err(ServiceError::unprocessable(
-                    options.param(k, "reduce"),
-                    "source=otter averages its text-token rows: use reduce=mean",
-                ));
-            }
-        }
+        let rule = self.extra_source_rule(options)?;
         let max_new_tokens = match (generates, options.max_new_tokens) {
             (Some(_), Some(0)) => {
                 return Err(ServiceError::unprocessable(
@@ -432,7 +413,7 @@ impl EmbeddingService {
         let mut plans = Vec::with_capacity(items.len());
         let mut width = None;
         for (i, item) in items.iter().enumerate() {
-            let (count, hidden_size) = self.item_widths(i, item, otter_width)?;
+            let (count, hidden_size) = self.item_widths(i, item, rule.as_ref())?;
             let outputs = options
                 .outputs
                 .iter()
@@ -444,11 +425,14 @@ impl EmbeddingService {
                             format!("items[{i}]: {e}"),
                         )
                     })?;
-                    if o.source == Source::Otter && layer + 1 != count {
+                    if rule.is_some_and(|r| r.source == o.source && r.last_layer_only)
+                        && layer + 1 != count
+                    {
                         return Err(ServiceError::unprocessable(
                             options.param(j, "layer"),
                             format!(
-                                "source=otter reads the last layer, as OTTER does: use layer -1 (or {}), not {}",
+                                "source={} reads the last layer only: use layer -1 (or {}), not {}",
+                                o.source.name(),
                                 count - 1,
                                 o.layer
                             ),
@@ -484,16 +468,80 @@ impl EmbeddingService {
         Ok((plans, width))
     }
 
+    /// The rule of the one source beyond `prompt` and `generated` that
+    /// `options` asks for, if any, checked against the model's
+    /// [`ModelInfo::extra_sources`]: the model serves it, a source whose
+    /// items are an image and a prompt together is the request's only one,
+    /// and its outputs use the `reduce` it takes.
+    fn extra_source_rule(
+        &self,
+        options: &EmbedOptions,
+    ) -> Result<Option<SourceRule>, ServiceError> {
+        let info = &self.info;
+        let Some(j) = options
+            .outputs
+            .iter()
+            .position(|o| !matches!(o.source, Source::Prompt | Source::Generated))
+        else {
+            return Ok(None);
+        };
+        let source = options.outputs[j].source;
+        let Some(rule) = info
+            .extra_sources()
+            .into_iter()
+            .find(|r| r.source == source)
+        else {
+            let (what, served_by) = source.describe();
+            return Err(ServiceError::unprocessable(
+                options.param(j, "source"),
+                format!(
+                    "source={} ({what}) needs {served_by}; `{}` has none",
+                    source.name(),
+                    info.model_type
+                ),
+            ));
+        };
+        let together = rule.image_and_prompt && !info.promptable;
+        if let Some(k) = options.outputs.iter().position(|o| o.source != source)
+            && together
+        {
+            return Err(ServiceError::unprocessable(
+                options.param(k, "source"),
+                format!(
+                    "source={} takes an image with its prompt, every other source one or the other: ask for them in separate requests",
+                    source.name()
+                ),
+            ));
+        }
+        if let Some(reduce) = rule.reduce
+            && let Some(k) = options
+                .outputs
+                .iter()
+                .position(|o| o.source == source && o.reduce != reduce)
+        {
+            return Err(ServiceError::unprocessable(
+                options.param(k, "reduce"),
+                format!(
+                    "source={} pools its rows one way only: use reduce={}",
+                    source.name(),
+                    reduce.name()
+                ),
+            ));
+        }
+        Ok(Some(rule))
+    }
+
     /// The hidden-state count and vector width of item `i`: an item without
     /// an image goes to the text tower; one with an image to the vision
     /// tower, or for promptable models (whose info describes the language
-    /// model) to the language model; for OTTER features (`otter_width`, the
-    /// request's only source) an image and its prompt go to both towers.
+    /// model) to the language model; for a source whose items are an image
+    /// and its prompt together (`rule`, the request's only source), both go
+    /// to the model together.
     fn item_widths(
         &self,
         i: usize,
         item: &ItemInput,
-        otter_width: Option<usize>,
+        rule: Option<&SourceRule>,
     ) -> Result<(usize, usize), ServiceError> {
         let info = &self.info;
         let refuse = |field: &str, message: String| {
@@ -502,14 +550,20 @@ impl EmbeddingService {
                 format!("items[{i}] {message}"),
             ))
         };
-        match (otter_width, &item.image, &item.prompt, &info.text) {
-            (Some(width), Some(_), Some(_), _) => Ok((info.num_hidden_states, width)),
-            (Some(_), image, _, _) => {
+        let together = rule.filter(|r| r.image_and_prompt && !info.promptable);
+        let pairs = info
+            .extra_sources()
+            .into_iter()
+            .find(|r| r.image_and_prompt && !info.promptable);
+        match (together, &item.image, &item.prompt, &info.text) {
+            (Some(r), Some(_), Some(_), _) => Ok((info.num_hidden_states, r.width)),
+            (Some(r), image, _, _) => {
                 let missing = if image.is_some() { "prompt" } else { "image" };
                 refuse(
                     missing,
                     format!(
-                        "has no {missing}: source=otter needs an image and a prompt (the task instruction)"
+                        "has no {missing}: source={} needs an image and a prompt (the task instruction)",
+                        r.source.name()
                     ),
                 )
             }
@@ -520,12 +574,16 @@ impl EmbeddingService {
                     info.model_type
                 ),
             ),
-            (None, Some(_), Some(_), _) if info.otter.is_some() => refuse(
+            (None, Some(_), Some(_), _) if pairs.is_some() => refuse(
                 "prompt",
-                format!(
-                    "has an image and a prompt: `{}` embeds them together only as OTTER's text-aware features (source=otter); send one or the other for source=prompt",
-                    info.model_type
-                ),
+                pairs
+                    .map(|p| format!(
+                        "has an image and a prompt: `{}` embeds them together only as {} (source={}); send one or the other for source=prompt",
+                        info.model_type,
+                        p.source.describe().0,
+                        p.source.name()
+                    ))
+                    .unwrap_or_default(),
             ),
             (None, Some(_), _, _) => Ok((info.num_hidden_states, info.hidden_size)),
             (None, None, _, Some(text)) => Ok((text.num_hidden_states, text.hidden_size)),

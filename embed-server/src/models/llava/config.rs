@@ -1,7 +1,7 @@
 //! `config.json` of `llava_next`, `llava_onevision`, `llava` (Pixtral) and
 //! `aya_vision` checkpoints: a vision tower (`clip_vision_model`,
 //! `siglip_vision_model` or `pixtral`), a causal LM `text_config` (see
-//! [`crate::models::causal_lm`]) and the keys that compose them, with
+//! [`crate::models::text`]) and the keys that compose them, with
 //! transformers' defaults (`LlavaNextConfig`, `LlavaOnevisionConfig`,
 //! `LlavaConfig`, `AyaVisionConfig`). The hub and transformers 5 write the same nested layout;
 //! they differ in the rotary keys, which are read both ways.
@@ -9,10 +9,10 @@
 use serde::Deserialize;
 
 use crate::models::Activation;
-use crate::models::causal_lm::CausalLmConfig;
 use crate::models::clip::ClipVisionConfig;
 use crate::models::pixtral::PixtralVisionConfig;
 use crate::models::siglip::SiglipVisionConfig;
+use crate::models::text::CausalLmConfig;
 
 /// Which vision tower.
 #[derive(Debug, Clone, PartialEq)]

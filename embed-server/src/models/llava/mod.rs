@@ -57,10 +57,10 @@ pub use got_ocr2::GotOcr2Processor;
 pub use pixtral::PixtralProcessor;
 pub use processor::{AnyresProcessor, Tiles, select_best_resolution};
 
-use super::causal_lm::generation_eos;
-use super::chat::ImagePrompter;
+use super::chat::{ImagePrompter, ImageSlot, ImageText};
 use super::chat_vlm::{ChatLm, ChatVlm};
 use super::decoder::{Decoder, RopeAngles};
+use super::text::generation_eos;
 use super::towers::VisionTower;
 use super::weights::LazySafetensors;
 use super::{
@@ -298,8 +298,12 @@ impl Llava {
             None => None,
         };
         let mut prompter = match &shuffle_processor {
-            Some(p) => ImagePrompter::load_expanding(dir, config.image_token_id, &p.image_marker)?,
-            None => ImagePrompter::load(dir, config.image_token_id)?,
+            Some(p) => ImagePrompter::load(
+                dir,
+                config.image_token_id,
+                ImageSlot::Marker(&p.image_marker),
+            )?,
+            None => ImagePrompter::load(dir, config.image_token_id, ImageSlot::Token)?,
         };
         let lazy = LazySafetensors::open(dir)?;
         let vision_probe = match config.vision {
@@ -569,21 +573,19 @@ impl Llava {
             ImagePath::Anyres { processor, .. } => {
                 let tiles = processor.process(image)?;
                 let tokens = self.image_tokens(tiles.image_size)?;
-                let ids = self.prompter.ids(prompt, tokens)?;
+                let ids = self.prompter.ids(prompt, &ImageText::Repeated(tokens))?;
                 (tiles, ids)
             }
             ImagePath::Pixtral { processor, .. } => {
                 let tiles = processor.process(image)?;
                 let placeholder = processor.placeholder(tiles.image_size);
-                let ids = self.prompter.ids_with(prompt, &placeholder)?;
+                let ids = self.prompter.ids(prompt, &ImageText::Ids(placeholder))?;
                 (tiles, ids)
             }
             ImagePath::Shuffled { processor, .. } => {
                 let tiles = processor.process(image)?;
                 let text = processor.image_text(tiles.pixel_values.dim(0)?);
-                let ids = self
-                    .prompter
-                    .ids_expanded(prompt, &processor.image_marker, &text)?;
+                let ids = self.prompter.ids(prompt, &ImageText::Text(text))?;
                 (tiles, ids)
             }
         };
@@ -798,51 +800,11 @@ impl Llava {
         }
         let features = self.image_features(batch)?;
         let s = batch.iter().map(|i| i.seq_len()).max().unwrap_or(0);
-        let d = self.config.text.decoder.hidden_size;
-        let mut rows = Vec::with_capacity(batch.len());
-        let mut positions = Vec::with_capacity(batch.len() * s);
-        for (item, feats) in batch.iter().zip(&features) {
-            let ids = &item.input_ids;
-            let n = ids.len();
-            let image = self.config.image_token_id;
-            let count = ids.iter().filter(|&&i| i == image).count();
-            if count != feats.dim(0)? {
-                return Err(ModelError::InvalidInput(format!(
-                    "{count} image tokens for {} image features",
-                    feats.dim(0)?
-                )));
-            }
-            // Text embeddings, then the features: each position picks its row.
-            let mut next = n as u32;
-            let index: Vec<u32> = ids
-                .iter()
-                .enumerate()
-                .map(|(i, &id)| {
-                    if id == image {
-                        next += 1;
-                        next - 1
-                    } else {
-                        i as u32
-                    }
-                })
-                .collect();
-            let text = self.lm.decoder.embed(ids)?.to_dtype(self.lm.dtype)?;
-            let all = Tensor::cat(&[&text, &feats.to_dtype(self.lm.dtype)?], 0)?;
-            let index = Tensor::from_vec(index, n, &self.lm.device)?;
-            let mut row = all.index_select(&index, 0)?;
-            if n < s {
-                row = Tensor::cat(
-                    &[
-                        &row,
-                        &Tensor::zeros((s - n, d), self.lm.dtype, &self.lm.device)?,
-                    ],
-                    0,
-                )?;
-            }
-            rows.push(row);
-            positions.extend(0..s as u32);
-        }
-        let x = Tensor::stack(&rows, 0)?;
+        let ids = batch.iter().map(|i| i.input_ids.as_slice());
+        let x = self
+            .lm
+            .merge_image_features(ids.zip(&features), self.config.image_token_id)?;
+        let positions: Vec<u32> = batch.iter().flat_map(|_| 0..s as u32).collect();
         let rope = RopeAngles::from_positions(
             &self.inv_freq,
             &positions,

@@ -29,7 +29,8 @@ use serde::Deserialize;
 pub use generate::Generated;
 pub use processor::{MolmoInputs, MolmoProcessor, ProcessorConfig, SpecialTokens, prompt_text};
 
-use super::layers::{Activation, additive_mask};
+use super::Activation;
+use super::layers::additive_mask;
 use super::{
     Answer, BatchHiddenStates, EmbedModel, ImageMarkers, ImageSize, ModelError, ModelInfo,
     Prepared, Result, Taps, Tower, expect_language, image_and_prompt, language_item, parse_config,
@@ -600,6 +601,7 @@ impl EmbedModel for Molmo {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::models::test_support::max_diff;
 
     const _: () = {
         const fn shared<T: Send + Sync>() {}
@@ -621,20 +623,6 @@ mod tests {
             dir.display()
         );
         dir
-    }
-
-    fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
-        assert_eq!(a.dims(), b.dims());
-        (a - b)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .max(0)
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap()
     }
 
     #[test]

@@ -8,7 +8,8 @@ use candle_core::{Module, Tensor};
 use candle_nn::{LayerNorm, Linear, VarBuilder};
 
 use super::VisionConfig;
-use crate::models::layers::{Activation, Attention};
+use crate::models::Activation;
+use crate::models::layers::Attention;
 
 /// `resblocks.{i}`: pre-norm attention and MLP, each with a residual.
 struct ResBlock {

@@ -37,12 +37,12 @@ use image::DynamicImage;
 pub use config::{Phi4MmConfig, VisionConfig};
 pub use processor::{HdImage, HdProcessor};
 
-use super::causal_lm::generation_eos;
-use super::chat::ImagePrompter;
+use super::chat::{ImagePrompter, ImageSlot, ImageText};
 use super::chat_vlm::{ChatLm, ChatVlm, decode_greedy};
 use super::decoder::{Decoder, RopeAngles};
 use super::greedy;
 use super::lora::{Adapter, LoraInfo};
+use super::text::generation_eos;
 use super::weights::LazySafetensors;
 use super::{Answer, ImageMarkers, ImageSize, ModelError, ModelInfo, Result, Taps, read_json};
 use vision::ImageEmbedding;
@@ -158,7 +158,8 @@ impl Phi4Mm {
             });
         }
         // The hub's template takes string content: the model card's turn.
-        let prompter = ImagePrompter::load_with(dir, v.image_token_id, Some(TEXT_IMAGE))?;
+        let prompter =
+            ImagePrompter::load(dir, v.image_token_id, ImageSlot::StringContent(TEXT_IMAGE))?;
         let lazy = LazySafetensors::open(dir)?;
         let naming = Naming::probe(&lazy);
         let lora_dir = dir.join("vision-lora");
@@ -232,7 +233,9 @@ impl Phi4Mm {
     /// The processor's outputs for one image and prompt (CPU only).
     pub fn process(&self, image: &DynamicImage, prompt: &str) -> Result<Phi4MmInput> {
         let image = self.images.process(image)?;
-        let input_ids = self.prompter.ids(prompt, image.tokens)?;
+        let input_ids = self
+            .prompter
+            .ids(prompt, &ImageText::Repeated(image.tokens))?;
         Ok(Phi4MmInput { input_ids, image })
     }
 
@@ -270,50 +273,12 @@ impl Phi4Mm {
         }
         let images: Vec<&HdImage> = batch.iter().map(|i| &i.image).collect();
         let features = self.vision.forward(&images, self.lm.dtype)?;
-        let s = batch.iter().map(|i| i.seq_len()).max().unwrap_or(0);
-        let d = self.config.text.decoder.hidden_size;
-        let image = self.config.vision.image_token_id;
-        let mut rows = Vec::with_capacity(batch.len());
-        for (item, feats) in batch.iter().zip(&features) {
-            let ids = &item.input_ids;
-            let n = ids.len();
-            let count = ids.iter().filter(|&&i| i == image).count();
-            if count != feats.dim(0)? {
-                return Err(ModelError::InvalidInput(format!(
-                    "{count} image tokens for {} image features",
-                    feats.dim(0)?
-                )));
-            }
-            // Text embeddings, then the features: each position picks its row.
-            let mut next = n as u32;
-            let index: Vec<u32> = ids
-                .iter()
-                .enumerate()
-                .map(|(i, &id)| {
-                    if id == image {
-                        next += 1;
-                        next - 1
-                    } else {
-                        i as u32
-                    }
-                })
-                .collect();
-            let text = self.lm.decoder.embed(ids)?.to_dtype(self.lm.dtype)?;
-            let all = Tensor::cat(&[&text, &feats.to_dtype(self.lm.dtype)?], 0)?;
-            let mut row = all.index_select(&Tensor::from_vec(index, n, &self.lm.device)?, 0)?;
-            if n < s {
-                row = Tensor::cat(
-                    &[
-                        &row,
-                        &Tensor::zeros((s - n, d), self.lm.dtype, &self.lm.device)?,
-                    ],
-                    0,
-                )?;
-            }
-            rows.push(row);
-        }
+        let ids = batch.iter().map(|i| i.input_ids.as_slice());
+        let x = self
+            .lm
+            .merge_image_features(ids.zip(&features), self.config.vision.image_token_id)?;
         let lengths = batch.iter().map(|i| i.seq_len()).collect();
-        Ok((Tensor::stack(&rows, 0)?, lengths))
+        Ok((x, lengths))
     }
 
     /// Positions `0..t` of every row, each row's rotary frequencies chosen

@@ -8,8 +8,9 @@
 use serde::Deserialize;
 
 use crate::models::Activation;
-use crate::models::causal_lm::{OneOrMany, qwen2_sliding_windows};
-use crate::models::decoder::{DecoderConfig, DecoderKind};
+use crate::models::decoder::{BlockLayout, DecoderConfig};
+use crate::models::text::OneOrMany;
+use crate::models::text::qwen2::sliding_windows as qwen2_sliding_windows;
 
 #[derive(Debug, Clone, Default, Deserialize)]
 struct RawRope {
@@ -268,7 +269,7 @@ impl QwenVlConfig {
             text.layer_types.as_deref(),
         )?;
         let decoder = DecoderConfig {
-            kind: DecoderKind::Llama,
+            layout: BlockLayout::LLAMA,
             hidden_size: text.hidden_size,
             intermediate_size: text.intermediate_size,
             num_attention_heads: heads,

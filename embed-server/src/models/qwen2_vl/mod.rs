@@ -25,11 +25,11 @@ use image::DynamicImage;
 pub use config::{Generation, QwenVlConfig};
 pub use processor::{ImagePatches, QwenImageProcessor, smart_resize};
 
-use super::causal_lm::generation_eos;
-use super::chat::ImagePrompter;
+use super::chat::{ImagePrompter, ImageSlot, ImageText};
 use super::chat_vlm::{ChatLm, ChatVlm};
 use super::decoder::{Decoder, RopeAngles, inverse_frequencies};
 use super::lora::{Adapter, LoraInfo};
+use super::text::generation_eos;
 use super::weights::LazySafetensors;
 use super::{ImageMarkers, ImageSize, ModelError, ModelInfo, Result, read_json};
 use processor::mrope_positions;
@@ -125,7 +125,7 @@ impl QwenVl {
                 ),
             });
         }
-        let mut prompter = ImagePrompter::load(dir, config.image_token_id)?;
+        let mut prompter = ImagePrompter::load(dir, config.image_token_id, ImageSlot::Token)?;
         // `get_rope_index` finds images by their vision-start token, and
         // the processor expands the video placeholder as it does the image's.
         prompter.reserve_ids([config.vision_start_token_id]);
@@ -213,7 +213,7 @@ impl QwenVl {
         let patches = self.images.process(image, v.in_channels)?;
         let m = v.spatial_merge_size;
         let tokens = patches.num_tokens(m);
-        let input_ids = self.prompter.ids(prompt, tokens)?;
+        let input_ids = self.prompter.ids(prompt, &ImageText::Repeated(tokens))?;
         let grid = (patches.grid.1 / m, patches.grid.2 / m);
         let (positions, next_position) =
             mrope_positions(&input_ids, self.config.image_token_id, &[grid])?;

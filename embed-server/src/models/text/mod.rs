@@ -1,0 +1,317 @@
+//! The causal language models the composed VLMs put after their vision
+//! tower, keyed by their `text_config`'s `model_type` as the families are by
+//! theirs: one file per architecture ([`llama`], [`mistral`], [`qwen2`],
+//! [`cohere2`]) gives transformers' defaults for its config class and maps
+//! the keys onto the shared decoder's [`DecoderConfig`]; [`ARCHITECTURES`]
+//! lists them, so a VLM on a new text model adds a file and a line here and
+//! edits no other family. The rotary keys are read in [`rope`].
+
+mod cohere2;
+mod llama;
+mod mistral;
+pub(crate) mod qwen2;
+mod rope;
+
+use std::path::Path;
+
+use serde::Deserialize;
+
+use super::decoder::{BlockLayout, DecoderConfig, RopeScaling, scaled_inverse_frequencies};
+use super::{Activation, Result, read_json};
+use rope::RawRope;
+
+/// Every text architecture, by `model_type`.
+const ARCHITECTURES: &[Arch] = &[llama::ARCH, mistral::ARCH, qwen2::ARCH, cohere2::ARCH];
+
+/// One text architecture: its config class's defaults and how its keys map
+/// onto the decoder.
+struct Arch {
+    model_type: &'static str,
+    defaults: Defaults,
+    layout: fn(&RawText, &serde_json::Value, usize) -> std::result::Result<Layout, String>,
+}
+
+/// What a config class fills in for absent keys.
+struct Defaults {
+    vocab_size: usize,
+    hidden_size: usize,
+    intermediate_size: usize,
+    num_hidden_layers: usize,
+    num_attention_heads: usize,
+    /// `None`: as many as the attention heads.
+    num_key_value_heads: Option<usize>,
+    max_position_embeddings: usize,
+    eos_token_id: Option<u32>,
+    /// Whether `head_dim` is read (else it is `hidden / heads`).
+    reads_head_dim: bool,
+}
+
+impl Defaults {
+    /// `LlamaConfig`'s, which the others start from.
+    const LLAMA: Defaults = Defaults {
+        vocab_size: 32000,
+        hidden_size: 4096,
+        intermediate_size: 11008,
+        num_hidden_layers: 32,
+        num_attention_heads: 32,
+        num_key_value_heads: None,
+        max_position_embeddings: 2048,
+        eos_token_id: Some(2),
+        reads_head_dim: true,
+    };
+}
+
+/// What an architecture decides beyond the widths.
+struct Layout {
+    block: BlockLayout,
+    norm_eps: f64,
+    qkv_bias: bool,
+    o_bias: bool,
+    mlp_bias: bool,
+    sliding_windows: Vec<Option<usize>>,
+    /// When neither the text config nor the top-level one says.
+    tie_word_embeddings: bool,
+}
+
+/// An int, or a list of ints (`eos_token_id`).
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(untagged)]
+pub(crate) enum OneOrMany {
+    One(u32),
+    Many(Vec<u32>),
+}
+
+impl OneOrMany {
+    pub fn to_vec(&self) -> Vec<u32> {
+        match self {
+            Self::One(i) => vec![*i],
+            Self::Many(v) => v.clone(),
+        }
+    }
+}
+
+/// Every key the architectures read; `None` takes the class's default.
+#[derive(Debug, Clone, Default, Deserialize)]
+struct RawText {
+    model_type: Option<String>,
+    vocab_size: Option<usize>,
+    hidden_size: Option<usize>,
+    intermediate_size: Option<usize>,
+    num_hidden_layers: Option<usize>,
+    num_attention_heads: Option<usize>,
+    num_key_value_heads: Option<usize>,
+    head_dim: Option<usize>,
+    hidden_act: Option<Activation>,
+    max_position_embeddings: Option<usize>,
+    rms_norm_eps: Option<f64>,
+    layer_norm_eps: Option<f64>,
+    logit_scale: Option<f64>,
+    sliding_window_pattern: Option<usize>,
+    attention_bias: Option<bool>,
+    mlp_bias: Option<bool>,
+    sliding_window: Option<usize>,
+    use_sliding_window: Option<bool>,
+    max_window_layers: Option<usize>,
+    layer_types: Option<Vec<String>>,
+    rope_parameters: Option<RawRope>,
+    rope_scaling: Option<RawRope>,
+    rope_theta: Option<f64>,
+    eos_token_id: Option<OneOrMany>,
+    tie_word_embeddings: Option<bool>,
+}
+
+/// A causal LM's `text_config`, resolved.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CausalLmConfig {
+    pub model_type: String,
+    pub decoder: DecoderConfig,
+    pub rope_theta: f64,
+    pub rope_scaling: RopeScaling,
+    pub max_position_embeddings: usize,
+    pub eos_token_ids: Vec<u32>,
+}
+
+impl CausalLmConfig {
+    /// `text_config`; `default_type` when it names no `model_type`, and
+    /// `tie_word_embeddings` from the top-level config when it has none.
+    pub fn from_value(
+        value: &serde_json::Value,
+        default_type: &str,
+        top_tie: Option<bool>,
+    ) -> std::result::Result<Self, String> {
+        let t: RawText =
+            serde_json::from_value(value.clone()).map_err(|e| format!("text_config: {e}"))?;
+        let model_type = t.model_type.clone().unwrap_or_else(|| default_type.into());
+        let arch = ARCHITECTURES
+            .iter()
+            .find(|a| a.model_type == model_type)
+            .ok_or_else(|| {
+                let known: Vec<_> = ARCHITECTURES.iter().map(|a| a.model_type).collect();
+                format!(
+                    "text_config model_type `{model_type}` is not implemented (supported: {})",
+                    known.join(", ")
+                )
+            })?;
+        let d = &arch.defaults;
+        let hidden_size = t.hidden_size.unwrap_or(d.hidden_size);
+        let heads = t.num_attention_heads.unwrap_or(d.num_attention_heads);
+        if heads == 0 {
+            return Err("num_attention_heads is 0".into());
+        }
+        let head_dim = match t.head_dim {
+            Some(h) if d.reads_head_dim => h,
+            _ => hidden_size / heads,
+        };
+        let kv_heads = t
+            .num_key_value_heads
+            .or(d.num_key_value_heads)
+            .unwrap_or(heads);
+        if kv_heads == 0 || !heads.is_multiple_of(kv_heads) || !head_dim.is_multiple_of(2) {
+            return Err(format!(
+                "num_attention_heads {heads} must be a multiple of num_key_value_heads {kv_heads}, and head_dim {head_dim} even"
+            ));
+        }
+        let layers = t.num_hidden_layers.unwrap_or(d.num_hidden_layers);
+        let layout = (arch.layout)(&t, value, layers)?;
+        let decoder = DecoderConfig {
+            layout: layout.block,
+            hidden_size,
+            intermediate_size: t.intermediate_size.unwrap_or(d.intermediate_size),
+            num_attention_heads: heads,
+            num_key_value_heads: kv_heads,
+            head_dim,
+            rms_norm_eps: layout.norm_eps,
+            hidden_act: t.hidden_act.unwrap_or(Activation::Silu),
+            qkv_bias: layout.qkv_bias,
+            o_bias: layout.o_bias,
+            mlp_bias: layout.mlp_bias,
+            fused_projections: false,
+            sliding_windows: layout.sliding_windows,
+            vocab_size: t.vocab_size.unwrap_or(d.vocab_size),
+            tie_word_embeddings: t
+                .tie_word_embeddings
+                .or(top_tie)
+                .unwrap_or(layout.tie_word_embeddings),
+        };
+        let rope = t
+            .rope_parameters
+            .clone()
+            .or_else(|| t.rope_scaling.clone())
+            .unwrap_or_default();
+        let rope_theta = rope.rope_theta.or(t.rope_theta).unwrap_or(10000.0);
+        let max_position_embeddings = t
+            .max_position_embeddings
+            .unwrap_or(d.max_position_embeddings);
+        let rope_scaling = rope.scaling(max_position_embeddings)?;
+        Ok(Self {
+            model_type,
+            decoder,
+            rope_theta,
+            rope_scaling,
+            max_position_embeddings,
+            eos_token_ids: t
+                .eos_token_id
+                .or(d.eos_token_id.map(OneOrMany::One))
+                .map(|e| e.to_vec())
+                .unwrap_or_default(),
+        })
+    }
+
+    /// The rotary frequencies (`head_dim / 2`).
+    pub fn inverse_frequencies(&self) -> Vec<f32> {
+        scaled_inverse_frequencies(self.rope_theta, self.decoder.head_dim, self.rope_scaling)
+    }
+}
+
+/// `eos_token_id` of `generation_config.json`, which transformers' generate
+/// stops at (it may list several).
+pub(crate) fn generation_eos(dir: &Path) -> Result<Option<Vec<u32>>> {
+    let path = dir.join("generation_config.json");
+    if !path.is_file() {
+        return Ok(None);
+    }
+    let value = read_json(&path)?;
+    Ok(value
+        .get("eos_token_id")
+        .and_then(|v| serde_json::from_value::<OneOrMany>(v.clone()).ok())
+        .map(|e| e.to_vec()))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::models::decoder::{NormKind, Residual, RopeScaling};
+
+    #[test]
+    fn defaults_follow_each_model_type() {
+        let m = CausalLmConfig::from_value(
+            &serde_json::json!({"model_type": "mistral"}),
+            "llama",
+            None,
+        )
+        .unwrap();
+        assert_eq!(m.decoder.num_key_value_heads, 8);
+        assert_eq!(m.decoder.sliding_windows[0], Some(4096));
+        assert!(!m.decoder.qkv_bias);
+        let m = CausalLmConfig::from_value(
+            &serde_json::json!({"model_type": "mistral", "sliding_window": null}),
+            "llama",
+            None,
+        )
+        .unwrap();
+        assert_eq!(m.decoder.sliding_windows[0], None);
+        let q = CausalLmConfig::from_value(
+            &serde_json::json!({"model_type": "qwen2"}),
+            "llama",
+            Some(true),
+        )
+        .unwrap();
+        assert!(q.decoder.qkv_bias && !q.decoder.o_bias);
+        assert!(q.decoder.tie_word_embeddings);
+        assert!(q.eos_token_ids.is_empty());
+        let l = CausalLmConfig::from_value(
+            &serde_json::json!({"attention_bias": true, "rope_theta": 500000.0,
+                "rope_scaling": {"type": "llama3", "factor": 8.0, "low_freq_factor": 1.0, "high_freq_factor": 4.0}}),
+            "llama",
+            None,
+        )
+        .unwrap();
+        assert_eq!(l.model_type, "llama");
+        assert!(l.decoder.qkv_bias && l.decoder.o_bias && !l.decoder.mlp_bias);
+        assert_eq!(l.rope_theta, 500000.0);
+        assert!(matches!(
+            l.rope_scaling,
+            RopeScaling::Llama3 { original_max_position_embeddings, .. } if original_max_position_embeddings == 2048.0
+        ));
+        let yarn = serde_json::json!({"rope_parameters": {"rope_type": "yarn", "factor": 4.0}});
+        assert!(
+            CausalLmConfig::from_value(&yarn, "llama", None)
+                .unwrap_err()
+                .contains("yarn")
+        );
+        let c = CausalLmConfig::from_value(
+            &serde_json::json!({"model_type": "cohere2", "num_hidden_layers": 5, "sliding_window_pattern": 2,
+                "hidden_size": 64, "num_attention_heads": 4, "head_dim": 99, "attention_bias": true}),
+            "llama",
+            None,
+        )
+        .unwrap();
+        let w = Some(4096);
+        assert_eq!(c.decoder.sliding_windows, vec![w, None, w, None, w]);
+        assert_eq!(c.decoder.head_dim, 16);
+        assert!(c.decoder.qkv_bias && c.decoder.o_bias && !c.decoder.mlp_bias);
+        assert!(c.decoder.tie_word_embeddings);
+        assert_eq!(c.decoder.layout.residual, Residual::Parallel);
+        assert_eq!(c.decoder.layout.norm, NormKind::BiasFreeLayer);
+        assert_eq!(c.decoder.layout.logit_scale, Some(0.0625));
+        assert_eq!(l.decoder.layout, BlockLayout::LLAMA);
+        assert_eq!(
+            (c.decoder.rms_norm_eps, c.eos_token_ids.clone()),
+            (1e-5, vec![255001])
+        );
+        let null = serde_json::json!({"model_type": "cohere2", "sliding_window": null});
+        assert!(CausalLmConfig::from_value(&null, "llama", None).is_err());
+        let gemma = serde_json::json!({"model_type": "gemma"});
+        assert!(CausalLmConfig::from_value(&gemma, "llama", None).is_err());
+    }
+}
