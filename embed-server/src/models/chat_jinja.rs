@@ -13,8 +13,10 @@
 //!   HTML characters, which transformers' does not);
 //! - Python's string and dict methods (`strip()`, `split()`, `items()`, ...)
 //!   from minijinja-contrib's pycompat;
-//! - Python's printing of scalars: `{{ x }}` writes `True`, `False`, `None`
-//!   and floats as `repr` does (`1e+16`, `1.5e-07`).
+//! - Python's printing: `{{ x }}` writes `True`, `False`, `None` and floats
+//!   as `repr` does (`1e+16`, `1.5e-07`), and lists and dicts as `str` does
+//!   (`['a', "it's", 1.0]`, `{'k': None}`); a tuple literal prints as a list
+//!   (minijinja has no tuples).
 
 use std::borrow::Cow;
 use std::fmt::Write as _;
@@ -37,25 +39,109 @@ pub fn environment(name: &'static str, text: &str) -> Result<Environment<'static
     Ok(env)
 }
 
-/// How jinja2 prints a value: through Python's `str`, so booleans, None and
-/// floats read as Python writes them; everything else as minijinja does.
+/// How jinja2 prints a value: through Python's `str`, so booleans, None,
+/// floats, lists and dicts read as Python writes them; strings and
+/// everything else as minijinja does.
 fn python_formatter(
     out: &mut minijinja::Output,
     state: &minijinja::State,
     value: &Value,
 ) -> Result<(), Error> {
-    let text = match value.kind() {
-        ValueKind::Bool => Some(if value.is_true() { "True" } else { "False" }.to_string()),
-        ValueKind::None => Some("None".to_string()),
-        ValueKind::Number if !value.is_integer() => {
-            f64::try_from(value.clone()).ok().map(py_float_repr)
+    match value.kind() {
+        ValueKind::Bool | ValueKind::None | ValueKind::Number | ValueKind::Seq | ValueKind::Map => {
+            let mut text = String::new();
+            py_repr(&mut text, value)?;
+            out.write_str(&text).map_err(Error::from)
         }
-        _ => None,
-    };
-    match text {
-        Some(text) => out.write_str(&text).map_err(Error::from),
-        None => minijinja::escape_formatter(out, state, value),
+        _ => minijinja::escape_formatter(out, state, value),
     }
+}
+
+/// Python's `repr` of a template value: scalars, strings, lists and dicts
+/// (nested), others as minijinja prints them.
+fn py_repr(out: &mut String, value: &Value) -> Result<(), Error> {
+    match value.kind() {
+        ValueKind::Bool => out.push_str(if value.is_true() { "True" } else { "False" }),
+        ValueKind::None => out.push_str("None"),
+        ValueKind::Number if !value.is_integer() => match f64::try_from(value.clone()) {
+            Ok(f) => out.push_str(&py_float_repr(f)),
+            Err(_) => out.push_str(&value.to_string()),
+        },
+        ValueKind::String => py_str_repr(out, value.as_str().unwrap_or_default()),
+        ValueKind::Seq => {
+            out.push('[');
+            for (i, item) in value.try_iter()?.enumerate() {
+                if i > 0 {
+                    out.push_str(", ");
+                }
+                py_repr(out, &item)?;
+            }
+            out.push(']');
+        }
+        ValueKind::Map => {
+            out.push('{');
+            for (i, key) in value.try_iter()?.enumerate() {
+                if i > 0 {
+                    out.push_str(", ");
+                }
+                py_repr(out, &key)?;
+                out.push_str(": ");
+                py_repr(out, &value.get_item(&key)?)?;
+            }
+            out.push('}');
+        }
+        _ => out.push_str(&value.to_string()),
+    }
+    Ok(())
+}
+
+/// Python's `repr(str)`: single quotes unless the text holds a `'` and no
+/// `"`; backslash escapes for the quote, `\\`, `\t`, `\n`, `\r`, and `\xNN`
+/// / `\uNNNN` / `\UNNNNNNNN` for characters Python does not print (controls,
+/// separators other than the space, format characters, private use;
+/// unassigned code points, which need Unicode's tables, print as
+/// themselves).
+fn py_str_repr(out: &mut String, s: &str) {
+    let quote = if s.contains('\'') && !s.contains('"') {
+        '"'
+    } else {
+        '\''
+    };
+    out.push(quote);
+    for c in s.chars() {
+        match c {
+            '\\' => out.push_str("\\\\"),
+            '\t' => out.push_str("\\t"),
+            '\n' => out.push_str("\\n"),
+            '\r' => out.push_str("\\r"),
+            c if c == quote => {
+                out.push('\\');
+                out.push(c);
+            }
+            c if !py_printable(c) => {
+                let n = c as u32;
+                let _ = match n {
+                    0..=0xff => write!(out, "\\x{n:02x}"),
+                    0x100..=0xffff => write!(out, "\\u{n:04x}"),
+                    _ => write!(out, "\\U{n:08x}"),
+                };
+            }
+            c => out.push(c),
+        }
+    }
+    out.push(quote);
+}
+
+/// `str.isprintable` for one character, without the unassigned code points
+/// (see [`py_str_repr`]).
+fn py_printable(c: char) -> bool {
+    !matches!(c as u32,
+        0x00..=0x1f | 0x7f..=0xa0 | 0xad
+        | 0x600..=0x605 | 0x61c | 0x6dd | 0x70f | 0x890..=0x891 | 0x8e2 | 0x1680 | 0x180e
+        | 0x2000..=0x200f | 0x2028..=0x202f | 0x205f..=0x2064 | 0x2066..=0x206f
+        | 0x3000 | 0xd800..=0xf8ff | 0xfeff | 0xfff9..=0xfffb
+        | 0x110bd | 0x110cd | 0x13430..=0x1343f | 0x1bca0..=0x1bca3 | 0x1d173..=0x1d17a
+        | 0xe0001 | 0xe0020..=0xe007f | 0xf0000..=0x10ffff)
 }
 
 fn raise_exception(message: String) -> Result<String, Error> {
@@ -585,6 +671,27 @@ mod tests {
                 minijinja::context! {}
             ),
             "023"
+        );
+    }
+
+    /// The expected text is what transformers 5.23's jinja2 environment
+    /// (Python 3.11) renders for the same template and values.
+    #[test]
+    fn lists_and_dicts_print_as_python_does() {
+        let ctx = Value::from_serialize(serde_json::json!({
+            "a": ["x", "it's", "say \"hi\"", "both ' \"", "tab\tnl\n\\", "é☃", "\u{7}", "\u{a0}\u{200b}\u{e0001}"],
+            "b": {"a": 1, "b": [1, {"c": null}], "t": false},
+            "c": [1.0, 1e16, -0.0, 2],
+            "d": [[]],
+            "s": "plain 'text'",
+        }));
+        let out = render(
+            "{{ a }}|{{ b }}|{{ c }}|{{ d }}|{{ [1, 2.5, none, true] }}|{{ {'k': 'v'} }}|{{ [] }}|{{ {} }}|{{ s }}",
+            ctx,
+        );
+        assert_eq!(
+            out,
+            r#"['x', "it's", 'say "hi"', 'both \' "', 'tab\tnl\n\\', 'é☃', '\x07', '\xa0\u200b\U000e0001']|{'a': 1, 'b': [1, {'c': None}], 't': False}|[1.0, 1e+16, -0.0, 2]|[[]]|[1, 2.5, None, True]|{'k': 'v'}|[]|{}|plain 'text'"#
         );
     }
 }
