@@ -346,6 +346,34 @@ pub fn mean_rows(path: &Path, name: &str, width: usize) -> Vec<f64> {
         .collect()
 }
 
+/// A chat-VLM fixture folder of `tests/parity/make_*.py`: its test images
+/// (`NAME.png`) and each case's reference tensors (`refs/CASE.safetensors`).
+pub struct ChatFixtures(pub PathBuf);
+
+impl ChatFixtures {
+    /// Test image `name`, base64-encoded for a request.
+    pub fn image_b64(&self, name: &str) -> String {
+        file_b64(&self.0.join(format!("{name}.png")))
+    }
+
+    /// The reference file of `case`.
+    pub fn refs(&self, case: &str) -> PathBuf {
+        self.0.join("refs").join(format!("{case}.safetensors"))
+    }
+
+    /// The mean over the generated positions of `case`'s
+    /// `generated.<layer>`.
+    pub fn generated_mean(&self, case: &str, layer: usize, width: usize) -> Vec<f64> {
+        mean_rows(&self.refs(case), &format!("generated.{layer}"), width)
+    }
+}
+
+/// The prompts the chat fixtures' cases use: the paper's best prompt with
+/// the MetaWorld object, and a question.
+pub const FOCUS_PROMPT: &str =
+    "Do not describe background features. Focus on the robot arm and the drawer handle.";
+pub const DOING_PROMPT: &str = "What is the robot doing?";
+
 /// Asserts `|got - want| <= atol + rtol·|want|` everywhere (and equal
 /// widths); returns the largest `|got - want|`.
 pub fn assert_close<W: Copy + Into<f64>>(

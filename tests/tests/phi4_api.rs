@@ -7,34 +7,21 @@
 
 use promptlam_tests::json_vector as vector;
 use promptlam_tests::{
-    Server, assert_close, file_b64, mean_rows, phi4_mm_models, post_json, safetensors_f32,
+    ChatFixtures, DOING_PROMPT, FOCUS_PROMPT, Server, assert_close, phi4_mm_models, post_json,
+    safetensors_f32,
 };
 use serde_json::{Value, json};
 
 const ATOL: f64 = 1e-4;
 const RTOL: f64 = 1e-4;
-const FOCUS: &str =
-    "Do not describe background features. Focus on the robot arm and the drawer handle.";
-const DOING: &str = "What is the robot doing?";
 
 /// `|got - want| <= ATOL + RTOL·|want|` everywhere.
 fn close<W: Copy + Into<f64>>(got: &[f64], want: &[W], what: &str) {
     assert_close(got, want, ATOL, RTOL, what);
 }
 
-fn image_b64(name: &str) -> String {
-    file_b64(&phi4_mm_models().join(format!("{name}.png")))
-}
-
-/// Mean over the generated positions of a reference `generated.<layer>`.
-fn generated_mean(case: &str, layer: usize, width: usize) -> Vec<f64> {
-    mean_rows(&refs(case), &format!("generated.{layer}"), width)
-}
-
-fn refs(case: &str) -> std::path::PathBuf {
-    phi4_mm_models()
-        .join("refs")
-        .join(format!("{case}.safetensors"))
+fn fixtures() -> ChatFixtures {
+    ChatFixtures(phi4_mm_models())
 }
 
 /// Prompt means of layer -2 of the test images, checked against the
@@ -45,14 +32,14 @@ fn check_means(server: &Server, images: &[&str]) -> Vec<Vec<f64>> {
     images
         .iter()
         .map(|image| {
-            let item = json!([{"image": image_b64(image), "prompt": FOCUS}]);
+            let item = json!([{"image": fixtures().image_b64(image), "prompt": FOCUS_PROMPT}]);
             let case = format!("{image}__focus");
             let (status, mean) = post_json(&client, &url, &json!({"items": item, "layer": -2}));
             assert_eq!(status, 200, "{case}: {mean}");
             let got = vector(&mean["data"][0]["embedding"]);
             close(
                 &got,
-                &safetensors_f32(&refs(&case), "mean"),
+                &safetensors_f32(&fixtures().refs(&case), "mean"),
                 &format!("{case} mean"),
             );
             got
@@ -82,7 +69,7 @@ fn phi4_multimodal_serves_transformers_vectors_in_both_layouts() {
     let singles = check_means(&server, &images);
 
     // The last position of layer -2.
-    let item = json!([{"image": image_b64("grid"), "prompt": FOCUS}]);
+    let item = json!([{"image": fixtures().image_b64("grid"), "prompt": FOCUS_PROMPT}]);
     let (status, last) = post_json(
         &client,
         &url,
@@ -91,14 +78,14 @@ fn phi4_multimodal_serves_transformers_vectors_in_both_layouts() {
     assert_eq!(status, 200, "{last}");
     close(
         &vector(&last["data"][0]["embedding"]),
-        &safetensors_f32(&refs("grid__focus"), "last"),
+        &safetensors_f32(&fixtures().refs("grid__focus"), "last"),
         "grid last",
     );
 
     // Mixed image sizes in one batch equal the items one by one.
     let items: Vec<Value> = images
         .iter()
-        .map(|i| json!({"image": image_b64(i), "prompt": FOCUS}))
+        .map(|i| json!({"image": fixtures().image_b64(i), "prompt": FOCUS_PROMPT}))
         .collect();
     let (status, batch) = post_json(&client, &url, &json!({"items": items, "layer": -2}));
     assert_eq!(status, 200, "{batch}");
@@ -110,18 +97,19 @@ fn phi4_multimodal_serves_transformers_vectors_in_both_layouts() {
     }
 
     // The greedy answer (EOS or the limit).
-    let item = json!([{"image": image_b64("frame"), "prompt": DOING}]);
+    let item = json!([{"image": fixtures().image_b64("frame"), "prompt": DOING_PROMPT}]);
     let (status, answer) = post_json(
         &client,
         &url,
         &json!({"items": item, "layer": -1, "source": "generated", "max_new_tokens": 6}),
     );
     assert_eq!(status, 200, "{answer}");
-    let generated_ids = safetensors_f32(&refs("frame__doing"), "generated.0").len() / width;
+    let generated_ids =
+        safetensors_f32(&fixtures().refs("frame__doing"), "generated.0").len() / width;
     assert_eq!(answer["data"][0]["n_tokens"], generated_ids);
     close(
         &vector(&answer["data"][0]["embedding"]),
-        &generated_mean("frame__doing", 3, width),
+        &fixtures().generated_mean("frame__doing", 3, width),
         "generated mean L-1",
     );
 
@@ -132,8 +120,8 @@ fn phi4_multimodal_serves_transformers_vectors_in_both_layouts() {
         &json!({
             "messages": [{"role": "user", "content": [
                 {"type": "image_url",
-                 "image_url": {"url": format!("data:image/png;base64,{}", image_b64("frame"))}},
-                {"type": "text", "text": FOCUS},
+                 "image_url": {"url": format!("data:image/png;base64,{}", fixtures().image_b64("frame"))}},
+                {"type": "text", "text": FOCUS_PROMPT},
             ]}],
             "layer": -2,
         }),
@@ -152,7 +140,7 @@ fn phi4_multimodal_serves_transformers_vectors_in_both_layouts() {
     let (status, err) = post_json(
         &client,
         &url,
-        &json!({"items": [{"image": thin, "prompt": FOCUS}]}),
+        &json!({"items": [{"image": thin, "prompt": FOCUS_PROMPT}]}),
     );
     assert_eq!(status, 400, "{err}");
     drop(server);

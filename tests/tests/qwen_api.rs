@@ -8,34 +8,21 @@
 
 use promptlam_tests::json_vector as vector;
 use promptlam_tests::{
-    Server, assert_close, file_b64, mean_rows, post_json, qwen_vl_models, safetensors_f32,
+    ChatFixtures, DOING_PROMPT, FOCUS_PROMPT, Server, assert_close, post_json, qwen_vl_models,
+    safetensors_f32,
 };
 use serde_json::{Value, json};
 
 const ATOL: f64 = 1e-4;
 const RTOL: f64 = 1e-4;
-const FOCUS: &str =
-    "Do not describe background features. Focus on the robot arm and the drawer handle.";
-const DOING: &str = "What is the robot doing?";
 
 /// `|got - want| <= ATOL + RTOL·|want|` everywhere.
 fn close<W: Copy + Into<f64>>(got: &[f64], want: &[W], what: &str) {
     assert_close(got, want, ATOL, RTOL, what);
 }
 
-fn image_b64(name: &str) -> String {
-    file_b64(&qwen_vl_models().join(format!("{name}.png")))
-}
-
-/// Mean over the generated positions of a reference `generated.<layer>`.
-fn generated_mean(case: &str, layer: usize, width: usize) -> Vec<f64> {
-    mean_rows(&refs(case), &format!("generated.{layer}"), width)
-}
-
-fn refs(case: &str) -> std::path::PathBuf {
-    qwen_vl_models()
-        .join("refs")
-        .join(format!("{case}.safetensors"))
+fn fixtures() -> ChatFixtures {
+    ChatFixtures(qwen_vl_models())
 }
 
 #[test]
@@ -58,14 +45,14 @@ fn qwen2_5_vl_serves_transformers_vectors_through_both_apis() {
 
     let mut singles = Vec::new();
     for image in ["frame", "wide", "big"] {
-        let item = json!([{"image": image_b64(image), "prompt": FOCUS}]);
+        let item = json!([{"image": fixtures().image_b64(image), "prompt": FOCUS_PROMPT}]);
         let case = format!("qwen2_5_vl__{image}__focus");
         let (status, mean) = post_json(&client, &url, &json!({"items": item, "layer": -2}));
         assert_eq!(status, 200, "{case}: {mean}");
         let got = vector(&mean["data"][0]["embedding"]);
         close(
             &got,
-            &safetensors_f32(&refs(&case), "mean"),
+            &safetensors_f32(&fixtures().refs(&case), "mean"),
             &format!("{case} mean"),
         );
         singles.push(got);
@@ -78,7 +65,7 @@ fn qwen2_5_vl_serves_transformers_vectors_through_both_apis() {
         let got = vector(&last["data"][0]["embedding"]);
         close(
             &got,
-            &safetensors_f32(&refs(&case), "last"),
+            &safetensors_f32(&fixtures().refs(&case), "last"),
             &format!("{case} last"),
         );
     }
@@ -86,7 +73,7 @@ fn qwen2_5_vl_serves_transformers_vectors_through_both_apis() {
     // Mixed image sizes in one batch equal the items one by one.
     let items: Vec<Value> = ["frame", "wide", "big"]
         .iter()
-        .map(|i| json!({"image": image_b64(i), "prompt": FOCUS}))
+        .map(|i| json!({"image": fixtures().image_b64(i), "prompt": FOCUS_PROMPT}))
         .collect();
     let (status, batch) = post_json(&client, &url, &json!({"items": items, "layer": -2}));
     assert_eq!(status, 200, "{batch}");
@@ -98,7 +85,7 @@ fn qwen2_5_vl_serves_transformers_vectors_through_both_apis() {
     }
 
     // The greedy answer, and both sources from one request.
-    let item = json!([{"image": image_b64("frame"), "prompt": DOING}]);
+    let item = json!([{"image": fixtures().image_b64("frame"), "prompt": DOING_PROMPT}]);
     let case = "qwen2_5_vl__frame__doing";
     let (status, answer) = post_json(
         &client,
@@ -110,7 +97,7 @@ fn qwen2_5_vl_serves_transformers_vectors_through_both_apis() {
     let generated = vector(&answer["data"][0]["embedding"]);
     close(
         &generated,
-        &generated_mean(case, 3, width),
+        &fixtures().generated_mean(case, 3, width),
         "generated mean L-1",
     );
     let (status, both) = post_json(
@@ -125,7 +112,7 @@ fn qwen2_5_vl_serves_transformers_vectors_through_both_apis() {
     let prompt_mean = vector(&both["data"][0]["embeddings"][0]);
     close(
         &prompt_mean,
-        &safetensors_f32(&refs(case), "mean"),
+        &safetensors_f32(&fixtures().refs(case), "mean"),
         "outputs[0]",
     );
     let from_outputs = vector(&both["data"][0]["embeddings"][1]);
@@ -143,8 +130,8 @@ fn qwen2_5_vl_serves_transformers_vectors_through_both_apis() {
         &json!({
             "messages": [{"role": "user", "content": [
                 {"type": "image_url",
-                 "image_url": {"url": format!("data:image/png;base64,{}", image_b64("frame"))}},
-                {"type": "text", "text": FOCUS},
+                 "image_url": {"url": format!("data:image/png;base64,{}", fixtures().image_b64("frame"))}},
+                {"type": "text", "text": FOCUS_PROMPT},
             ]}],
             "layer": -2,
         }),
@@ -162,14 +149,14 @@ fn qwen2_5_vl_serves_transformers_vectors_through_both_apis() {
     let (status, err) = post_json(
         &client,
         &url,
-        &json!({"items": [{"image": image_b64("frame")}]}),
+        &json!({"items": [{"image": fixtures().image_b64("frame")}]}),
     );
     assert_eq!(status, 422, "{err}");
     let thin = promptlam_tests::png_b64(1, 400, 3);
     let (status, err) = post_json(
         &client,
         &url,
-        &json!({"items": [{"image": thin, "prompt": FOCUS}]}),
+        &json!({"items": [{"image": thin, "prompt": FOCUS_PROMPT}]}),
     );
     assert_eq!(status, 400, "{err}");
     assert!(
@@ -191,11 +178,15 @@ fn a_lora_adapter_folder_serves_the_merged_model() {
         let (status, body) = post_json(
             &client,
             &server.url("/v1/embed"),
-            &json!({"items": [{"image": image_b64(image), "prompt": FOCUS}], "layer": -2}),
+            &json!({"items": [{"image": fixtures().image_b64(image), "prompt": FOCUS_PROMPT}], "layer": -2}),
         );
         assert_eq!(status, 200, "{body}");
         let case = format!("lora__{image}__focus");
         let got = vector(&body["data"][0]["embedding"]);
-        close(&got, &safetensors_f32(&refs(&case), "mean"), &case);
+        close(
+            &got,
+            &safetensors_f32(&fixtures().refs(&case), "mean"),
+            &case,
+        );
     }
 }
