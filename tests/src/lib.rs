@@ -346,6 +346,44 @@ pub fn mean_rows(path: &Path, name: &str, width: usize) -> Vec<f64> {
         .collect()
 }
 
+/// The `/v1/embeddings` body of one chat turn: the image (base64), then
+/// `prompt`, pooled at `layer`.
+pub fn chat_turn(image_b64: &str, prompt: &str, layer: i64) -> serde_json::Value {
+    serde_json::json!({
+        "messages": [{"role": "user", "content": [
+            {"type": "image_url", "image_url": {"url": format!("data:image/png;base64,{image_b64}")}},
+            {"type": "text", "text": prompt},
+        ]}],
+        "layer": layer,
+    })
+}
+
+/// Asserts that one chat turn on `/v1/embeddings` (layer -2) gives `want`,
+/// the item's `/v1/embed` vector, within `tol`.
+pub fn assert_chat_turn_gives(
+    server: &Server,
+    image_b64: &str,
+    prompt: &str,
+    want: &[f64],
+    tol: f64,
+) {
+    let client = reqwest::blocking::Client::new();
+    let (status, chat) = post_json(
+        &client,
+        &server.url("/v1/embeddings"),
+        &chat_turn(image_b64, prompt, -2),
+    );
+    assert_eq!(status, 200, "{chat}");
+    let got = json_vector(&chat["data"][0]["embedding"]);
+    assert_eq!(got.len(), want.len(), "width");
+    for (a, b) in got.iter().zip(want) {
+        assert!(
+            (a - b).abs() < tol,
+            "/v1/embeddings vs /v1/embed: {a} vs {b}"
+        );
+    }
+}
+
 /// A chat-VLM fixture folder of `tests/parity/make_*.py`: its test images
 /// (`NAME.png`) and each case's reference tensors (`refs/CASE.safetensors`).
 pub struct ChatFixtures(pub PathBuf);

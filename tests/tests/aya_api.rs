@@ -8,7 +8,9 @@
 //! `/v1/embeddings` with chat messages equals `/v1/embed`.
 
 use promptlam_tests::json_vector as vector;
-use promptlam_tests::{Server, assert_close, aya_vision_models, file_b64, mean_rows, post_json};
+use promptlam_tests::{
+    Server, assert_chat_turn_gives, assert_close, aya_vision_models, file_b64, mean_rows, post_json,
+};
 use serde_json::{Value, json};
 
 const ATOL: f64 = 1e-4;
@@ -83,24 +85,12 @@ fn aya_vision_serves_transformers_hidden_states_on_both_routes() {
         }
         // Chat messages on the OpenAI-style route give the /v1/embed vector.
         let (image, item, single) = &singles[0];
-        let (status, chat) = post_json(
-            &client,
-            &server.url("/v1/embeddings"),
-            &json!({
-                "messages": [{"role": "user", "content": [
-                    {"type": "image_url", "image_url": {"url": format!("data:image/png;base64,{}",
-                        file_b64(&dir.join(format!("{image}.png"))))}},
-                    {"type": "text", "text": item["prompt"]},
-                ]}],
-                "layer": -2,
-            }),
+        assert_chat_turn_gives(
+            &server,
+            &file_b64(&dir.join(format!("{image}.png"))),
+            item["prompt"].as_str().unwrap_or_default(),
+            single,
+            1e-6,
         );
-        assert_eq!(status, 200, "{chat}");
-        for (a, b) in vector(&chat["data"][0]["embedding"]).iter().zip(single) {
-            assert!(
-                (a - b).abs() < 1e-6,
-                "/v1/embeddings vs /v1/embed: {a} vs {b}"
-            );
-        }
     }
 }

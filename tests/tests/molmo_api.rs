@@ -6,7 +6,9 @@
 
 use base64::Engine;
 use promptlam_tests::json_vector as vector;
-use promptlam_tests::{Server, assert_close, molmo_fixtures, post_json, safetensors_f32};
+use promptlam_tests::{
+    Server, assert_chat_turn_gives, assert_close, molmo_fixtures, post_json, safetensors_f32,
+};
 use serde_json::{Value, json};
 
 /// The fixture README's float32 tolerance (`|a - b| <= 1e-4 + 1e-4·|b|`).
@@ -144,26 +146,7 @@ fn molmo_serves_the_fixture_vectors_through_both_apis() {
 
     // vLLM-style chat messages give the /v1/embed vector.
     let case = &cases[3];
-    let (status, chat) = post_json(
-        &client,
-        &server.url("/v1/embeddings"),
-        &json!({
-            "messages": [{"role": "user", "content": [
-                {"type": "image_url",
-                 "image_url": {"url": format!("data:image/png;base64,{}", case.image_b64)}},
-                {"type": "text", "text": case.prompt},
-            ]}],
-            "layer": -2,
-        }),
-    );
-    assert_eq!(status, 200, "{chat}");
-    let got = vector(&chat["data"][0]["embedding"]);
-    for (a, b) in got.iter().zip(&singles[3]) {
-        assert!(
-            (a - b).abs() < 1e-6,
-            "/v1/embeddings vs /v1/embed: {a} vs {b}"
-        );
-    }
+    assert_chat_turn_gives(&server, &case.image_b64, &case.prompt, &singles[3], 1e-6);
 
     // Half an item, an empty answer, or one past the model's 4096 positions
     // is refused, not a 500.

@@ -7,8 +7,8 @@
 
 use promptlam_tests::json_vector as vector;
 use promptlam_tests::{
-    ChatFixtures, DOING_PROMPT, FOCUS_PROMPT, Server, assert_close, phi4_mm_models, post_json,
-    safetensors_f32,
+    ChatFixtures, DOING_PROMPT, FOCUS_PROMPT, Server, assert_chat_turn_gives, assert_close,
+    phi4_mm_models, post_json, safetensors_f32,
 };
 use serde_json::{Value, json};
 
@@ -114,26 +114,13 @@ fn phi4_multimodal_serves_transformers_vectors_in_both_layouts() {
     );
 
     // Chat messages on the OpenAI-style route give the /v1/embed vector.
-    let (status, chat) = post_json(
-        &client,
-        &server.url("/v1/embeddings"),
-        &json!({
-            "messages": [{"role": "user", "content": [
-                {"type": "image_url",
-                 "image_url": {"url": format!("data:image/png;base64,{}", fixtures().image_b64("frame"))}},
-                {"type": "text", "text": FOCUS_PROMPT},
-            ]}],
-            "layer": -2,
-        }),
+    assert_chat_turn_gives(
+        &server,
+        &fixtures().image_b64("frame"),
+        FOCUS_PROMPT,
+        &singles[0],
+        1e-6,
     );
-    assert_eq!(status, 200, "{chat}");
-    let got = vector(&chat["data"][0]["embedding"]);
-    for (a, b) in got.iter().zip(&singles[0]) {
-        assert!(
-            (a - b).abs() < 1e-6,
-            "/v1/embeddings vs /v1/embed: {a} vs {b}"
-        );
-    }
 
     // An extreme aspect ratio is a 400, not a panic.
     let thin = promptlam_tests::png_b64(2000, 4, 3);

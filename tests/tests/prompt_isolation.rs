@@ -12,8 +12,8 @@ use std::time::Duration;
 
 use promptlam_tests::json_vector as vector;
 use promptlam_tests::{
-    Server, assert_close, aya_vision_models, llava_models, molmo_fixtures, phi4_mm_models,
-    pixtral_models, png_b64, post_json, qwen_vl_models,
+    Server, assert_close, aya_vision_models, chat_turn, llava_models, molmo_fixtures,
+    phi4_mm_models, pixtral_models, png_b64, post_json, qwen_vl_models,
 };
 use serde_json::{Value, json};
 
@@ -22,17 +22,6 @@ const FINE: &str = "Focus on the robot arm and the drawer.";
 /// `/v1/embed` with one image and `prompt`.
 fn embed_body(image: &str, prompt: &str) -> Value {
     json!({"items": [{"image": image, "prompt": prompt}], "layer": -1})
-}
-
-/// `/v1/embeddings` with one chat turn of the image and `prompt`.
-fn chat_body(image: &str, prompt: &str) -> Value {
-    json!({
-        "messages": [{"role": "user", "content": [
-            {"type": "image_url", "image_url": {"url": format!("data:image/png;base64,{image}")}},
-            {"type": "text", "text": prompt},
-        ]}],
-        "layer": -1,
-    })
 }
 
 /// One request of the concurrent burst and what it must get.
@@ -58,7 +47,7 @@ fn check_family(model: PathBuf, markers: &[&str]) {
     let (status, alone) = post_json(&client, &embed_url, &embed_body(&image, FINE));
     assert_eq!(status, 200, "{}: {alone}", model.display());
     let alone = vector(&alone["data"][0]["embedding"]);
-    let (status, chat_alone) = post_json(&client, &chat_url, &chat_body(&image, FINE));
+    let (status, chat_alone) = post_json(&client, &chat_url, &chat_turn(&image, FINE, -1));
     assert_eq!(status, 200, "{}: {chat_alone}", model.display());
     assert_close(
         &vector(&chat_alone["data"][0]["embedding"]),
@@ -71,7 +60,7 @@ fn check_family(model: PathBuf, markers: &[&str]) {
     for _ in 0..2 {
         for (path, body) in [
             ("/v1/embed", embed_body(&image, FINE)),
-            ("/v1/embeddings", chat_body(&image, FINE)),
+            ("/v1/embeddings", chat_turn(&image, FINE, -1)),
         ] {
             cases.push(Case {
                 path,
@@ -90,7 +79,7 @@ fn check_family(model: PathBuf, markers: &[&str]) {
         });
         cases.push(Case {
             path: "/v1/embeddings",
-            body: chat_body(&image, &prompt),
+            body: chat_turn(&image, &prompt, -1),
             marker: faulty("items[0].prompt"),
         });
         if k == 0 {
