@@ -121,6 +121,43 @@ fn pipeline_runs_every_stage_on_two_tiny_tasks() {
         assert!(!again.status.success());
         assert!(String::from_utf8_lossy(&again.stderr).contains("different config"));
     }
+    // The ladder's references on the same evaluation episodes of reach.
+    for (policy, name) in [("expert", "scripted expert"), ("random", "random policy")] {
+        let ref_dir = dir.join(format!("reference-{policy}"));
+        run(Command::new(bin_path("trainer"))
+            .args([
+                "eval-reference",
+                "--device",
+                "cpu",
+                "--policy",
+                policy,
+                "--dataset",
+            ])
+            .arg(dir.join("reach.h5"))
+            .arg("--run-dir")
+            .arg(&ref_dir)
+            .args([
+                "--set",
+                "general.eval_episodes=2",
+                "--set",
+                "general.eval_max_steps=40",
+            ]));
+        let eval = json(&ref_dir.join("eval.json"));
+        assert_eq!(eval[0]["method"], name, "{eval}");
+        assert_eq!(
+            (eval[0]["task"].as_str(), eval[0]["episodes"].as_u64()),
+            (Some("reach"), Some(2))
+        );
+    }
+    let bad = Command::new(bin_path("trainer"))
+        .args(["eval-reference", "--policy", "oracle", "--dataset"])
+        .arg(dir.join("reach.h5"))
+        .arg("--run-dir")
+        .arg(dir.join("reference-oracle"))
+        .output()
+        .unwrap();
+    assert!(!bad.status.success());
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("use expert or random"));
     let report = dir.join("report");
     run(Command::new(bin_path("trainer"))
         .args(["report", "--runs"])
@@ -129,6 +166,10 @@ fn pipeline_runs_every_stage_on_two_tiny_tasks() {
         .arg(&report));
     let md = std::fs::read_to_string(report.join("report.md")).unwrap();
     assert!(md.contains("LAPO") && md.contains("IQM"), "{md}");
+    assert!(
+        md.contains("scripted expert") && md.contains("random policy"),
+        "{md}"
+    );
     for png in [
         "probe_mse_curve.png",
         "final_probe_mse.png",

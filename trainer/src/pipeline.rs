@@ -167,8 +167,9 @@ impl Stages {
             .collect()
     }
 
-    /// Success rates of the actor with each decoder; also `eval.json`.
-    pub fn eval(&self) -> Result<Vec<eval::EvalResult>, PipelineError> {
+    /// The evaluation's task, frames and distractors: the dataset's (no
+    /// distractors with `general.disable_distractors`).
+    fn eval_setup(&self) -> Result<eval::EvalSetup, PipelineError> {
         let path = &self.options.dataset;
         let file = hdf5::File::open(path).map_err(|e| TrainerError::Data {
             path: path.clone(),
@@ -181,12 +182,35 @@ impl Stages {
         } else {
             info.distractors.parse()?
         };
-        let setup = eval::EvalSetup {
+        Ok(eval::EvalSetup {
             task,
             img_size: info.img_size,
             distractors,
             max_steps: self.config.general.eval_max_steps,
-        };
+        })
+    }
+
+    /// A reference policy's success rate on the same episodes as [`Self::eval`]
+    /// (the scripted expert, or chance); also `eval.json`, under its name.
+    pub fn eval_reference(
+        &self,
+        reference: eval::Reference,
+    ) -> Result<eval::EvalResult, PipelineError> {
+        let setup = self.eval_setup()?;
+        let result = eval::evaluate_reference(&self.config, &setup, reference, &*(self.progress)())
+            .map_err(self.at("eval-reference"))?;
+        tracing::info!(
+            policy = reference.name(),
+            success_rate = result.success_rate,
+            "evaluated"
+        );
+        self.run.write_json(run_folder::EVAL, &[&result])?;
+        Ok(result)
+    }
+
+    /// Success rates of the actor with each decoder; also `eval.json`.
+    pub fn eval(&self) -> Result<Vec<eval::EvalResult>, PipelineError> {
+        let setup = self.eval_setup()?;
         let mut results = Vec::new();
         for &n in &self.config.decoder.num_labeled_trajectories {
             let result = eval::evaluate(

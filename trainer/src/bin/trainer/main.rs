@@ -9,6 +9,7 @@ use clap::{Parser, Subcommand};
 use promptlam_trainer::config::{Config, FdmTarget, Preset};
 use promptlam_trainer::pipeline::Stages;
 use promptlam_trainer::progress::Bar;
+use promptlam_trainer::stages::eval::Reference;
 use promptlam_trainer::{DeviceChoice, bench, doctor, encode, prompts, sweep};
 
 use args::{ConfigArgs, EncodeArgs, RunArgs, bar};
@@ -75,6 +76,17 @@ enum Command {
     Eval {
         #[command(flatten)]
         run: RunArgs,
+    },
+    /// A reference of the success ladder on the same evaluation episodes of
+    /// the dataset's task: the scripted expert on the state (the ceiling),
+    /// or uniformly random actions (chance); writes eval.json under its
+    /// name, which reports put beside the methods.
+    EvalReference {
+        #[command(flatten)]
+        run: RunArgs,
+        /// expert or random.
+        #[arg(long)]
+        policy: Reference,
     },
     /// All stages in order (each resumes or skips what is done): encoding
     /// (for an embedding target whose vectors are missing, with --server),
@@ -170,6 +182,9 @@ fn main() -> anyhow::Result<()> {
             }
         }
         Command::Eval { run } => print_json(&run.stages()?.eval()?)?,
+        Command::EvalReference { run, policy } => {
+            print_json(&run.stages()?.eval_reference(policy)?)?
+        }
         Command::Encode {
             dataset,
             instruction: true,
