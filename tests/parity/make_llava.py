@@ -38,6 +38,7 @@ is trained here.
 """
 
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -60,7 +61,8 @@ from transformers import (
 
 SEED = 1357
 ROOT = Path(__file__).resolve().parents[2]
-FIXTURES = ROOT.parent / "shared" / "fixtures"
+# The Molmo fixtures (`make setup` unpacks tests/fixtures/molmo.tar.xz).
+MOLMO_FIXTURES = Path(os.environ.get("PROMPTLAM_MOLMO_FIXTURES", ROOT / ".deps" / "fixtures" / "molmo"))
 MAX_NEW_TOKENS = 5
 
 SPECIAL_TOKENS = [
@@ -398,13 +400,13 @@ def write_hub_layout(src: Path, dst: Path, template: str, rename: bool = True) -
 def test_images() -> dict:
     """Square and non-square frames: wider than their grid (first unpad
     branch), taller (second), one tile and several."""
-    frame = Image.open(FIXTURES / "molmo" / "images" / "frame_128x128.png").convert("RGB")
+    frame = Image.open(MOLMO_FIXTURES / "images" / "frame_128x128.png").convert("RGB")
     rng = np.random.default_rng(11)
     yy, xx = np.mgrid[0:45, 0:31]
     small = np.stack([(xx * 8) % 256, (yy * 5) % 256, ((xx * yy) * 3) % 256], -1).astype(np.uint8)
     wide = rng.integers(0, 256, (60, 150, 3), dtype=np.uint8)
     tall = rng.integers(0, 256, (130, 50, 3), dtype=np.uint8)
-    big = np.asarray(Image.open(FIXTURES / "molmo" / "images" / "synth_320x240.png").convert("RGB"))
+    big = np.asarray(Image.open(MOLMO_FIXTURES / "images" / "synth_320x240.png").convert("RGB"))
     return {
         "frame": frame,
         "small": Image.fromarray(small),

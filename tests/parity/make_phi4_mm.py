@@ -36,6 +36,7 @@ Every parameter gets seeded noise, so no norm weight is 1 and no bias 0.
 """
 
 import json
+import os
 import re
 import shutil
 import sys
@@ -59,7 +60,8 @@ from make_tiny_models import perturb  # seeded noise on every parameter
 
 SEED = 2718
 ROOT = Path(__file__).resolve().parents[2]
-FIXTURES = ROOT.parent / "shared" / "fixtures"
+# The Molmo fixtures (`make setup` unpacks tests/fixtures/molmo.tar.xz).
+MOLMO_FIXTURES = Path(os.environ.get("PROMPTLAM_MOLMO_FIXTURES", ROOT / ".deps" / "fixtures" / "molmo"))
 MAX_NEW_TOKENS = 6
 IMAGE_TOKEN = "<|endoftext10|>"
 AUDIO_TOKEN = "<|endoftext11|>"
@@ -296,7 +298,7 @@ def hub_layout(native: Path, hub: Path, adapters: dict) -> None:
 
 
 def test_images() -> dict:
-    frame = Image.open(FIXTURES / "molmo" / "images" / "frame_128x128.png").convert("RGB")
+    frame = Image.open(MOLMO_FIXTURES / "images" / "frame_128x128.png").convert("RGB")
     rng = np.random.default_rng(11)
     yy, xx = np.mgrid[0:500, 0:700]
     grid = np.stack([(xx * 3) % 256, (yy * 5) % 256, ((xx + yy) * 2) % 256], -1).astype(np.uint8)

@@ -29,7 +29,13 @@ fn tracked_files() -> Vec<String> {
 #[test]
 fn no_code_reads_data_from_outside_the_checkout() {
     // Spelt in pieces so that this file does not match itself.
-    let needles = [concat!("shared", "/fixtures"), concat!("/work", "/shared")];
+    let needles = [
+        concat!("shared", "/fixtures"),
+        concat!("/work", "/shared"),
+        // A path joined from parts, as pathlib writes it.
+        concat!("\"shared\"", " / "),
+        concat!(" / ", "\"shared\""),
+    ];
     let mut offenders = Vec::new();
     for file in tracked_files() {
         let code = [".rs", ".py", ".sh", ".toml", "Makefile"]
