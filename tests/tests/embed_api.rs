@@ -124,6 +124,17 @@ fn embed_answers_in_order_batches_equal_singles_and_errors_name_the_field() {
             "items[0].image",
         ),
         (json!({"items": []}), 400, "items"),
+        // `outputs` holds 1 to 32 (checked once, by the service).
+        (
+            json!({"items": [{"image": images[0]}], "outputs": []}),
+            400,
+            "outputs",
+        ),
+        (
+            json!({"items": [{"image": images[0]}], "outputs": vec![json!({"layer": -1}); 33]}),
+            400,
+            "outputs",
+        ),
         (
             // A PNG cut in half: corrupt, not a crash.
             json!({"items": [{"image": truncated}]}),
