@@ -532,7 +532,7 @@ fn a_planted_loop_is_found() {
     write("models/a.rs", "use super::Beta;\npub struct Alpha(Beta);\n");
     write(
         "models/b.rs",
-        "pub struct Beta;\npub fn make() -> super::Alpha { todo!() }\n// use crate::service::X;\n",
+        "pub struct Beta;\npub fn make() -> super::Alpha { super::Alpha(Beta) }\n// use crate::service::X;\n",
     );
     write(
         "service.rs",

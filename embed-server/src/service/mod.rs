@@ -384,7 +384,13 @@ impl EmbeddingService {
                 ),
             ));
         }
-        let rule = self.extra_source_rule(options)?;
+        let rules = info.extra_sources();
+        let rule = self.extra_source_rule(options, &rules)?;
+        // The source a non-promptable model embeds an image and its prompt
+        // together as, if any: such items are refused for other sources.
+        let pairs = rules
+            .iter()
+            .find(|r| r.image_and_prompt && !info.promptable);
         let max_new_tokens = match (generates, options.max_new_tokens) {
             (Some(_), Some(0)) => {
                 return Err(ServiceError::unprocessable(
@@ -413,7 +419,7 @@ impl EmbeddingService {
         let mut plans = Vec::with_capacity(items.len());
         let mut width = None;
         for (i, item) in items.iter().enumerate() {
-            let (count, hidden_size) = self.item_widths(i, item, rule.as_ref())?;
+            let (count, hidden_size) = self.item_widths(i, item, rule.as_ref(), pairs)?;
             let outputs = options
                 .outputs
                 .iter()
@@ -469,13 +475,14 @@ impl EmbeddingService {
     }
 
     /// The rule of the one source beyond `prompt` and `generated` that
-    /// `options` asks for, if any, checked against the model's
-    /// [`ModelInfo::extra_sources`]: the model serves it, a source whose
+    /// `options` asks for, if any, checked against the model's `rules`
+    /// ([`ModelInfo::extra_sources`]): the model serves it, a source whose
     /// items are an image and a prompt together is the request's only one,
     /// and its outputs use the `reduce` it takes.
     fn extra_source_rule(
         &self,
         options: &EmbedOptions,
+        rules: &[SourceRule],
     ) -> Result<Option<SourceRule>, ServiceError> {
         let info = &self.info;
         let Some(j) = options
@@ -486,11 +493,7 @@ impl EmbeddingService {
             return Ok(None);
         };
         let source = options.outputs[j].source;
-        let Some(rule) = info
-            .extra_sources()
-            .into_iter()
-            .find(|r| r.source == source)
-        else {
+        let Some(rule) = rules.iter().find(|r| r.source == source).copied() else {
             let (what, served_by) = source.describe();
             return Err(ServiceError::unprocessable(
                 options.param(j, "source"),
@@ -536,12 +539,14 @@ impl EmbeddingService {
     /// tower, or for promptable models (whose info describes the language
     /// model) to the language model; for a source whose items are an image
     /// and its prompt together (`rule`, the request's only source), both go
-    /// to the model together.
+    /// to the model together; an image with a prompt for another source is
+    /// refused when the model embeds them together only as `pairs`.
     fn item_widths(
         &self,
         i: usize,
         item: &ItemInput,
         rule: Option<&SourceRule>,
+        pairs: Option<&SourceRule>,
     ) -> Result<(usize, usize), ServiceError> {
         let info = &self.info;
         let refuse = |field: &str, message: String| {
@@ -551,10 +556,6 @@ impl EmbeddingService {
             ))
         };
         let together = rule.filter(|r| r.image_and_prompt && !info.promptable);
-        let pairs = info
-            .extra_sources()
-            .into_iter()
-            .find(|r| r.image_and_prompt && !info.promptable);
         match (together, &item.image, &item.prompt, &info.text) {
             (Some(r), Some(_), Some(_), _) => Ok((info.num_hidden_states, r.width)),
             (Some(r), image, _, _) => {
