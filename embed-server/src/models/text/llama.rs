@@ -6,10 +6,7 @@ use crate::models::decoder::BlockLayout;
 
 pub(super) const ARCH: Arch = Arch {
     model_type: "llama",
-    defaults: Defaults {
-        eos_token_id: Some(2),
-        ..Defaults::LLAMA
-    },
+    defaults: Defaults::LLAMA,
     layout,
 };
 

@@ -10,7 +10,6 @@ pub(super) const ARCH: Arch = Arch {
         intermediate_size: 14336,
         num_key_value_heads: Some(8),
         max_position_embeddings: 4096 * 32,
-        eos_token_id: Some(2),
         ..Defaults::LLAMA
     },
     layout,
