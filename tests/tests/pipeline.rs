@@ -149,6 +149,38 @@ fn pipeline_runs_every_stage_on_two_tiny_tasks() {
             (Some("reach"), Some(2))
         );
     }
+    // The ladder's ceiling from pixels: BC on the true actions, no LAM.
+    let ceiling = dir.join("bc-actions");
+    run(Command::new(bin_path("trainer"))
+        .args(["bc-actions", "--device", "cpu", "--dataset"])
+        .arg(dir.join("reach.h5"))
+        .arg("--run-dir")
+        .arg(&ceiling)
+        .args([
+            "--set",
+            "general.eval_episodes=2",
+            "--set",
+            "general.eval_max_steps=40",
+            "--set",
+            "bc.encoder_scale=1",
+            "--set",
+            "bc.encoder_channels=[4, 4, 8, 8, 8, 8, 8]",
+            "--set",
+            "bc.num_epochs=2",
+        ]));
+    let summary = json(&ceiling.join("bc_actions_summary.json"));
+    assert!(summary["steps"].as_u64().unwrap() > 0, "{summary}");
+    assert!(
+        summary["final_loss"].as_f64().unwrap().is_finite(),
+        "{summary}"
+    );
+    assert!(
+        !ceiling.join("lam_summary.json").exists(),
+        "no LAM is trained"
+    );
+    let eval = json(&ceiling.join("eval.json"));
+    assert_eq!(eval[0]["method"], "BC (true actions)", "{eval}");
+    assert_eq!(eval[0]["episodes"], 2);
     let bad = Command::new(bin_path("trainer"))
         .args(["eval-reference", "--policy", "oracle", "--dataset"])
         .arg(dir.join("reach.h5"))
@@ -167,7 +199,9 @@ fn pipeline_runs_every_stage_on_two_tiny_tasks() {
     let md = std::fs::read_to_string(report.join("report.md")).unwrap();
     assert!(md.contains("LAPO") && md.contains("IQM"), "{md}");
     assert!(
-        md.contains("scripted expert") && md.contains("random policy"),
+        md.contains("scripted expert")
+            && md.contains("random policy")
+            && md.contains("BC (true actions)"),
         "{md}"
     );
     for png in [

@@ -139,6 +139,38 @@ impl Stages {
         .map_err(self.at("train-bc"))
     }
 
+    /// The success ladder's ceiling from pixels: BC on the true actions of
+    /// the unlabelled split (every one of its trajectories labelled), then
+    /// its evaluation on the same episodes as [`Self::eval`] (`eval.json`,
+    /// under [`eval::ACTION_BC_NAME`]).
+    pub fn action_bc(&self) -> Result<(bc::BcSummary, eval::EvalResult), PipelineError> {
+        let data = self.load(Split::Unlabeled, self.options.limit_trajectories)?;
+        let summary = bc::train_on_actions(
+            &self.config,
+            data,
+            &self.run,
+            self.options.device,
+            &*(self.progress)(),
+        )
+        .map_err(self.at("bc-actions"))?;
+        let setup = self.eval_setup()?;
+        let result = eval::evaluate_action_bc(
+            &self.config,
+            &setup,
+            &self.run,
+            self.options.device,
+            &*(self.progress)(),
+        )
+        .map_err(self.at("eval"))?;
+        tracing::info!(
+            policy = eval::ACTION_BC_NAME,
+            success_rate = result.success_rate,
+            "evaluated"
+        );
+        self.run.write_json(run_folder::EVAL, &[&result])?;
+        Ok((summary, result))
+    }
+
     /// One decoder per `decoder.num_labeled_trajectories` entry.
     pub fn decoders(&self) -> Result<Vec<decoder::DecoderSummary>, PipelineError> {
         let counts = &self.config.decoder.num_labeled_trajectories;

@@ -1,8 +1,9 @@
 //! The nets of stages 2 and 3, and the latent-action probe.
 //!
-//! * [`LatentActor`] (latent BC): the paper always uses a ResNet actor,
+//! * [`PixelActor`] (latent BC): the paper always uses a ResNet actor,
 //!   `encoder_*` keys, on the same frame stack the IDM sees minus the
-//!   future frame, regressing the IDM's `z`.
+//!   future frame, regressing the IDM's `z`; with action outputs it is the
+//!   success ladder's ceiling, BC on the true actions.
 //! * [`ActionDecoder`]: the paper's "small three-layer MLP" `z → a`, ReLU6
 //!   between layers as in LAOM, `hidden_dim` wide. It sees only `z`, so
 //!   success depends on what the latent actions encode.
@@ -16,39 +17,67 @@ use super::encoder::{ResNetEncoder, ResNetSpec};
 use super::{FrameSize, NetError, check_input, check_min, init};
 use crate::config::Config;
 
-/// `frame stack → z`.
+/// `frame stack → z` (latent BC) or `frame stack → a` (BC on the true
+/// actions, the success ladder's ceiling): the same ResNet on the same
+/// inputs, so the ceiling differs from latent BC only in its targets.
 #[derive(Debug)]
-pub struct LatentActor {
+pub struct PixelActor {
     encoder: ResNetEncoder,
 }
 
-impl LatentActor {
-    /// Reads `general.frame_stack`, `lam.latent_action_dim` and the paper's
-    /// "Latent behavior cloning" keys `bc.encoder_*`.
-    pub fn new(p: &nn::Path, c: &Config, frame: FrameSize) -> Result<Self, NetError> {
-        const NET: &str = "latent actor";
+impl PixelActor {
+    /// The latent actor: reads `general.frame_stack`, `lam.latent_action_dim`
+    /// and the paper's "Latent behavior cloning" keys `bc.encoder_*`.
+    pub fn latent(p: &nn::Path, c: &Config, frame: FrameSize) -> Result<Self, NetError> {
+        check_min(
+            "latent actor",
+            "latent_action_dim",
+            c.lam.latent_action_dim,
+            1,
+        )?;
+        Self::build("latent actor", p, c, frame, c.lam.latent_action_dim)
+    }
+
+    /// The true-action actor, `action_dim` outputs, with the latent actor's
+    /// keys.
+    pub fn actions(
+        p: &nn::Path,
+        c: &Config,
+        frame: FrameSize,
+        action_dim: i64,
+    ) -> Result<Self, NetError> {
+        check_min("action actor", "action_dim", action_dim, 1)?;
+        Self::build("action actor", p, c, frame, action_dim)
+    }
+
+    fn build(
+        net: &'static str,
+        p: &nn::Path,
+        c: &Config,
+        frame: FrameSize,
+        outputs: i64,
+    ) -> Result<Self, NetError> {
         let frame_stack = c.general.frame_stack as i64;
-        check_min(NET, "frame_stack", frame_stack, 1)?;
-        check_min(NET, "latent_action_dim", c.lam.latent_action_dim, 1)?;
-        frame.check(NET)?;
+        check_min(net, "frame_stack", frame_stack, 1)?;
+        frame.check(net)?;
         let spec = ResNetSpec {
             scale: c.bc.encoder_scale,
             channels: c.bc.encoder_channels.clone(),
             num_res_blocks: c.bc.encoder_num_res_blocks,
         };
-        spec.check(NET, "encoder_")?;
+        spec.check(net, "encoder_")?;
         let input = frame.stacked(frame_stack);
-        Ok(LatentActor {
-            encoder: ResNetEncoder::new(p, input, &spec, c.lam.latent_action_dim)?,
+        Ok(PixelActor {
+            encoder: ResNetEncoder::new(p, input, &spec, outputs)?,
         })
     }
 
-    /// `obs_stack`: `[B, 3·frame_stack, H, W]` → `[B, latent_action_dim]`.
+    /// `obs_stack`: `[B, 3·frame_stack, H, W]` → `[B, outputs]`.
     pub fn forward(&self, obs_stack: &Tensor) -> Result<Tensor, NetError> {
         let s = self.encoder.input_shape();
         let dims = [None, Some(s.channels), Some(s.height), Some(s.width)];
         check_input(
-            "latent actor",
+            "actor",
             "obs_stack",
             obs_stack,
             &dims,
@@ -154,10 +183,18 @@ mod tests {
         for side in [64, 128] {
             let vs = nn::VarStore::new(Device::Cpu);
             let actor =
-                LatentActor::new(&vs.root(), &tiny_actor(), FrameSize::square(side)).unwrap();
+                PixelActor::latent(&vs.root(), &tiny_actor(), FrameSize::square(side)).unwrap();
             assert_eq!(actor.forward(&frames(3, 12, side)).unwrap().size(), [3, 6]);
             // The actor sees no future frame: an IDM-sized input is refused.
             assert!(actor.forward(&frames(3, 15, side)).is_err());
+            // The ladder's ceiling: the same net with one output per action.
+            let vs = nn::VarStore::new(Device::Cpu);
+            let actions =
+                PixelActor::actions(&vs.root(), &tiny_actor(), FrameSize::square(side), 4).unwrap();
+            assert_eq!(
+                actions.forward(&frames(3, 12, side)).unwrap().size(),
+                [3, 4]
+            );
         }
     }
 
@@ -192,7 +229,7 @@ mod tests {
     fn gradients_reach_every_parameter() {
         tch::manual_seed(0);
         let vs = nn::VarStore::new(Device::Cpu);
-        let actor = LatentActor::new(&vs.root(), &tiny_actor(), FrameSize::square(64)).unwrap();
+        let actor = PixelActor::latent(&vs.root(), &tiny_actor(), FrameSize::square(64)).unwrap();
         assert_all_grads_nonzero(&vs, &actor.forward(&frames(4, 12, 64)).unwrap());
 
         let vs = nn::VarStore::new(Device::Cpu);
@@ -209,7 +246,7 @@ mod tests {
         let vs = nn::VarStore::new(Device::Cpu);
         let mut bad = tiny_actor();
         bad.bc.encoder_num_res_blocks = -1;
-        let err = LatentActor::new(&vs.root(), &bad, FrameSize::square(64)).unwrap_err();
+        let err = PixelActor::latent(&vs.root(), &bad, FrameSize::square(64)).unwrap_err();
         assert!(err.to_string().contains("encoder_num_res_blocks"), "{err}");
         let mut bad = tiny_decoder();
         bad.decoder.hidden_dim = 0;

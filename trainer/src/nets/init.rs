@@ -91,8 +91,7 @@ mod tests {
     use super::*;
     use crate::config::Config;
     use crate::nets::{
-        ActionDecoder, ActionProbe, FrameSize, Idm, LatentActor, LatentFdm, PixelFdm, VitFdm,
-        VitIdm,
+        ActionDecoder, ActionProbe, FrameSize, Idm, LatentFdm, PixelActor, PixelFdm, VitFdm, VitIdm,
     };
     use tch::{Device, Kind};
 
@@ -206,7 +205,7 @@ mod tests {
         }
 
         let vs = nn::VarStore::new(Device::Cpu);
-        LatentActor::new(&vs.root(), &c, frame).unwrap();
+        PixelActor::latent(&vs.root(), &c, frame).unwrap();
         ActionDecoder::new(&(vs.root() / "decoder"), &c, 4).unwrap();
         ActionProbe::new(&(vs.root() / "probe"), 8, 4).unwrap();
         assert_initialised(&vs);

@@ -7,7 +7,7 @@
 //! ([`fdm::PixelFdm`], [`trans::VitFdm`]) or the next VLM embedding
 //! ([`fdm::LatentFdm`]); UniVLA's baseline ([`univla`]) runs the LAPO-Trans
 //! blocks over per-frame features and the task instruction instead. Stage 2:
-//! [`heads::LatentActor`] imitates `z` from the frame stack. Stage 3:
+//! [`heads::PixelActor`] imitates `z` from the frame stack. Stage 3:
 //! [`heads::ActionDecoder`] maps `z` to true actions; [`heads::ActionProbe`]
 //! is the linear probe whose MSE is the quality metric.
 //!
@@ -36,7 +36,7 @@ use tch::{Tensor, nn};
 
 pub use encoder::{ResNetEncoder, ResNetSpec};
 pub use fdm::{LatentFdm, PixelFdm};
-pub use heads::{ActionDecoder, ActionProbe, LatentActor};
+pub use heads::{ActionDecoder, ActionProbe, PixelActor};
 pub use idm::Idm;
 pub use trans::{VitFdm, VitIdm};
 pub use univla::{TokenFdm, TokenIdm, TokenInputs};

@@ -1,6 +1,8 @@
 //! Stage 2: latent behaviour cloning. The actor learns to predict, from the
 //! frame stack alone, the latent action the frozen IDM infers with the next
-//! frame in view.
+//! frame in view. The same actor regressing the true actions instead is the
+//! success ladder's ceiling (what BC from these pixels reaches when every
+//! trajectory is labelled).
 
 use std::sync::Arc;
 
@@ -12,17 +14,35 @@ use super::{RunDir, StageProgress};
 use crate::TrainerError;
 use crate::config::Config;
 use crate::data::Trajectories;
-use crate::nets::{FrameSize, LatentActor};
+use crate::nets::{FrameSize, PixelActor};
 use crate::optim::AdamW;
 
 pub const CHECKPOINT: &str = "bc";
+/// The checkpoint of BC on the true actions (the success ladder's ceiling).
+pub const ACTIONS_CHECKPOINT: &str = "bc-actions";
 
-/// The actor of `config` for frames of `img_size`, under `p / "actor"`.
-pub fn actor(p: &nn::Path, config: &Config, img_size: usize) -> Result<LatentActor, TrainerError> {
-    Ok(LatentActor::new(
+/// The latent actor of `config` for frames of `img_size`, under `p / "actor"`.
+pub fn actor(p: &nn::Path, config: &Config, img_size: usize) -> Result<PixelActor, TrainerError> {
+    Ok(PixelActor::latent(
         &(p / "actor"),
         config,
         FrameSize::square(img_size as i64),
+    )?)
+}
+
+/// The true-action actor of `config` for frames of `img_size`, under
+/// `p / "actor"`.
+pub fn action_actor(
+    p: &nn::Path,
+    config: &Config,
+    img_size: usize,
+    action_dim: usize,
+) -> Result<PixelActor, TrainerError> {
+    Ok(PixelActor::actions(
+        &(p / "actor"),
+        config,
+        FrameSize::square(img_size as i64),
+        action_dim as i64,
     )?)
 }
 
@@ -47,12 +67,20 @@ pub struct BcSummary {
     pub final_loss: f64,
 }
 
+/// What the actor regresses.
+enum Target {
+    /// The frozen IDM's latent action (the paper's latent BC).
+    Latent(InverseModel),
+    /// The transition's true action.
+    TrueAction,
+}
+
 /// The actor's part in the training loop.
 struct BcStage {
     vs: nn::VarStore,
     opt: AdamW,
-    actor: LatentActor,
-    idm: InverseModel,
+    actor: PixelActor,
+    target: Target,
     batches: EpochBatches,
     device: Device,
 }
@@ -75,7 +103,10 @@ impl Learner for BcStage {
             return Ok(None);
         };
         let t = BatchTensors::new(&batch, self.device);
-        let target = tch::no_grad(|| self.idm.latent_actions(&t))?;
+        let target = match &self.target {
+            Target::Latent(idm) => tch::no_grad(|| idm.latent_actions(&t))?,
+            Target::TrueAction => t.actions.shallow_clone(),
+        };
         let loss = self
             .actor
             .forward(&t.stack)?
@@ -87,6 +118,7 @@ impl Learner for BcStage {
     }
 }
 
+/// Latent BC: the actor imitates the frozen IDM's `z` on `data`.
 pub fn train(
     config: &Config,
     data: Arc<Trajectories>,
@@ -94,32 +126,87 @@ pub fn train(
     device: Device,
     progress: &dyn StageProgress,
 ) -> Result<BcSummary, TrainerError> {
-    let bc = &config.bc;
     tch::manual_seed(config.general.seed as i64 + 1);
     let (_idm_vs, idm) = frozen_idm(config, &data, run, device)?;
     let vs = nn::VarStore::new(device);
     let actor = actor(&vs.root(), config, data.img_size)?;
-    let batches = EpochBatches::new(
-        data.clone(),
-        config.general.frame_stack,
-        bc.batch_size,
-        config.general.seed ^ 0xBC,
-        bc.num_epochs,
-    );
-    let schedule = batches.schedule(CHECKPOINT, bc.warmup_epochs, bc.learning_rate);
-    let mut stage = BcStage {
-        opt: AdamW::new(&vs, bc.weight_decay),
+    let variant = Variant {
+        name: CHECKPOINT,
+        summary: "bc_summary.json",
+        seed: 0xBC,
         vs,
         actor,
-        idm,
-        batches,
-        device,
+        target: Target::Latent(idm),
     };
-    let finished = train_loop::train(&schedule, &mut stage, run, progress)?;
-    let summary = BcSummary {
-        steps: finished.steps,
-        final_loss: finished.last_loss,
+    variant.fit(config, data, run, device, progress)
+}
+
+/// The success ladder's ceiling: BC from pixels on the true action of every
+/// transition of `data`, with latent BC's net and `bc.*` keys, so only the
+/// target differs. Needs no LAM.
+pub fn train_on_actions(
+    config: &Config,
+    data: Arc<Trajectories>,
+    run: &RunDir,
+    device: Device,
+    progress: &dyn StageProgress,
+) -> Result<BcSummary, TrainerError> {
+    tch::manual_seed(config.general.seed as i64 + 1);
+    let vs = nn::VarStore::new(device);
+    let actor = action_actor(&vs.root(), config, data.img_size, data.action_dim)?;
+    let variant = Variant {
+        name: ACTIONS_CHECKPOINT,
+        summary: "bc_actions_summary.json",
+        seed: 0xBCA,
+        vs,
+        actor,
+        target: Target::TrueAction,
     };
-    run.write_json("bc_summary.json", &summary)?;
-    Ok(summary)
+    variant.fit(config, data, run, device, progress)
+}
+
+/// One BC variant: its checkpoint, summary file, batch seed and nets.
+struct Variant {
+    name: &'static str,
+    summary: &'static str,
+    seed: u64,
+    vs: nn::VarStore,
+    actor: PixelActor,
+    target: Target,
+}
+
+impl Variant {
+    fn fit(
+        self,
+        config: &Config,
+        data: Arc<Trajectories>,
+        run: &RunDir,
+        device: Device,
+        progress: &dyn StageProgress,
+    ) -> Result<BcSummary, TrainerError> {
+        let bc = &config.bc;
+        let batches = EpochBatches::new(
+            data,
+            config.general.frame_stack,
+            bc.batch_size,
+            config.general.seed ^ self.seed,
+            bc.num_epochs,
+        );
+        let schedule = batches.schedule(self.name, bc.warmup_epochs, bc.learning_rate);
+        let mut stage = BcStage {
+            opt: AdamW::new(&self.vs, bc.weight_decay),
+            vs: self.vs,
+            actor: self.actor,
+            target: self.target,
+            batches,
+            device,
+        };
+        let finished = train_loop::train(&schedule, &mut stage, run, progress)?;
+        let summary = BcSummary {
+            steps: finished.steps,
+            final_loss: finished.last_loss,
+        };
+        run.write_json(self.summary, &summary)?;
+        Ok(summary)
+    }
 }

@@ -1,6 +1,7 @@
 //! Evaluation: the latent actor and a decoder drive the env from pixels;
 //! the references of the success ladder ([`Reference`]: the scripted expert
-//! on the state, a uniformly random policy) drive the same episodes.
+//! on the state, a uniformly random policy) and BC on the true actions
+//! ([`evaluate_action_bc`]) drive the same episodes.
 //!
 //! Each episode starts from a seeded reset (`eval_seed`, episode index); the
 //! learned policy sees the last `frame_stack` rendered frames (the first
@@ -59,10 +60,11 @@ trait Policy {
     fn act(&mut self, frames: &[u8], obs: &[f64; OBS_DIM]) -> Result<Vec<f64>, TrainerError>;
 }
 
-/// The latent actor and a decoder, from pixels.
+/// A policy from pixels: the latent actor and a decoder, or the true-action
+/// actor alone (no decoder).
 struct Learned {
-    actor: crate::nets::LatentActor,
-    decoder: crate::nets::ActionDecoder,
+    actor: crate::nets::PixelActor,
+    decoder: Option<crate::nets::ActionDecoder>,
     frame_stack: usize,
     img: usize,
     device: Device,
@@ -80,10 +82,12 @@ impl Policy for Learned {
     fn act(&mut self, frames: &[u8], _: &[f64; OBS_DIM]) -> Result<Vec<f64>, TrainerError> {
         tch::no_grad(|| {
             let obs = frames_to_tensor(frames, 1, self.frame_stack, self.img, self.device);
-            let a = self
-                .decoder
-                .forward(&self.actor.forward(&obs)?)?
-                .clamp(-1.0, 1.0);
+            let out = self.actor.forward(&obs)?;
+            let a = match &self.decoder {
+                Some(decoder) => decoder.forward(&out)?,
+                None => out,
+            }
+            .clamp(-1.0, 1.0);
             Ok(Vec::<f64>::try_from(
                 a.flatten(0, -1).to_kind(tch::Kind::Double),
             )?)
@@ -207,7 +211,7 @@ pub fn evaluate(
     run.load_weights(&super::decoder::checkpoint_name(n), 0, &mut decoder_vs)?;
     let mut policy = Learned {
         actor,
-        decoder,
+        decoder: Some(decoder),
         frame_stack: config.general.frame_stack,
         img,
         device,
@@ -220,6 +224,34 @@ pub fn evaluate(
         progress,
     )?;
     result.num_labeled_trajectories = n;
+    Ok(result)
+}
+
+/// Its method name in `eval.json` and reports.
+pub const ACTION_BC_NAME: &str = "BC (true actions)";
+
+/// Rolls out the actor that BC trained on the true actions (the ladder's
+/// ceiling from pixels).
+pub fn evaluate_action_bc(
+    config: &Config,
+    setup: &EvalSetup,
+    run: &RunDir,
+    device: Device,
+    progress: &dyn StageProgress,
+) -> Result<EvalResult, TrainerError> {
+    let img = setup.img_size as usize;
+    let mut vs = nn::VarStore::new(device);
+    let actor = super::bc::action_actor(&vs.root(), config, img, ACTION_DIM)?;
+    run.load_weights(super::bc::ACTIONS_CHECKPOINT, 0, &mut vs)?;
+    let mut policy = Learned {
+        actor,
+        decoder: None,
+        frame_stack: config.general.frame_stack,
+        img,
+        device,
+    };
+    let mut result = rollout(config, setup, ACTION_BC_NAME, &mut policy, progress)?;
+    result.method = Some(ACTION_BC_NAME.to_string());
     Ok(result)
 }
 

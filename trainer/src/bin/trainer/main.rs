@@ -88,6 +88,14 @@ enum Command {
         #[arg(long)]
         policy: Reference,
     },
+    /// The success ladder's ceiling from pixels: behaviour cloning on the
+    /// true actions of every unlabelled trajectory (latent BC's net and bc.*
+    /// keys; no LAM), then its evaluation; writes eval.json under "BC (true
+    /// actions)", which reports put beside the methods.
+    BcActions {
+        #[command(flatten)]
+        run: RunArgs,
+    },
     /// All stages in order (each resumes or skips what is done): encoding
     /// (for an embedding target whose vectors are missing, with --server),
     /// LAM, BC, decoders, evaluation, and a report of the run.
@@ -182,6 +190,11 @@ fn main() -> anyhow::Result<()> {
             }
         }
         Command::Eval { run } => print_json(&run.stages()?.eval()?)?,
+        Command::BcActions { run } => {
+            let (summary, result) = run.stages()?.action_bc()?;
+            print_json(&summary)?;
+            print_json(&result)?;
+        }
         Command::EvalReference { run, policy } => {
             print_json(&run.stages()?.eval_reference(policy)?)?
         }
