@@ -66,7 +66,8 @@ demo: build-release
 science: build-release
 	@bash scripts/science_check.sh probe
 
-# Success rates of LAPO with/without distractors, LAPO-Twin and the baselines
-# (tiny random models) over 3 seeds (not part of CI; ~2 h on 2 cores; resumable).
+# Success rates: the ladder (expert, BC on true actions, random) beside LAPO
+# with/without distractors, LAPO-Twin and LAPO+DINOv2 over 3 seeds (not part
+# of CI; hours on 2 cores; resumable).
 science-success: build-release
 	@bash scripts/science_check.sh success
