@@ -36,7 +36,11 @@ fn released_templates_render_as_transformers_renders_them() {
 
     let mut failures = Vec::new();
     for (row, cases) in rows {
-        let template = ChatTemplate::load(&data().join(row))
+        // A string-content template (Phi-4's) loads as its family loads it,
+        // with a placeholder written into the turn's text.
+        let dir = data().join(row);
+        let template = ChatTemplate::load(&dir)
+            .or_else(|_| ChatTemplate::load_with(&dir, Some("<|image_1|>")))
             .unwrap_or_else(|e| panic!("{row}: {e}"))
             .unwrap_or_else(|| panic!("{row}: no template found"));
         for (i, (case, conversation)) in cases
@@ -78,4 +82,142 @@ fn the_onevision_template_with_generation_tags_loads() {
         template.render_user_turn("Focus on the arm.").unwrap(),
         "<|im_start|>user <image>\nFocus on the arm.<|im_end|><|im_start|>assistant\n"
     );
+}
+
+/// A released template with the family that serves it: the checkpoint's
+/// special tokens where the template writes them (its
+/// tokenizer_config.json's, which the folder does not keep), the image placeholder the family's prompter looks for in the
+/// rendered turn (an image token it replaces by the image's ids, or a marker
+/// its processor expands as text), and the turn the server renders.
+struct Served {
+    folder: &'static str,
+    family: &'static str,
+    bos: &'static str,
+    eos: &'static str,
+    placeholder: &'static str,
+    /// transformers' rendering (make_goldens.py's renderer) of one user turn
+    /// [image, "Focus on the arm."] with add_generation_prompt.
+    want: &'static str,
+}
+
+const SERVED: &[Served] = &[
+    Served {
+        folder: "gemma-3",
+        family: "gemma3 (marker `<start_of_image>`, expanded as full_image_sequence; the template writes <bos>)",
+        bos: "<bos>",
+        eos: "<eos>",
+        placeholder: "<start_of_image>",
+        want: "<bos><start_of_turn>user\n<start_of_image>Focus on the arm.<end_of_turn>\n<start_of_turn>model\n",
+    },
+    Served {
+        folder: "janus-pro",
+        family: "janus (token `<image_placeholder>`; the default system prompt is the prompter's prefix)",
+        bos: "",
+        eos: "",
+        placeholder: "<image_placeholder>",
+        want: "<|User|>: <image_placeholder>\nFocus on the arm.\n\n<|Assistant|>:",
+    },
+    Served {
+        folder: "smolvlm2",
+        family: "smolvlm (marker `<image>`, expanded as get_image_prompt_string's text)",
+        bos: "",
+        eos: "",
+        placeholder: "<image>",
+        want: "<|im_start|>User:<image>Focus on the arm.<end_of_utterance>\nAssistant:",
+    },
+    Served {
+        folder: "llava-next-vicuna",
+        family: "llava (token `<image>`, repeated per feature)",
+        bos: "",
+        eos: "",
+        placeholder: "<image>",
+        want: "USER: <image>\nFocus on the arm. ASSISTANT:",
+    },
+    Served {
+        folder: "llama-3.2-vision",
+        family: "mllama, being ported (token `<|image|>`; the template writes <|begin_of_text|>)",
+        bos: "<|begin_of_text|>",
+        eos: "<|eot_id|>",
+        placeholder: "<|image|>",
+        want: "<|begin_of_text|><|start_header_id|>user<|end_header_id|>\n\n<|image|>Focus on the arm.<|eot_id|><|start_header_id|>assistant<|end_header_id|>\n\n",
+    },
+];
+
+fn template_text(folder: &str) -> String {
+    let path = data().join(folder).join("chat_template.json");
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+    json["chat_template"].as_str().unwrap().to_string()
+}
+
+/// Each served family's released template renders the server's one turn
+/// with the family's image placeholder once, before the prompt, where the
+/// family's prompter replaces or expands it, and passes the prompter's
+/// load-time checks.
+#[test]
+fn served_families_place_their_image_in_their_released_templates() {
+    let prompt = "Focus on the arm.";
+    for s in SERVED {
+        let template = ChatTemplate::new(
+            data().join(s.folder),
+            template_text(s.folder),
+            s.bos.into(),
+            s.eos.into(),
+        )
+        .unwrap_or_else(|e| panic!("{}: {e}", s.folder));
+        let got = template.render_user_turn(prompt).unwrap();
+        assert_eq!(got, s.want, "{} for {}", s.folder, s.family);
+        assert_eq!(got.matches(s.placeholder).count(), 1, "{}", s.folder);
+        let image = got.find(s.placeholder).unwrap();
+        let text = got.find(prompt).unwrap();
+        assert!(image < text, "{}: the image comes first", s.folder);
+        template
+            .check_renders_prompt()
+            .unwrap_or_else(|e| panic!("{}: {e}", s.folder));
+    }
+}
+
+/// Pixtral's first hub revision (the copy kept in `pixtral/`) reads a text
+/// part's `content`: transformers renders the server's turn without its
+/// prompt, and so do we; the prompter refuses it at load, naming the file,
+/// rather than embedding every request as the image alone.
+#[test]
+fn pixtrals_first_template_drops_the_prompt_and_is_refused() {
+    let template = ChatTemplate::new(
+        data().join("pixtral"),
+        template_text("pixtral"),
+        "<s>".into(),
+        "</s>".into(),
+    )
+    .unwrap();
+    assert_eq!(
+        template.render_user_turn("Focus on the arm.").unwrap(),
+        "<s>[INST][IMG][/INST]"
+    );
+    let err = template.check_renders_prompt().unwrap_err().to_string();
+    assert!(
+        err.contains("pixtral") && err.contains("drops the prompt"),
+        "{err}"
+    );
+}
+
+/// Phi-4-multimodal's hub template takes string content only (the text of
+/// `phi-4-mini-instruct/`, which tests/parity/make_phi4_mm.py records as the
+/// multimodal checkpoint's too): typed content fails there, as in
+/// transformers, so the family renders the model card's turn, its
+/// `<|image_1|>` before the prompt, which the prompter turns into the image
+/// token.
+#[test]
+fn phi4_multimodal_serves_its_string_content_template() {
+    let dir = data().join("phi-4-mini-instruct");
+    assert!(ChatTemplate::load(&dir).is_err(), "typed content fails");
+    let template = ChatTemplate::load_with(&dir, Some("<|image_1|>"))
+        .unwrap()
+        .unwrap();
+    assert_eq!(template.text_image(), Some("<|image_1|>"));
+    assert_eq!(
+        template.render_user_turn("Focus on the arm.").unwrap(),
+        "<|user|><|image_1|>Focus on the arm.<|end|><|assistant|>"
+    );
+    template.check_renders_prompt().unwrap();
 }

@@ -24,6 +24,9 @@ const TEMPLATE_FILES: [&str; 3] = [
     "tokenizer_config.json",
 ];
 
+/// The text of the turn a template is checked with.
+const PROBE: &str = "Describe the image.";
+
 /// A loaded, checked chat template.
 #[derive(Debug)]
 pub struct ChatTemplate {
@@ -169,7 +172,7 @@ impl ChatTemplate {
 
     /// Renders a probe turn; an error names the template's file.
     fn probe(&self) -> Result<()> {
-        self.render_user_turn("Describe the image.")
+        self.render_user_turn(PROBE)
             .map(|_| ())
             .map_err(|e| match e {
                 ModelError::InvalidInput(message) => bad(&self.path, message),
@@ -187,6 +190,26 @@ impl ChatTemplate {
             path,
             text_image: None,
         })
+    }
+
+    /// Checks that the server's turn carries its prompt: the probe turn's
+    /// rendering holds the probe's text. A template that reads a text part
+    /// by another key renders no prompt (Pixtral's first hub revision takes
+    /// `chunk["content"]`, transformers' parts carry `text`), and every
+    /// request would be embedded as its image alone; transformers renders
+    /// the same empty turn, so this is refused, naming the file.
+    pub fn check_renders_prompt(&self) -> Result<()> {
+        let rendered = self.render_user_turn(PROBE)?;
+        if rendered.contains(PROBE) {
+            Ok(())
+        } else {
+            Err(bad(
+                &self.path,
+                format!(
+                    "the chat template drops the prompt: one user turn of an image and the text {PROBE:?} renders as {rendered:?} (does it read the text part by a key other than `text`?)"
+                ),
+            ))
+        }
     }
 
     /// The placeholder of a string-content template, if that is how it is
@@ -379,7 +402,8 @@ impl ImagePrompter {
             prefix: String::new(),
             special_tokens: true,
         };
-        let probe = "Describe the image.";
+        prompter.template.check_renders_prompt()?;
+        let probe = PROBE;
         let rendered = match &prompter.marker {
             Some(marker) => prompter
                 .template
@@ -577,6 +601,24 @@ mod tests {
         let err = ChatTemplate::load(&d).unwrap_err().to_string();
         assert!(err.contains("does not parse"), "{err}");
         std::fs::remove_dir_all(&d).unwrap();
+    }
+
+    #[test]
+    fn a_template_that_drops_the_prompt_is_refused_by_name() {
+        // Pixtral's first hub revision reads a text part's `content`; the
+        // server's parts (as transformers') carry `text`.
+        let text = "{{ bos_token }}{% for m in messages %}[INST]{% for c in m['content'] %}{% if c['type'] == 'text' %}{{ c['content'] }}{% elif c['type'] == 'image' %}[IMG]{% endif %}{% endfor %}[/INST]{% endfor %}";
+        let t = ChatTemplate::new("old.jinja".into(), text.into(), "<s>".into(), "</s>".into())
+            .expect("loads: it renders a turn");
+        assert_eq!(t.render_user_turn("Hi").unwrap(), "<s>[INST][IMG][/INST]");
+        let err = t.check_renders_prompt().unwrap_err().to_string();
+        assert!(
+            err.contains("old.jinja") && err.contains("drops the prompt"),
+            "{err}"
+        );
+        let t =
+            ChatTemplate::new("t".into(), QWEN_STYLE.into(), String::new(), String::new()).unwrap();
+        t.check_renders_prompt().unwrap();
     }
 
     #[test]
