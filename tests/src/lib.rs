@@ -311,12 +311,28 @@ impl Server {
 /// `tests/fixtures/molmo.tar.xz`); panics when they are missing, so a
 /// checkout without them fails loudly instead of skipping.
 pub fn molmo_fixtures() -> PathBuf {
-    let dir = std::env::var_os("PROMPTLAM_MOLMO_FIXTURES")
+    golden_fixtures("molmo", "cases.json")
+}
+
+/// The SAIL golden fixtures (`$PROMPTLAM_SAIL_FIXTURES`, default
+/// `<repo>/.deps/fixtures/sail`, unpacked from `tests/fixtures/sail.tar.xz`;
+/// made by `tests/parity/make_sail.py` with SAIL's own code): gqa-window/,
+/// mha-tied/, NAME.png, refs/.
+pub fn sail_fixtures() -> PathBuf {
+    golden_fixtures("sail", "refs/cases.json")
+}
+
+/// Golden fixtures `name` that `make setup` unpacks from
+/// `tests/fixtures/NAME.tar.xz` (or `$PROMPTLAM_<NAME>_FIXTURES`), checked
+/// by their `README.md` and `marker`.
+fn golden_fixtures(name: &str, marker: &str) -> PathBuf {
+    let var = format!("PROMPTLAM_{}_FIXTURES", name.to_uppercase());
+    let dir = std::env::var_os(&var)
         .map(PathBuf::from)
-        .unwrap_or_else(|| workspace_root().join(".deps/fixtures/molmo"));
+        .unwrap_or_else(|| workspace_root().join(".deps/fixtures").join(name));
     assert!(
-        dir.join("README.md").is_file() && dir.join("cases.json").is_file(),
-        "Molmo fixtures not found at {}: run `make setup` (it unpacks tests/fixtures/molmo.tar.xz), or set PROMPTLAM_MOLMO_FIXTURES",
+        dir.join("README.md").is_file() && dir.join(marker).is_file(),
+        "{name} fixtures not found at {}: run `make setup` (it unpacks tests/fixtures/{name}.tar.xz), or set {var}",
         dir.display()
     );
     dir

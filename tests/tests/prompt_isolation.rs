@@ -3,7 +3,8 @@
 //! as text (`<image>`, `<|image_pad|>`, `[IMG]`, Aya's `<|IMG_PATCH|>`,
 //! Janus's `<begin_of_image>`, Gemma-3's `<start_of_image>`, InternVL's
 //! `<IMG_CONTEXT>`, SmolVLM's `<fake_token_around_image>` and
-//! `<row_1_col_2>`, Phi-4's `<|image_1|>`, Molmo's `<im_patch>`, ...) is
+//! `<row_1_col_2>`, Phi-4's `<|image_1|>`, Molmo's `<im_patch>`, SAIL's
+//! `<vpatch>`, ...) is
 //! refused with 400
 //! naming the string and the item, while requests sent with it, which share
 //! its batches, get 200 and the vectors they get alone — through
@@ -17,7 +18,7 @@ use promptlam_tests::json_vector as vector;
 use promptlam_tests::{
     Server, assert_close, aya_vision_models, chat_turn, gemma3_models, internvl_models,
     janus_models, llava_models, molmo_fixtures, phi4_mm_models, pixtral_models, png_b64, post_json,
-    qwen_vl_models, smolvlm_models,
+    qwen_vl_models, sail_fixtures, smolvlm_models,
 };
 use serde_json::{Value, json};
 
@@ -238,5 +239,13 @@ fn molmo_refuses_its_image_tokens_in_prompts_alone() {
     check_family(
         molmo_fixtures().join("tiny-d"),
         &["<im_patch>", "<im_start>", "<im_end>", "<im_col>"],
+    );
+}
+
+#[test]
+fn sail_refuses_its_vision_tokens_in_prompts_alone() {
+    check_family(
+        sail_fixtures().join("gqa-window"),
+        &["<vpatch>", "<vision>", "</vision>", "<vrow_sep>", "<|vis_cls|>"],
     );
 }

@@ -117,6 +117,12 @@ pub trait ChatVlm: Sized {
         vec![Vec::new(); rows.len()]
     }
 
+    /// Whether [`Self::attention_blocks`] see each other past the sliding
+    /// window (SAIL's image prefix); by default the window bounds them.
+    fn blocks_outrun_window(&self) -> bool {
+        false
+    }
+
     fn num_hidden_states(&self) -> usize {
         self.lm().decoder.num_layers() + 1
     }
@@ -131,7 +137,7 @@ pub trait ChatVlm: Sized {
     ) -> Result<BatchHiddenStates> {
         taps.check(self.num_hidden_states())?;
         let (x, rope, lengths) = self.embed_prompts(batch)?;
-        let index = SeqIndex::prompt(&lengths, x.dim(1)?).with_blocks(self.attention_blocks(batch));
+        let index = prompt_index(self, batch, &lengths, x.dim(1)?);
         let sliding = self.sliding_angles(batch, None)?;
         let (layers, _) = run_decoder(self.lm(), x, &rope, sliding, &index, None, taps)?;
         BatchHiddenStates::right_padded(taps.clone(), layers, &lengths)
@@ -158,6 +164,22 @@ pub trait ChatVlm: Sized {
             self.generate_batch(batch, taps)?,
             taps,
         ))
+    }
+}
+
+/// The prompt pass's index: right-padded rows of `lengths` padded to `t`,
+/// with the family's attention blocks.
+fn prompt_index<M: ChatVlm>(
+    model: &M,
+    batch: &[&M::Input],
+    lengths: &[usize],
+    t: usize,
+) -> SeqIndex {
+    let index = SeqIndex::prompt(lengths, t).with_blocks(model.attention_blocks(batch));
+    if model.blocks_outrun_window() {
+        index.sparing_blocks_from_window()
+    } else {
+        index
     }
 }
 
@@ -281,8 +303,7 @@ impl<M: ChatVlm> GreedyDecoder for Greedy<'_, M> {
 
     fn prefill(&self, batch: &[&M::Input], cache: &mut KvCache) -> Result<Tensor> {
         let (x, rope, lengths) = self.0.embed_prompts(batch)?;
-        let index =
-            SeqIndex::prompt(&lengths, x.dim(1)?).with_blocks(self.0.attention_blocks(batch));
+        let index = prompt_index(self.0, batch, &lengths, x.dim(1)?);
         let sliding = self.0.sliding_angles(batch, None)?;
         let (_, last) = run_decoder(
             self.0.lm(),

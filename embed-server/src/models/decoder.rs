@@ -409,6 +409,10 @@ pub(crate) struct SeqIndex {
     /// ahead of themselves (an image's tokens, bidirectional within their
     /// block); empty for every row when none.
     pub blocks: Vec<Vec<Range<usize>>>,
+    /// Whether a block's tokens see each other whatever the sliding window
+    /// (SAIL's image prefix runs under a mask of its own, which has none);
+    /// else the window bounds them as any key behind (Gemma-3).
+    pub window_spares_blocks: bool,
 }
 
 impl SeqIndex {
@@ -425,6 +429,7 @@ impl SeqIndex {
             keys,
             batch: lengths.len(),
             blocks: vec![Vec::new(); lengths.len()],
+            window_spares_blocks: false,
         }
     }
 
@@ -445,12 +450,19 @@ impl SeqIndex {
             keys,
             batch: lengths.len(),
             blocks: vec![Vec::new(); lengths.len()],
+            window_spares_blocks: false,
         }
     }
 
     /// The same index with `blocks` (per row) of mutually visible tokens.
     pub fn with_blocks(mut self, blocks: Vec<Vec<Range<usize>>>) -> Self {
         self.blocks = blocks;
+        self
+    }
+
+    /// The same index whose blocks see each other past the sliding window.
+    pub fn sparing_blocks_from_window(mut self) -> Self {
+        self.window_spares_blocks = true;
         self
     }
 
@@ -530,11 +542,14 @@ impl<'a> CausalMask<'a> {
                 let q = self.index.queries[row * t + qi];
                 let window = self.window.filter(|_| self.windowed[row * t + qi]);
                 // transformers' AND(window, OR(causal, block)): the window
-                // bounds only keys behind the query.
+                // bounds only keys behind the query (and, where the index
+                // spares blocks, none of the query's own block).
+                let spares = self.index.window_spares_blocks;
                 m.extend(row_keys.iter().map(|key| {
                     if key.is_some_and(|j| {
-                        (j <= q || self.index.same_block(row, q, j))
-                            && (j > q || window.is_none_or(|w| q - j < w))
+                        let block = self.index.same_block(row, q, j);
+                        (j <= q || block)
+                            && (j > q || (spares && block) || window.is_none_or(|w| q - j < w))
                     }) {
                         0f32
                     } else {
@@ -1134,6 +1149,13 @@ mod tests {
         let w = mask_rows(&index, Some(2));
         assert_eq!(w[0][3], vec![false, false, true, true, false]);
         assert_eq!(w[0][1], vec![true, true, true, true, false]);
+        // Sparing the blocks: query 3 sees its whole block, and only keys
+        // outside it are bounded (query 4 still sees 3..=4 alone).
+        let spared = index.sparing_blocks_from_window();
+        let w = mask_rows(&spared, Some(2));
+        assert_eq!(w[0][3], vec![false, true, true, true, false]);
+        assert_eq!(w[0][4], vec![false, false, false, true, true]);
+        assert_eq!(w[1][2], vec![false, true, true, false, false]);
     }
 
     #[test]

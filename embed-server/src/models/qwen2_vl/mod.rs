@@ -30,9 +30,9 @@ use super::chat_vlm::{ChatLm, ChatVlm};
 use super::decoder::{Decoder, RopeAngles};
 use super::lora::{Adapter, LoraInfo};
 use super::text::generation_eos;
+use super::text::rope::{mrope_angles, mrope_positions};
 use super::weights::LazySafetensors;
 use super::{ImageMarkers, ImageSize, ModelError, ModelInfo, Result, read_json};
-use processor::mrope_positions;
 use vision::VisionTower;
 
 /// The Qwen-VL processor's video placeholder (`video_token`), which it
@@ -251,21 +251,8 @@ impl QwenVl {
 
     /// M-RoPE angles `[B, T, hd/2]` of `positions` (row-major `B x T`).
     fn mrope(&self, positions: &[[u32; 3]], b: usize, t: usize) -> Result<RopeAngles> {
-        let [st, sh, _] = self.config.mrope_section;
-        let mut angles = Vec::with_capacity(positions.len() * self.inv_freq.len());
-        for p in positions {
-            for (f, inv) in self.inv_freq.iter().enumerate() {
-                let axis = if f < st {
-                    0
-                } else if f < st + sh {
-                    1
-                } else {
-                    2
-                };
-                angles.push(p[axis] as f32 * inv);
-            }
-        }
-        Ok(RopeAngles::from_angles(&angles, b, t, &self.lm.device)?)
+        let section = self.config.mrope_section;
+        Ok(mrope_angles(&self.inv_freq, section, positions, b, t, &self.lm.device)?)
     }
 
     /// Embeddings (hidden state 0) of a right-padded batch, the image

@@ -283,54 +283,6 @@ pub fn smart_resize(
     Ok((h_bar as u32, w_bar as u32))
 }
 
-/// `get_rope_index` for one sequence: `(t, h, w)` positions of every token
-/// (text tokens count up; each run of image tokens is the image's merged
-/// grid offset by the position before it, and text after it resumes at that
-/// offset plus the grid's longer side), and the next free position.
-pub fn mrope_positions(
-    ids: &[u32],
-    image_token_id: u32,
-    grids: &[(usize, usize)],
-) -> Result<(Vec<[u32; 3]>, u32)> {
-    let mut out = Vec::with_capacity(ids.len());
-    let mut grids = grids.iter();
-    let mut current = 0u32;
-    let mut i = 0;
-    while i < ids.len() {
-        if ids[i] != image_token_id {
-            out.push([current; 3]);
-            current += 1;
-            i += 1;
-            continue;
-        }
-        let run = ids[i..]
-            .iter()
-            .take_while(|&&t| t == image_token_id)
-            .count();
-        let &(gh, gw) = grids
-            .next()
-            .ok_or_else(|| ModelError::InvalidInput("more image-token runs than images".into()))?;
-        if gh * gw != run {
-            return Err(ModelError::InvalidInput(format!(
-                "{run} image tokens for a {gh}x{gw} merged grid"
-            )));
-        }
-        for y in 0..gh {
-            for x in 0..gw {
-                out.push([current, current + y as u32, current + x as u32]);
-            }
-        }
-        current += gh.max(gw) as u32;
-        i += run;
-    }
-    if grids.next().is_some() {
-        return Err(ModelError::InvalidInput(
-            "fewer image-token runs than images".into(),
-        ));
-    }
-    Ok((out, current))
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -349,21 +301,5 @@ mod tests {
             smart_resize(1, 300, 28, 3136, 23520),
             Err(ModelError::UnservableImage(_))
         ));
-    }
-
-    #[test]
-    fn positions_follow_get_rope_index() {
-        // 2 text tokens, a 2x3 merged image, 2 text tokens.
-        let ids = [5, 6, 9, 9, 9, 9, 9, 9, 7, 8];
-        let (pos, next) = mrope_positions(&ids, 9, &[(2, 3)]).unwrap();
-        assert_eq!(pos[0], [0, 0, 0]);
-        assert_eq!(pos[2], [2, 2, 2]);
-        assert_eq!(pos[5], [2, 3, 2]);
-        assert_eq!(pos[7], [2, 3, 4]);
-        // Text resumes at 2 + max(2, 3).
-        assert_eq!(pos[8], [5, 5, 5]);
-        assert_eq!(next, 7);
-        assert!(mrope_positions(&ids, 9, &[(2, 2)]).is_err());
-        assert!(mrope_positions(&ids, 9, &[]).is_err());
     }
 }

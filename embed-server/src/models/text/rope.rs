@@ -4,11 +4,13 @@
 //! `rope_type` or the older `type`), every variant's keys (`default`,
 //! `linear`, `llama3`, `longrope`, M-RoPE's `mrope_section`), and the
 //! frequencies each gives, as transformers' `ROPE_INIT_FUNCTIONS` compute
-//! them in `f32`. `dynamic` and `yarn` are refused by name.
+//! them in `f32`. `dynamic` and `yarn` are refused by name. M-RoPE's
+//! positions and angles, which Qwen-VL and SAIL share, are built here too.
 
 use candle_core::Device;
 use serde::Deserialize;
 
+use crate::models::ModelError;
 use crate::models::decoder::{RopeAngles, inverse_frequencies};
 
 /// `rope_parameters` / `rope_scaling` as written.
@@ -356,6 +358,84 @@ impl LengthRope {
     }
 }
 
+/// `get_rope_index` for one sequence: `(t, h, w)` positions of every token
+/// (text tokens count up; each run of image tokens is the image's merged
+/// grid offset by the position before it, and text after it resumes at that
+/// offset plus the grid's longer side), and the next free position.
+pub(crate) fn mrope_positions(
+    ids: &[u32],
+    image_token_id: u32,
+    grids: &[(usize, usize)],
+) -> crate::models::Result<(Vec<[u32; 3]>, u32)> {
+    let mut out = Vec::with_capacity(ids.len());
+    let mut grids = grids.iter();
+    let mut current = 0u32;
+    let mut i = 0;
+    while i < ids.len() {
+        if ids[i] != image_token_id {
+            out.push([current; 3]);
+            current += 1;
+            i += 1;
+            continue;
+        }
+        let run = ids[i..]
+            .iter()
+            .take_while(|&&t| t == image_token_id)
+            .count();
+        let &(gh, gw) = grids
+            .next()
+            .ok_or_else(|| ModelError::InvalidInput("more image-token runs than images".into()))?;
+        if gh * gw != run {
+            return Err(ModelError::InvalidInput(format!(
+                "{run} image tokens for a {gh}x{gw} merged grid"
+            )));
+        }
+        for y in 0..gh {
+            for x in 0..gw {
+                out.push([current, current + y as u32, current + x as u32]);
+            }
+        }
+        current += gh.max(gw) as u32;
+        i += run;
+    }
+    if grids.next().is_some() {
+        return Err(ModelError::InvalidInput(
+            "fewer image-token runs than images".into(),
+        ));
+    }
+    Ok((out, current))
+}
+
+/// M-RoPE's angles `[B, T, rot/2]` of `positions` (row-major `B x T`, each
+/// `(t, h, w)`): frequency `f` turns by the temporal position below
+/// `section[0]`, the height's below `section[0] + section[1]`, the width's
+/// above (transformers' `apply_multimodal_rotary_pos_emb`, whose split of
+/// both halves of `rotate_half` picks the same axis for `f` and `f + rot/2`).
+pub(crate) fn mrope_angles(
+    inv_freq: &[f32],
+    section: [usize; 3],
+    positions: &[[u32; 3]],
+    b: usize,
+    t: usize,
+    device: &Device,
+) -> candle_core::Result<RopeAngles> {
+    let [st, sh, _] = section;
+    let mut angles = Vec::with_capacity(positions.len() * inv_freq.len());
+    for p in positions {
+        for (f, inv) in inv_freq.iter().enumerate() {
+            let axis = if f < st {
+                0
+            } else if f < st + sh {
+                1
+            } else {
+                2
+            };
+            angles.push(p[axis] as f32 * inv);
+        }
+    }
+    RopeAngles::from_angles(&angles, b, t, device)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -526,5 +606,21 @@ mod tests {
             let e = resolve(rope, Beside::default()).unwrap_err();
             assert!(e.contains(want), "{e}");
         }
+    }
+
+    #[test]
+    fn positions_follow_get_rope_index() {
+        // 2 text tokens, a 2x3 merged image, 2 text tokens.
+        let ids = [5, 6, 9, 9, 9, 9, 9, 9, 7, 8];
+        let (pos, next) = mrope_positions(&ids, 9, &[(2, 3)]).unwrap();
+        assert_eq!(pos[0], [0, 0, 0]);
+        assert_eq!(pos[2], [2, 2, 2]);
+        assert_eq!(pos[5], [2, 3, 2]);
+        assert_eq!(pos[7], [2, 3, 4]);
+        // Text resumes at 2 + max(2, 3).
+        assert_eq!(pos[8], [5, 5, 5]);
+        assert_eq!(next, 7);
+        assert!(mrope_positions(&ids, 9, &[(2, 2)]).is_err());
+        assert!(mrope_positions(&ids, 9, &[]).is_err());
     }
 }
