@@ -137,9 +137,10 @@ struct Resize {
 #[test]
 fn resize_rule_matches_example_py() {
     let text = std::fs::read_to_string(fixture().dir.join("refs/cases.json")).unwrap();
-    let table: Vec<Resize> =
-        serde_json::from_value(serde_json::from_str::<serde_json::Value>(&text).unwrap()["resize"].clone())
-            .unwrap();
+    let table: Vec<Resize> = serde_json::from_value(
+        serde_json::from_str::<serde_json::Value>(&text).unwrap()["resize"].clone(),
+    )
+    .unwrap();
     assert!(table.len() > 20);
     for Resize {
         patch,
@@ -210,7 +211,10 @@ fn a_text_only_mistral_is_refused() {
     tensors.remove("model.vis_embed.weight").unwrap();
     let tensors: Vec<(String, Tensor)> = tensors.into_iter().collect();
     candle_core::safetensors::save(
-        &tensors.iter().map(|(k, v)| (k.as_str(), v.clone())).collect(),
+        &tensors
+            .iter()
+            .map(|(k, v)| (k.as_str(), v.clone()))
+            .collect(),
         dir.join("model.safetensors"),
     )
     .unwrap();

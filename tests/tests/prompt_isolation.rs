@@ -246,6 +246,12 @@ fn molmo_refuses_its_image_tokens_in_prompts_alone() {
 fn sail_refuses_its_vision_tokens_in_prompts_alone() {
     check_family(
         sail_fixtures().join("gqa-window"),
-        &["<vpatch>", "<vision>", "</vision>", "<vrow_sep>", "<|vis_cls|>"],
+        &[
+            "<vpatch>",
+            "<vision>",
+            "</vision>",
+            "<vrow_sep>",
+            "<|vis_cls|>",
+        ],
     );
 }

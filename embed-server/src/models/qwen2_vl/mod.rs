@@ -252,7 +252,14 @@ impl QwenVl {
     /// M-RoPE angles `[B, T, hd/2]` of `positions` (row-major `B x T`).
     fn mrope(&self, positions: &[[u32; 3]], b: usize, t: usize) -> Result<RopeAngles> {
         let section = self.config.mrope_section;
-        Ok(mrope_angles(&self.inv_freq, section, positions, b, t, &self.lm.device)?)
+        Ok(mrope_angles(
+            &self.inv_freq,
+            section,
+            positions,
+            b,
+            t,
+            &self.lm.device,
+        )?)
     }
 
     /// Embeddings (hidden state 0) of a right-padded batch, the image

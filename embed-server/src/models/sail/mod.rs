@@ -223,7 +223,10 @@ impl Sail {
             let patches = item.image.pixel_values.to_device(device)?.to_dtype(dtype)?;
             let patches = (text.narrow(0, 1, n)? + self.vis_embed.forward(&patches)?)?;
             let rest = ids.len() - n - 1;
-            let row = Tensor::cat(&[text.narrow(0, 0, 1)?, patches, text.narrow(0, n + 1, rest)?], 0)?;
+            let row = Tensor::cat(
+                &[text.narrow(0, 0, 1)?, patches, text.narrow(0, n + 1, rest)?],
+                0,
+            )?;
             rows.push(row.pad_with_zeros(0, 0, s - ids.len())?);
             positions.extend_from_slice(&item.positions);
             positions.extend(std::iter::repeat_n([0u32; 3], s - ids.len()));

@@ -163,8 +163,9 @@ impl SailPrompter {
         if bos.is_empty() {
             return Err(ModelError::Tokenizer {
                 dir: dir.to_path_buf(),
-                message: "tokenizer_config.json names no bos_token, which SAIL's prompt starts with"
-                    .into(),
+                message:
+                    "tokenizer_config.json names no bos_token, which SAIL's prompt starts with"
+                        .into(),
             });
         }
         id(&bos)?;
