@@ -16,7 +16,7 @@ use serde_json::Value;
 use crate::models::lora::Adapter;
 use crate::models::{
     EmbedModel, ModelError, Result, aya_vision, clip, dinov2, gemma3, internvl, janus, llava,
-    molmo, otter, phi4_mm, pixtral, qwen2_vl, read_json, siglip, smolvlm, t5,
+    molmo, otter, phi4_mm, pixtral, qwen2_vl, read_json, sa2va, siglip, smolvlm, t5,
 };
 use crate::service::Servable;
 
@@ -99,6 +99,9 @@ pub static FAMILIES: &[Family] = &[
     }),
     Family::new(&["internvl", "internvl_chat"], |c| {
         boxed(internvl::InternVl::load(c.dir, c.device, c.dtype))
+    }),
+    Family::new(&["sa2va_chat"], |c| {
+        boxed(sa2va::load(c.dir, c.device, c.dtype))
     }),
     Family::new(&["janus"], |c| {
         boxed(janus::Janus::load(c.dir, c.device, c.dtype))

@@ -112,6 +112,40 @@ pub fn gemma3_models() -> PathBuf {
     made_by_script("make_gemma3.py", "refs/cases.json")
 }
 
+/// The Sa2VA golden fixture (`tests/fixtures/sa2va.tar.xz`, made by
+/// `tests/parity/make_sa2va.py` from Sa2VA's remote code; README inside):
+/// sa2va/, refs/ and the test images, unpacked once per version of the
+/// archive.
+pub fn sa2va_models() -> PathBuf {
+    let archive = workspace_root().join("tests/fixtures/sa2va.tar.xz");
+    let bytes = std::fs::read(&archive).expect("read tests/fixtures/sa2va.tar.xz");
+    let hash = bytes.iter().fold(0xcbf29ce484222325u64, |h, b| {
+        (h ^ *b as u64).wrapping_mul(0x100000001b3)
+    });
+    let dir = std::env::temp_dir().join(format!("promptlam-sa2va-{hash:016x}"));
+    if dir.join("sa2va/refs/cases.json").exists() {
+        return dir.join("sa2va");
+    }
+    let staging = std::env::temp_dir().join(format!(
+        "promptlam-sa2va-{hash:016x}.{}.{:?}",
+        std::process::id(),
+        std::thread::current().id()
+    ));
+    std::fs::create_dir_all(&staging).expect("make the staging folder");
+    run_ok(
+        Command::new("tar")
+            .arg("-xJf")
+            .arg(&archive)
+            .arg("-C")
+            .arg(&staging),
+    );
+    // Another test may have won the race; its folder is as good as ours.
+    if std::fs::rename(&staging, &dir).is_err() {
+        let _ = std::fs::remove_dir_all(&staging);
+    }
+    dir.join("sa2va")
+}
+
 /// The output folder of `tests/parity/SCRIPT`, built once per version of the
 /// script and shared by the test binaries: made in a temporary folder, then
 /// renamed into place once `marker` exists in it.

@@ -2,7 +2,7 @@
 //! tiny checkpoint, a prompt holding one of the family's image placeholders
 //! as text (`<image>`, `<|image_pad|>`, `[IMG]`, Aya's `<|IMG_PATCH|>`,
 //! Janus's `<begin_of_image>`, Gemma-3's `<start_of_image>`, InternVL's
-//! `<IMG_CONTEXT>`, SmolVLM's `<fake_token_around_image>` and
+//! and Sa2VA's `<IMG_CONTEXT>`, SmolVLM's `<fake_token_around_image>` and
 //! `<row_1_col_2>`, Phi-4's `<|image_1|>`, Molmo's `<im_patch>`, ...) is
 //! refused with 400
 //! naming the string and the item, while requests sent with it, which share
@@ -17,7 +17,7 @@ use promptlam_tests::json_vector as vector;
 use promptlam_tests::{
     Server, assert_close, aya_vision_models, chat_turn, gemma3_models, internvl_models,
     janus_models, llava_models, molmo_fixtures, phi4_mm_models, pixtral_models, png_b64, post_json,
-    qwen_vl_models, smolvlm_models,
+    qwen_vl_models, sa2va_models, smolvlm_models,
 };
 use serde_json::{Value, json};
 
@@ -209,6 +209,15 @@ fn internvl_refuses_its_image_tokens_in_prompts_alone_in_both_layouts() {
     check_family(
         internvl_models().join("internvl-chat"),
         &["<IMG_CONTEXT>", "<img>", "</img>", "<image>"],
+    );
+}
+
+#[test]
+fn sa2va_refuses_its_image_tokens_and_its_image_marker_in_prompts_alone() {
+    // `predict_forward` replaces every `<image>` of the text.
+    check_family(
+        sa2va_models().join("sa2va"),
+        &["<image>", "<IMG_CONTEXT>", "<img>", "</img>"],
     );
 }
 

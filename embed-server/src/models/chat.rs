@@ -167,6 +167,15 @@ impl ChatTemplate {
         Ok(template)
     }
 
+    /// A template of string content only, from its text: the user turn's
+    /// content is `text_image` + the prompt; checked by rendering a probe.
+    pub fn with_string_content(path: PathBuf, text: String, text_image: &str) -> Result<Self> {
+        let mut template = Self::build(path, text, String::new(), String::new())?;
+        template.text_image = Some(text_image.to_string());
+        template.probe()?;
+        Ok(template)
+    }
+
     /// Renders a probe turn; an error names the template's file.
     fn probe(&self) -> Result<()> {
         self.render_user_turn("Describe the image.")
@@ -290,6 +299,18 @@ pub enum ImageSlot<'a> {
     StringMarker { content: &'a str, marker: &'a str },
 }
 
+impl ImageSlot<'_> {
+    /// The text a string-content slot puts before the prompt.
+    fn text_image(&self) -> Option<&str> {
+        match *self {
+            ImageSlot::StringContent(text) | ImageSlot::StringMarker { content: text, .. } => {
+                Some(text)
+            }
+            _ => None,
+        }
+    }
+}
+
 /// What one image becomes in the token ids, as the family's processor
 /// gives it; the prompter expands the template's slot with it.
 #[derive(Debug, Clone)]
@@ -333,16 +354,23 @@ impl ImagePrompter {
     /// `slot`; the template must render that slot for an image turn, or no
     /// prompt could carry the image.
     pub fn load(dir: &Path, image_token_id: u32, slot: ImageSlot<'_>) -> Result<Self> {
-        let text_image = match slot {
-            ImageSlot::StringContent(text) | ImageSlot::StringMarker { content: text, .. } => {
-                Some(text)
-            }
-            _ => None,
-        };
-        let template = ChatTemplate::load_with(dir, text_image)?.ok_or_else(|| ModelError::Config {
+        let template = ChatTemplate::load_with(dir, slot.text_image())?.ok_or_else(|| ModelError::Config {
             path: dir.to_path_buf(),
             message: "no chat template (chat_template.jinja, chat_template.json or tokenizer_config.json's chat_template): a chat VLM checkpoint ships one".into(),
         })?;
+        Self::with_template(dir, template, image_token_id, slot)
+    }
+
+    /// As [`Self::load`] with a `template` the family gives, for a
+    /// checkpoint whose code formats its prompt itself rather than through
+    /// the tokenizer's chat template (Sa2VA's `templates.py`).
+    pub fn with_template(
+        dir: &Path,
+        template: ChatTemplate,
+        image_token_id: u32,
+        slot: ImageSlot<'_>,
+    ) -> Result<Self> {
+        let text_image = slot.text_image();
         let path = dir.join("tokenizer.json");
         let tokenizer =
             tokenizers::Tokenizer::from_file(&path).map_err(|e| ModelError::Tokenizer {
@@ -472,6 +500,16 @@ impl ImagePrompter {
             }
         }
         Ok(ids)
+    }
+
+    /// The text of `ids`, special tokens written out.
+    pub fn decode(&self, ids: &[u32]) -> Result<String> {
+        self.tokenizer
+            .decode(ids, false)
+            .map_err(|e| ModelError::Tokenizer {
+                dir: Default::default(),
+                message: e.to_string(),
+            })
     }
 
     fn encode(&self, text: &str) -> Result<tokenizers::Encoding> {

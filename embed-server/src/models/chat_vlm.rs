@@ -117,6 +117,12 @@ pub trait ChatVlm: Sized {
         vec![Vec::new(); rows.len()]
     }
 
+    /// Whether the greedy answer so far is finished: by default, when its
+    /// last token is one of the EOS ids.
+    fn ends_answer(&self, answer: &[u32]) -> bool {
+        answer.last().is_some_and(|t| self.lm().eos.contains(t))
+    }
+
     fn num_hidden_states(&self) -> usize {
         self.lm().decoder.num_layers() + 1
     }
@@ -277,6 +283,10 @@ impl<M: ChatVlm> GreedyDecoder for Greedy<'_, M> {
 
     fn is_eos(&self, token: u32) -> bool {
         self.0.lm().eos.contains(&token)
+    }
+
+    fn ends_answer(&self, answer: &[u32]) -> bool {
+        self.0.ends_answer(answer)
     }
 
     fn prefill(&self, batch: &[&M::Input], cache: &mut KvCache) -> Result<Tensor> {

@@ -52,6 +52,11 @@ pub(crate) trait GreedyDecoder {
     fn max_positions(&self) -> usize;
     fn prompt_len(&self, input: &Self::Input) -> usize;
     fn is_eos(&self, token: u32) -> bool;
+    /// Whether the answer so far is finished: by default, when its last
+    /// token is an EOS.
+    fn ends_answer(&self, answer: &[u32]) -> bool {
+        answer.last().is_some_and(|&t| self.is_eos(t))
+    }
     /// The prompt pass over the right-padded `batch`, filling `cache`: the
     /// final (normed) states `[B, S, D]`.
     fn prefill(&self, batch: &[&Self::Input], cache: &mut Self::Cache) -> Result<Tensor>;
@@ -174,7 +179,7 @@ fn decode<M: GreedyDecoder>(
             for (all, h) in row.states.iter_mut().zip(&tapped) {
                 all.push(h.i((i, 0))?);
             }
-            done[i] = model.is_eos(tokens[i]) || row.token_ids.len() >= row.max_new_tokens;
+            done[i] = model.ends_answer(&row.token_ids) || row.token_ids.len() >= row.max_new_tokens;
         }
         next = last.i((.., 0))?;
         step += 1;

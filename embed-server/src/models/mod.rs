@@ -38,6 +38,7 @@ pub mod otter;
 pub mod phi4_mm;
 pub mod pixtral;
 pub mod qwen2_vl;
+pub mod sa2va;
 pub mod siglip;
 pub mod smolvlm;
 pub mod t5;

@@ -61,7 +61,42 @@ impl Module for Projector {
 
 impl InternVl {
     pub fn load(dir: &Path, device: &Device, dtype: DType) -> Result<Self> {
-        let mut config = read_config(dir, InternVlConfig::from_value)?;
+        let config = read_config(dir, InternVlConfig::from_value)?;
+        let layout = config.layout;
+        // The template writes `<IMG_CONTEXT>` for an image, which the
+        // processor expands as text; the original layout's string-content
+        // template takes the remote code's `<image>\n` before the prompt,
+        // its `<image>` expanded the same way.
+        Self::load_with(dir, config, device, dtype, |image_token, processor| {
+            match (
+                ImagePrompter::load(dir, image_token, ImageSlot::Marker(&processor.context)),
+                layout,
+            ) {
+                (Ok(p), _) => Ok(p),
+                (Err(_), Layout::Original(_)) => ImagePrompter::load(
+                    dir,
+                    image_token,
+                    ImageSlot::StringMarker {
+                        content: "<image>\n",
+                        marker: "<image>",
+                    },
+                ),
+                (Err(e), Layout::Native) => Err(e),
+            }
+        })
+    }
+
+    /// A checkpoint of InternVL's architecture read as `config`, its text
+    /// side from `prompter` (given the image token's id and the processor,
+    /// whose `<IMG_CONTEXT>` the prompt must carry): InternVL's chat
+    /// template, or Sa2VA's own prompt format.
+    pub(crate) fn load_with(
+        dir: &Path,
+        mut config: InternVlConfig,
+        device: &Device,
+        dtype: DType,
+        prompter: impl FnOnce(u32, &InternVlProcessor) -> Result<ImagePrompter>,
+    ) -> Result<Self> {
         let fail = |message: String| ModelError::Config {
             path: dir.join("config.json"),
             message,
@@ -82,25 +117,7 @@ impl InternVl {
             config.common.image_token_id = context_id(dir, &processor.context)?;
         }
         let image_token = config.common.image_token_id;
-        // The template writes `<IMG_CONTEXT>` for an image, which the
-        // processor expands as text; the original layout's string-content
-        // template takes the remote code's `<image>\n` before the prompt,
-        // its `<image>` expanded the same way.
-        let prompter = match (
-            ImagePrompter::load(dir, image_token, ImageSlot::Marker(&processor.context)),
-            config.layout,
-        ) {
-            (Ok(p), _) => p,
-            (Err(_), Layout::Original(_)) => ImagePrompter::load(
-                dir,
-                image_token,
-                ImageSlot::StringMarker {
-                    content: "<image>\n",
-                    marker: "<image>",
-                },
-            )?,
-            (Err(e), Layout::Native) => return Err(e),
-        };
+        let prompter = prompter(image_token, &processor)?;
         for t in processor.layout_text() {
             if prompter.token_id(t).is_none() {
                 return Err(fail(format!("the tokenizer has no `{t}`")));

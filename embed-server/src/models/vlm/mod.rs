@@ -115,6 +115,9 @@ pub struct Composed<P> {
     /// The sliding-window layers' frequencies where they have their own.
     sliding_freq: Option<Vec<f32>>,
     info: ModelInfo,
+    /// Texts whose decoding ends an answer ([`Self::set_stops`]); none for
+    /// most families.
+    stop_words: Vec<String>,
 }
 
 /// The checkpoint's weights under transformers 5's module paths, whatever
@@ -257,7 +260,17 @@ impl<P: ImagePath> Composed<P> {
             prompter: parts.prompter,
             path,
             info,
+            stop_words: Vec::new(),
         })
+    }
+
+    /// Replaces what ends an answer, for a family whose code stops by its
+    /// own rules rather than `generation_config.json`'s: the `eos` ids, and
+    /// the decoded answer ending with one of `stop_words` once line breaks
+    /// are dropped (Sa2VA's `StopWordStoppingCriteria`).
+    pub(crate) fn set_stops(&mut self, eos: Vec<u32>, stop_words: Vec<String>) {
+        self.lm.eos = eos;
+        self.stop_words = stop_words;
     }
 
     /// The processor's outputs for one image and prompt (CPU only).
@@ -365,6 +378,22 @@ impl<P: ImagePath> ChatVlm for Composed<P> {
             .as_ref()
             .map(|f| self.angles(f, rows, step))
             .transpose()
+    }
+
+    fn ends_answer(&self, answer: &[u32]) -> bool {
+        if answer.last().is_some_and(|t| self.lm.eos.contains(t)) {
+            return true;
+        }
+        if self.stop_words.is_empty() {
+            return false;
+        }
+        // Ids the tokenizer lacks decode to nothing, as a stop word never
+        // ends them.
+        let Ok(text) = self.prompter.decode(answer) else {
+            return false;
+        };
+        let text = text.replace(['\r', '\n'], "");
+        self.stop_words.iter().any(|w| text.ends_with(w.as_str()))
     }
 
     fn attention_blocks(&self, rows: &[&VlmInput]) -> Vec<Vec<std::ops::Range<usize>>> {

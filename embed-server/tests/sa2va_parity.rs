@@ -1,0 +1,143 @@
+//! Parity with Sa2VA's own remote code (`Sa2VAChatModel.predict_forward`
+//! of bytedance/Sa2VA's `projects/llava_sam2/hf/models/`) on the golden
+//! fixture `tests/fixtures/sa2va.tar.xz` (its README names the code's
+//! commit, the command and every shim): a tiny random-weight `sa2va_chat`
+//! checkpoint in the layout `convert_to_hf.py` writes (InternViT with
+//! LayerNorm and qkv biases, pixel shuffle 0.5, `mlp1`, a Qwen2 decoder with
+//! GQA and tied embeddings; SAM2 stubbed), prompted as `predict_forward`
+//! prompts (`<image>` + prompt in the `qwen_chat` template, 1 to 12 tiles
+//! plus the thumbnail).
+//!
+//! Checked at float32: pixel values (every tile) exactly, ids identical,
+//! every decoder hidden state within 1e-4 + 1e-4 relative, the greedy ids
+//! identical and the hidden states at the generated positions within the
+//! same tolerance; a batch of mixed image sizes equals one by one.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::sync::OnceLock;
+
+use candle_core::{DType, Device};
+use embed_server::models::internvl::InternVl;
+use embed_server::models::sa2va;
+use embed_server::models::vlm::VlmInput;
+use embed_server::models::{ChatVlm, EmbedModel};
+
+mod chat;
+// Its script-running half is unused: this fixture is unpacked, not made.
+#[allow(dead_code)]
+mod common;
+mod composed;
+
+use chat::check_batch_equals_one_by_one;
+use common::{Case, Cases, Fixture};
+use composed::check_case;
+
+/// The archive unpacked once into this test's temporary folder.
+fn fixture() -> &'static Fixture {
+    static FIXTURE: OnceLock<Fixture> = OnceLock::new();
+    FIXTURE.get_or_init(|| {
+        let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+        let out = Path::new(env!("CARGO_TARGET_TMPDIR")).join("sa2va_parity");
+        let _ = std::fs::remove_dir_all(&out);
+        std::fs::create_dir_all(&out).unwrap();
+        let status = Command::new("tar")
+            .arg("-xJf")
+            .arg(root.join("tests/fixtures/sa2va.tar.xz"))
+            .arg("-C")
+            .arg(&out)
+            .status()
+            .expect("run tar");
+        assert!(status.success(), "unpacking tests/fixtures/sa2va.tar.xz");
+        let dir: PathBuf = out.join("sa2va");
+        let cases: Cases =
+            serde_json::from_str(&std::fs::read_to_string(dir.join("refs/cases.json")).unwrap())
+                .unwrap();
+        Fixture { dir, cases }
+    })
+}
+
+fn load() -> InternVl {
+    sa2va::load(&fixture().dir.join("sa2va"), &Device::Cpu, DType::F32)
+        .unwrap_or_else(|e| panic!("loading sa2va: {e}"))
+}
+
+#[test]
+fn every_case_matches_the_remote_code() {
+    let model = load();
+    let cases: Vec<&Case> = fixture()
+        .cases
+        .cases
+        .iter()
+        .filter(|c| c.model == "sa2va")
+        .collect();
+    assert!(cases.iter().any(|c| c.generated), "no generated case");
+    let worst = cases
+        .iter()
+        .map(|c| check_case(&model, fixture(), c))
+        .fold(0f32, f32::max);
+    eprintln!("sa2va: largest hidden-state difference {worst:e}");
+    assert_eq!(model.info().model_type, "sa2va_chat");
+}
+
+#[test]
+fn the_prompt_is_the_image_text_then_the_prompt_in_qwen_chat() {
+    let model = load();
+    let input = model.process(&fixture().image("frame"), "Hi").unwrap();
+    let n = input.tiles.pixel_values.dim(0).unwrap() * model.config().tokens_per_tile();
+    let context = input
+        .input_ids
+        .iter()
+        .filter(|&&t| t == model.config().common.image_token_id)
+        .count();
+    assert_eq!(context, n);
+    let markers = model.markers();
+    for text in ["<image>", "<img>", "</img>", "<IMG_CONTEXT>"] {
+        assert!(markers.check(&format!("a {text} b")).is_err(), "{text}");
+    }
+}
+
+#[test]
+fn images_give_one_tile_and_several() {
+    let model = load();
+    let tiles: std::collections::BTreeSet<usize> = ["frame", "small", "wide", "tall", "one"]
+        .iter()
+        .map(|name| {
+            let input = model.process(&fixture().image(name), "Hi").unwrap();
+            input.tiles.pixel_values.dim(0).unwrap()
+        })
+        .collect();
+    assert!(tiles.contains(&1) && tiles.iter().any(|&n| n > 2), "{tiles:?}");
+}
+
+#[test]
+fn mixed_image_sizes_in_a_batch_equal_one_by_one() {
+    let model = load();
+    let f = fixture();
+    let items: Vec<VlmInput> = [
+        ("wide", "What is the robot doing?"),
+        ("small", "Hi"),
+        ("tall", "Focus on the robot arm."),
+        ("one", "Hi"),
+    ]
+    .iter()
+    .map(|(img, p)| model.process(&f.image(img), p).unwrap())
+    .collect();
+    check_batch_equals_one_by_one(&model, &items, &[3, 5, 4, 2], 0.0, "sa2va");
+}
+
+#[test]
+fn parameter_count_is_the_served_tensors() {
+    let model = load();
+    let path = fixture().dir.join("sa2va/model.safetensors");
+    let tensors = candle_core::safetensors::load(&path, &Device::Cpu).unwrap();
+    let served: usize = tensors
+        .iter()
+        .filter(|(name, _)| {
+            !name.starts_with("grounding_encoder.") && !name.starts_with("text_hidden_fcs.")
+        })
+        .map(|(_, t)| t.elem_count())
+        .sum();
+    assert!(tensors.keys().any(|n| n.starts_with("text_hidden_fcs.")));
+    assert_eq!(model.config().parameter_count(), served);
+}
