@@ -141,3 +141,22 @@ fn parameter_count_is_the_served_tensors() {
     assert!(tensors.keys().any(|n| n.starts_with("text_hidden_fcs.")));
     assert_eq!(model.config().parameter_count(), served);
 }
+
+/// `StopWordStoppingCriteria`: the answer ends once its decoded text, line
+/// breaks dropped, ends with a stop word (`qwen_chat`'s `<|im_end|>` and
+/// `<|endoftext|>`), even spelt in pieces; or at the tokenizer's EOS.
+#[test]
+fn answers_end_at_the_templates_stop_words_as_text() {
+    let model = load();
+    let tokenizer =
+        tokenizers::Tokenizer::from_file(fixture().dir.join("sa2va/tokenizer.json")).unwrap();
+    let ids = |text: &str| tokenizer.encode(text, false).unwrap().get_ids().to_vec();
+    let pieces = |parts: &[&str]| parts.iter().flat_map(|p| ids(p)).collect::<Vec<u32>>();
+    let eos = tokenizer.token_to_id("<|im_end|>").unwrap();
+    assert!(model.ends_answer(&[ids("robot")[0], eos]));
+    assert!(model.ends_answer(&pieces(&["the arm", "<|endoftext|>"])));
+    assert!(model.ends_answer(&pieces(&["arm <|", "im_", "\n", "end|>"])));
+    assert!(!model.ends_answer(&pieces(&["arm <|", "im_"])));
+    assert!(!model.ends_answer(&pieces(&["<|im_end|> and more"])));
+    assert!(!model.ends_answer(&[]));
+}

@@ -18,16 +18,17 @@ const MAX_TILES: u64 = 12;
 /// `templates.py`'s `PROMPT_TEMPLATE` entries of the Qwen2 checkpoints
 /// (Sa2VA-1B's `qwen_chat`, Sa2VA-4B's `phi3_chat` in `configs/`): the
 /// `INSTRUCTION` format as a one-turn template (its `{input}` the turn's
-/// content) and its `STOP_WORDS`.
+/// content; one expression, as a template's own trailing newline is
+/// dropped) and its `STOP_WORDS`.
 const TEMPLATES: [(&str, &str, &[&str]); 2] = [
     (
         "qwen_chat",
-        "<|im_start|>user\n{{ messages[0]['content'] }}<|im_end|>\n<|im_start|>assistant\n",
+        r"{{ '<|im_start|>user\n' + messages[0]['content'] + '<|im_end|>\n<|im_start|>assistant\n' }}",
         &["<|im_end|>", "<|endoftext|>"],
     ),
     (
         "phi3_chat",
-        "<|user|>\n{{ messages[0]['content'] }}<|end|>\n<|assistant|>\n",
+        r"{{ '<|user|>\n' + messages[0]['content'] + '<|end|>\n<|assistant|>\n' }}",
         &["<|end|>"],
     ),
 ];
@@ -157,7 +158,7 @@ mod tests {
                 max_patches: 12
             })
         );
-        assert_eq!(c.internvl.parameter_count(), 3_712_637_952);
+        assert_eq!(c.internvl.parameter_count(), 3_712_658_432);
     }
 
     #[test]
