@@ -107,7 +107,10 @@ fn images_give_one_tile_and_several() {
             input.tiles.pixel_values.dim(0).unwrap()
         })
         .collect();
-    assert!(tiles.contains(&1) && tiles.iter().any(|&n| n > 2), "{tiles:?}");
+    assert!(
+        tiles.contains(&1) && tiles.iter().any(|&n| n > 2),
+        "{tiles:?}"
+    );
 }
 
 #[test]

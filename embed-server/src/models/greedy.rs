@@ -179,7 +179,8 @@ fn decode<M: GreedyDecoder>(
             for (all, h) in row.states.iter_mut().zip(&tapped) {
                 all.push(h.i((i, 0))?);
             }
-            done[i] = model.ends_answer(&row.token_ids) || row.token_ids.len() >= row.max_new_tokens;
+            done[i] =
+                model.ends_answer(&row.token_ids) || row.token_ids.len() >= row.max_new_tokens;
         }
         next = last.i((.., 0))?;
         step += 1;

@@ -67,22 +67,20 @@ impl InternVl {
         // processor expands as text; the original layout's string-content
         // template takes the remote code's `<image>\n` before the prompt,
         // its `<image>` expanded the same way.
-        Self::load_with(dir, config, device, dtype, |image_token, processor| {
-            match (
-                ImagePrompter::load(dir, image_token, ImageSlot::Marker(&processor.context)),
-                layout,
-            ) {
-                (Ok(p), _) => Ok(p),
-                (Err(_), Layout::Original(_)) => ImagePrompter::load(
-                    dir,
-                    image_token,
-                    ImageSlot::StringMarker {
-                        content: "<image>\n",
-                        marker: "<image>",
-                    },
-                ),
-                (Err(e), Layout::Native) => Err(e),
-            }
+        Self::load_with(dir, config, device, dtype, |image_token, processor| match (
+            ImagePrompter::load(dir, image_token, ImageSlot::Marker(&processor.context)),
+            layout,
+        ) {
+            (Ok(p), _) => Ok(p),
+            (Err(_), Layout::Original(_)) => ImagePrompter::load(
+                dir,
+                image_token,
+                ImageSlot::StringMarker {
+                    content: "<image>\n",
+                    marker: "<image>",
+                },
+            ),
+            (Err(e), Layout::Native) => Err(e),
         })
     }
 

@@ -169,7 +169,10 @@ mod tests {
             let e = Sa2vaConfig::from_value(&v).unwrap_err();
             assert!(e.contains(want), "{e}");
         };
-        refused(&|v| v["template"] = "internlm2_chat".into(), "internlm2_chat");
+        refused(
+            &|v| v["template"] = "internlm2_chat".into(),
+            "internlm2_chat",
+        );
         refused(&|v| v["downsample_ratio"] = 0.25.into(), "0.5");
         refused(&|v| v["use_llm_lora"] = 128.into(), "LoRA");
         refused(
