@@ -1,7 +1,8 @@
 """A tiny random-weight Sa2VA checkpoint and the reference outputs of its
 own remote code (ByteDance/Sa2VA-4B's `Sa2VAChatModel`).
 
-Usage: make_sa2va.py SRC OUT
+Usage: PYTHONPATH=DEPS make_sa2va.py SRC OUT   (DEPS: einops and timm,
+which the code imports and the .venv lacks)
 
 SRC is an extracted copy of github.com/bytedance/Sa2VA at the last commit
 that has `projects/llava_sam2/` (d01bf3fa8ee239325a007e7b64ee2fd22578b045):
@@ -272,10 +273,11 @@ def write_readme(src: Path, out: Path) -> None:
     text = (
         "# Sa2VA golden fixture\n\n"
         "Made by `tests/parity/make_sa2va.py` (packed with\n"
-        "`tar -cJf tests/fixtures/sa2va.tar.xz -C OUT/.. sa2va`):\n\n"
+        "`tar -cJf tests/fixtures/sa2va.tar.xz -C OUT sa2va`):\n\n"
         "    git --git-dir=/work/.mirror/bytedance+Sa2VA/repo archive \\\n"
         "        d01bf3fa8ee239325a007e7b64ee2fd22578b045 projects/llava_sam2 | tar -x -C SRC\n"
-        "    nice -n 10 .venv/bin/python tests/parity/make_sa2va.py SRC OUT/sa2va\n\n"
+        "    .venv/bin/pip install --target DEPS --no-deps einops timm  # the code imports both\n"
+        "    PYTHONPATH=DEPS nice -n 10 .venv/bin/python tests/parity/make_sa2va.py SRC OUT/sa2va\n\n"
         f"with transformers {transformers.__version__}, torch {torch.__version__}, "
         f"torchvision {torchvision.__version__}.\n\n"
         "```\n" + (__doc__ or "").strip() + "\n```\n\n"
