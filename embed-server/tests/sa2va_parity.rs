@@ -6,7 +6,9 @@
 //! LayerNorm and qkv biases, pixel shuffle 0.5, `mlp1`, a Qwen2 decoder with
 //! GQA and tied embeddings; SAM2 stubbed), prompted as `predict_forward`
 //! prompts (`<image>` + prompt in the `qwen_chat` template, 1 to 12 tiles
-//! plus the thumbnail).
+//! plus the thumbnail); and one with Sa2VA-4B's `phi3_chat` template, the
+//! 6B tower's qk-norm and RMSNorm without qkv biases, `select_layer` -2
+//! and an untied head.
 //!
 //! Checked at float32: pixel values (every tile) exactly, ids identical,
 //! every decoder hidden state within 1e-4 + 1e-4 relative, the greedy ids
@@ -57,27 +59,40 @@ fn fixture() -> &'static Fixture {
     })
 }
 
+/// The checkpoints: `qwen_chat` on the 300M tower's layout, and Sa2VA-4B's
+/// `phi3_chat` on the 6B tower's (qk-norm, RMSNorm) at layer -2, untied.
+const KINDS: [&str; 2] = ["sa2va", "sa2va-phi3"];
+
+fn load_kind(kind: &str) -> InternVl {
+    sa2va::load(&fixture().dir.join(kind), &Device::Cpu, DType::F32)
+        .unwrap_or_else(|e| panic!("loading {kind}: {e}"))
+}
+
 fn load() -> InternVl {
-    sa2va::load(&fixture().dir.join("sa2va"), &Device::Cpu, DType::F32)
-        .unwrap_or_else(|e| panic!("loading sa2va: {e}"))
+    load_kind("sa2va")
 }
 
 #[test]
 fn every_case_matches_the_remote_code() {
-    let model = load();
-    let cases: Vec<&Case> = fixture()
-        .cases
-        .cases
-        .iter()
-        .filter(|c| c.model == "sa2va")
-        .collect();
-    assert!(cases.iter().any(|c| c.generated), "no generated case");
-    let worst = cases
-        .iter()
-        .map(|c| check_case(&model, fixture(), c))
-        .fold(0f32, f32::max);
-    eprintln!("sa2va: largest hidden-state difference {worst:e}");
-    assert_eq!(model.info().model_type, "sa2va_chat");
+    for kind in KINDS {
+        let model = load_kind(kind);
+        let cases: Vec<&Case> = fixture()
+            .cases
+            .cases
+            .iter()
+            .filter(|c| c.model == kind)
+            .collect();
+        assert!(
+            cases.iter().any(|c| c.generated),
+            "{kind}: no generated case"
+        );
+        let worst = cases
+            .iter()
+            .map(|c| check_case(&model, fixture(), c))
+            .fold(0f32, f32::max);
+        eprintln!("{kind}: largest hidden-state difference {worst:e}");
+        assert_eq!(model.info().model_type, "sa2va_chat");
+    }
 }
 
 #[test]
@@ -115,7 +130,13 @@ fn images_give_one_tile_and_several() {
 
 #[test]
 fn mixed_image_sizes_in_a_batch_equal_one_by_one() {
-    let model = load();
+    for kind in KINDS {
+        batch_equals_one_by_one(kind);
+    }
+}
+
+fn batch_equals_one_by_one(kind: &str) {
+    let model = load_kind(kind);
     let f = fixture();
     let items: Vec<VlmInput> = [
         ("wide", "What is the robot doing?"),
@@ -126,13 +147,19 @@ fn mixed_image_sizes_in_a_batch_equal_one_by_one() {
     .iter()
     .map(|(img, p)| model.process(&f.image(img), p).unwrap())
     .collect();
-    check_batch_equals_one_by_one(&model, &items, &[3, 5, 4, 2], 0.0, "sa2va");
+    check_batch_equals_one_by_one(&model, &items, &[3, 5, 4, 2], 0.0, kind);
 }
 
 #[test]
 fn parameter_count_is_the_served_tensors() {
-    let model = load();
-    let path = fixture().dir.join("sa2va/model.safetensors");
+    for kind in KINDS {
+        served_tensors(kind);
+    }
+}
+
+fn served_tensors(kind: &str) {
+    let model = load_kind(kind);
+    let path = fixture().dir.join(kind).join("model.safetensors");
     let tensors = candle_core::safetensors::load(&path, &Device::Cpu).unwrap();
     let served: usize = tensors
         .iter()

@@ -38,7 +38,9 @@ every hidden state.
 
   sa2va/   the checkpoint (InternViT with LayerNorm and qkv biases, as
            InternViT-300M; select_layer -1; a Qwen2 decoder, GQA, tied
-           embeddings as Qwen2.5-3B's).
+           embeddings as Qwen2.5-3B's; `qwen_chat`).
+  sa2va-phi3/  Sa2VA-4B's `phi3_chat` template, InternViT-6B's qk-norm and
+           RMSNorm without qkv biases, select_layer -2, an untied head.
   refs/    <case>.safetensors: pixel_values, input_ids, hidden_states.<i>,
            generated_ids and generated.<i>; cases.json.
 """
@@ -79,6 +81,28 @@ torch.set_num_threads(1)
 SA2VA_TOKENS = ["<img>", "</img>", "<IMG_CONTEXT>", "[SEG]", "<p>", "</p>", "<vp>", "</vp>"]
 TILE = 28
 PATCH = 7
+
+VARIANTS = {
+    # Sa2VA-1B/4B's tower (InternViT-300M: LayerNorm, qkv biases), the last
+    # layer, tied embeddings, `qwen_chat`.
+    "sa2va": dict(
+        vision=dict(qkv_bias=True, qk_normalization=False, norm_type="layer_norm"),
+        select_layer=-1,
+        tied=True,
+        template="qwen_chat",
+        images=("frame", "wide", "tall", "small", "one"),
+    ),
+    # Sa2VA-4B's `phi3_chat` template (its `<|user|>`, `<|end|>` plain text
+    # to a Qwen2 tokenizer), the 6B tower's qk-norm and RMSNorm without
+    # biases, an earlier layer, an untied head.
+    "sa2va-phi3": dict(
+        vision=dict(qkv_bias=False, qk_normalization=True, norm_type="rms_norm"),
+        select_layer=-2,
+        tied=False,
+        template="phi3_chat",
+        images=("frame", "wide", "tall"),
+    ),
+}
 PACKAGE = "sa2va_hf"
 
 
@@ -114,7 +138,7 @@ def build_tokenizer() -> PreTrainedTokenizerFast:
     return tokenizer_for(trained_tokenizer(SPECIAL_TOKENS + SA2VA_TOKENS), None, "<|im_end|>", "<|endoftext|>")
 
 
-def build_config(Sa2VAChatConfig, tok):
+def build_config(Sa2VAChatConfig, tok, v: dict):
     vision = dict(
         architectures=["InternVisionModel"],
         model_type="intern_vit_6b",
@@ -125,9 +149,7 @@ def build_config(Sa2VAChatConfig, tok):
         image_size=TILE,
         patch_size=PATCH,
         num_channels=3,
-        qkv_bias=True,
-        qk_normalization=False,
-        norm_type="layer_norm",
+        **v["vision"],
         layer_norm_eps=1e-6,
         hidden_act="gelu",
         drop_path_rate=0.0,
@@ -149,15 +171,15 @@ def build_config(Sa2VAChatConfig, tok):
         bos_token_id=None,
         eos_token_id=tok.eos_token_id,
         pad_token_id=tok.pad_token_id,
-        tie_word_embeddings=True,
+        tie_word_embeddings=v["tied"],
     )
     return Sa2VAChatConfig(
         vision_config=vision,
         llm_config=llm,
-        select_layer=-1,
+        select_layer=v["select_layer"],
         force_image_size=TILE,
         downsample_ratio=0.5,
-        template="qwen_chat",
+        template=v["template"],
         dynamic_image_size=True,
         use_thumbnail=True,
         ps_version="v2",
@@ -192,7 +214,7 @@ def write_checkpoint(dst: Path, model, config, tok) -> None:
         "AutoModelForCausalLM": "modeling_sa2va_chat.Sa2VAChatModel",
     }
     c["llm_config"]["vocab_size"] = len(tok)
-    c["template"] = "qwen_chat"
+    c["template"] = config.template
     c["torch_dtype"] = "float32"
     (dst / "config.json").write_text(json.dumps(c, indent=2, default=str))
     tok.save_pretrained(dst)
@@ -295,25 +317,27 @@ def main() -> None:
     torch.Tensor.cuda = lambda self, *a, **k: self  # shim 2
     try:
         tok = build_tokenizer()
-        config = build_config(Sa2VAChatConfig, tok)
-        torch.manual_seed(SEED)
-        model = Sa2VAChatModel(config, use_flash_attn=False).eval()
-        perturb(model, SEED + 60)
-        model.preparing_for_generation(tokenizer=tok, max_new_tokens=MAX_NEW_TOKENS, torch_dtype=torch.float32)
-        tiny_settings(model)
-        write_checkpoint(out / "sa2va", model, config, tok)
         images = {k: v for k, v in test_images().items() if k in ("frame", "wide", "tall", "small")}
         # Small enough for one tile (no thumbnail).
         images["one"] = images["frame"].resize((36, 36))
-        cases = []
         for image_name, image in images.items():
             image.save(out / f"{image_name}.png")
-            for prompt_name, prompt in PROMPTS.items():
-                want_generation = prompt_name == "doing"
-                t = reference(model, tok, image, prompt, want_generation)
-                case = f"sa2va__{image_name}__{prompt_name}"
-                save_file(t, refs / f"{case}.safetensors")
-                cases.append({"model": "sa2va", "image": image_name, "prompt": prompt, "case": case, "generated": want_generation})
+        cases = []
+        for i, (kind, v) in enumerate(VARIANTS.items()):
+            config = build_config(Sa2VAChatConfig, tok, v)
+            torch.manual_seed(SEED + i)
+            model = Sa2VAChatModel(config, use_flash_attn=False).eval()
+            perturb(model, SEED + 60 + i)
+            model.preparing_for_generation(tokenizer=tok, max_new_tokens=MAX_NEW_TOKENS, torch_dtype=torch.float32)
+            tiny_settings(model)
+            write_checkpoint(out / kind, model, config, tok)
+            for image_name in v["images"]:
+                for prompt_name, prompt in PROMPTS.items():
+                    want_generation = prompt_name == "doing"
+                    t = reference(model, tok, images[image_name], prompt, want_generation)
+                    case = f"{kind}__{image_name}__{prompt_name}"
+                    save_file(t, refs / f"{case}.safetensors")
+                    cases.append({"model": kind, "image": image_name, "prompt": prompt, "case": case, "generated": want_generation})
         (refs / "cases.json").write_text(json.dumps({"max_new_tokens": MAX_NEW_TOKENS, "cases": cases}, indent=1))
         write_readme(src, out)
     finally:
