@@ -98,6 +98,13 @@ pub fn janus_models() -> PathBuf {
     made_by_script("make_janus.py", "refs/cases.json")
 }
 
+/// The tiny InstructBLIP checkpoints and reference outputs made by
+/// `tests/parity/make_instructblip.py` (instructblip/, instructblip-hub/,
+/// instructblip-f1/, refs/).
+pub fn instructblip_models() -> PathBuf {
+    made_by_script("make_instructblip.py", "refs/cases.json")
+}
+
 /// The tiny SmolVLM checkpoints and reference outputs made by
 /// `tests/parity/make_smolvlm.py` (smolvlm/, smolvlm-hub/, smolvlm-s3/,
 /// smolvlm-b25/, refs/).

@@ -3,7 +3,8 @@
 //! as text (`<image>`, `<|image_pad|>`, `[IMG]`, Aya's `<|IMG_PATCH|>`,
 //! Janus's `<begin_of_image>`, Gemma-3's `<start_of_image>`, InternVL's
 //! `<IMG_CONTEXT>`, SmolVLM's `<fake_token_around_image>` and
-//! `<row_1_col_2>`, Phi-4's `<|image_1|>`, Molmo's `<im_patch>`, ...) is
+//! `<row_1_col_2>`, Phi-4's `<|image_1|>`, Molmo's `<im_patch>`,
+//! InstructBLIP's `<image>`, ...) is
 //! refused with 400
 //! naming the string and the item, while requests sent with it, which share
 //! its batches, get 200 and the vectors they get alone — through
@@ -15,8 +16,8 @@ use std::time::Duration;
 
 use promptlam_tests::json_vector as vector;
 use promptlam_tests::{
-    Server, assert_close, aya_vision_models, chat_turn, gemma3_models, internvl_models,
-    janus_models, llava_models, molmo_fixtures, phi4_mm_models, pixtral_models, png_b64, post_json,
+    Server, assert_close, aya_vision_models, chat_turn, gemma3_models, instructblip_models,
+    internvl_models, janus_models, llava_models, molmo_fixtures, phi4_mm_models, pixtral_models, png_b64, post_json,
     qwen_vl_models, smolvlm_models,
 };
 use serde_json::{Value, json};
@@ -185,6 +186,13 @@ fn janus_refuses_its_image_and_marker_tokens_in_prompts_alone() {
         janus_models().join("janus-hub"),
         &["<image_placeholder>", "<begin_of_image>", "<end_of_image>"],
     );
+}
+
+#[test]
+fn instructblip_refuses_its_image_token_in_prompts_alone() {
+    check_family(instructblip_models().join("instructblip-hub"), &["<image>"]);
+    // The image token the processor added to a tokenizer without one.
+    check_family(instructblip_models().join("instructblip-f1"), &["<image>"]);
 }
 
 #[test]

@@ -58,6 +58,23 @@ impl Attention {
         })
     }
 
+    /// From a fused `[q | k | v]` projection (`D` to `3 · num_heads ·
+    /// head_dim`), as BLIP's and EVA's towers store it.
+    pub fn fused(
+        qkv: Linear,
+        out: candle_nn::Linear,
+        num_heads: usize,
+        head_dim: usize,
+    ) -> Self {
+        Self {
+            qkv,
+            out: out.into(),
+            num_heads,
+            head_dim,
+            scale: Some((head_dim as f64).powf(-0.5)),
+        }
+    }
+
     /// Without the scale: T5 folds it into its weights.
     pub fn unscaled(self) -> Self {
         Self {
@@ -152,6 +169,42 @@ impl EncoderLayer {
             dims.num_attention_heads,
             d / dims.num_attention_heads,
         )?;
+        Self::with_attention(vb, dims, self_attn)
+    }
+
+    /// The layer of BLIP's / EVA's towers (InstructBLIP, BLIP-2): q, k and v
+    /// as one `self_attn.qkv` (its bias, when `qkv_bias`, stored whole),
+    /// the out projection `self_attn.projection`; the rest as CLIP's.
+    pub(crate) fn load_fused(
+        vb: VarBuilder,
+        dims: EncoderDims,
+        qkv_bias: bool,
+    ) -> candle_core::Result<Self> {
+        let d = dims.hidden_size;
+        if dims.num_attention_heads == 0 || !d.is_multiple_of(dims.num_attention_heads) {
+            candle_core::bail!(
+                "hidden_size {d} is not a multiple of num_attention_heads {}",
+                dims.num_attention_heads
+            );
+        }
+        let attn = vb.pp("self_attn");
+        let qkv = candle_nn::linear_b(d, 3 * d, qkv_bias, attn.pp("qkv"))?;
+        let self_attn = Attention::fused(
+            qkv.into(),
+            candle_nn::linear(d, d, attn.pp("projection"))?,
+            dims.num_attention_heads,
+            d / dims.num_attention_heads,
+        );
+        Self::with_attention(vb, dims, self_attn)
+    }
+
+    /// The norms and MLP under `vb` around `self_attn`.
+    fn with_attention(
+        vb: VarBuilder,
+        dims: EncoderDims,
+        self_attn: Attention,
+    ) -> candle_core::Result<Self> {
+        let d = dims.hidden_size;
         Ok(Self {
             layer_norm1: candle_nn::layer_norm(d, dims.layer_norm_eps, vb.pp("layer_norm1"))?,
             self_attn,

@@ -27,6 +27,7 @@ mod error;
 mod family;
 pub mod gemma3;
 pub mod greedy;
+pub mod instructblip;
 pub mod internvl;
 pub mod janus;
 mod layers;

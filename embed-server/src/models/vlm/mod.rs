@@ -297,32 +297,41 @@ impl<P: ImagePath> Composed<P> {
         Ok((x, rope, lengths))
     }
 
-    /// 1-D rotary angles at `inv_freq`: of the prompts padded to the
-    /// longest (`step` `None`), or of each row's decoding step `step`.
+    /// 1-D rotary angles at `inv_freq` of `rows` ([`rope_1d`]).
     fn angles(
         &self,
         inv_freq: &[f32],
         rows: &[&VlmInput],
         step: Option<usize>,
     ) -> Result<RopeAngles> {
-        let (positions, t): (Vec<u32>, usize) = match step {
-            None => {
-                let s = rows.iter().map(|i| i.seq_len()).max().unwrap_or(0);
-                (rows.iter().flat_map(|_| 0..s as u32).collect(), s)
-            }
-            Some(step) => (
-                rows.iter().map(|r| (r.seq_len() + step) as u32).collect(),
-                1,
-            ),
-        };
-        Ok(RopeAngles::from_positions(
-            inv_freq,
-            &positions,
-            rows.len(),
-            t,
-            &self.lm.device,
-        )?)
+        let lengths: Vec<usize> = rows.iter().map(|i| i.seq_len()).collect();
+        rope_1d(inv_freq, &lengths, step, &self.lm.device)
     }
+}
+
+/// 1-D rotary angles at `inv_freq` for rows of `lengths` tokens: of the
+/// prompts padded to the longest (`step` `None`), or of each row's
+/// decoding step `step` (position `length + step`).
+pub fn rope_1d(
+    inv_freq: &[f32],
+    lengths: &[usize],
+    step: Option<usize>,
+    device: &Device,
+) -> Result<RopeAngles> {
+    let (positions, t): (Vec<u32>, usize) = match step {
+        None => {
+            let s = lengths.iter().copied().max().unwrap_or(0);
+            (lengths.iter().flat_map(|_| 0..s as u32).collect(), s)
+        }
+        Some(step) => (lengths.iter().map(|&l| (l + step) as u32).collect(), 1),
+    };
+    Ok(RopeAngles::from_positions(
+        inv_freq,
+        &positions,
+        lengths.len(),
+        t,
+        device,
+    )?)
 }
 
 impl<P: ImagePath> ChatVlm for Composed<P> {
