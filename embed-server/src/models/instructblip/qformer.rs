@@ -113,8 +113,10 @@ impl CrossAttention {
 
 /// One `encoder.layer.{i}`.
 struct QFormerLayer {
+    /// `attention.attention` with `attention.output.dense` as its out
+    /// projection; `self_norm` is `attention.output.LayerNorm`.
     self_attention: Attention,
-    self_output: PostNorm,
+    self_norm: LayerNorm,
     cross_attention: Option<CrossAttention>,
     /// The instruction's feed-forward; `None` in the last layer.
     text: Option<FeedForward>,
@@ -137,7 +139,7 @@ impl QFormerLayer {
                 c.num_attention_heads,
                 c.head_dim(),
             )?,
-            self_output: PostNorm::load(output, h, c)?,
+            self_norm: candle_nn::layer_norm(h, c.layer_norm_eps, output.pp("LayerNorm"))?,
             cross_attention: c
                 .has_cross_attention(index)
                 .then(|| CrossAttention::load(vb.pp("crossattention"), c))
@@ -158,8 +160,8 @@ impl QFormerLayer {
         queries: usize,
     ) -> candle_core::Result<Tensor> {
         let a = self
-            .self_output
-            .forward(&self.self_attention.forward(x, Some(mask))?, x)?;
+            .self_norm
+            .forward(&(self.self_attention.forward(x, Some(mask))? + x)?)?;
         let mut q = a.narrow(1, 0, queries)?;
         if let Some(cross) = &self.cross_attention {
             q = cross.forward(&q, image)?;
@@ -251,7 +253,7 @@ impl QFormer {
         let mask = additive_mask(&Tensor::from_vec(keep, (b, q + l), device)?, false)?;
         for layer in &self.layers {
             x = layer.forward(&x, &mask, image, q)?;
-        }
+            }
         x.narrow(1, 0, q)
     }
 }
