@@ -15,8 +15,8 @@ use serde_json::Value;
 
 use crate::models::lora::Adapter;
 use crate::models::{
-    EmbedModel, ModelError, Result, aya_vision, clip, dinov2, gemma3, instructblip, internvl, janus, llava,
-    molmo, otter, phi4_mm, pixtral, qwen2_vl, read_json, siglip, smolvlm, t5,
+    EmbedModel, ModelError, Result, aya_vision, clip, dinov2, gemma3, instructblip, internvl,
+    janus, llava, molmo, otter, phi4_mm, pixtral, qwen2_vl, read_json, siglip, smolvlm, t5,
 };
 use crate::service::Servable;
 

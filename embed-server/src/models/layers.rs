@@ -60,12 +60,7 @@ impl Attention {
 
     /// From a fused `[q | k | v]` projection (`D` to `3 · num_heads ·
     /// head_dim`), as BLIP's and EVA's towers store it.
-    pub fn fused(
-        qkv: Linear,
-        out: candle_nn::Linear,
-        num_heads: usize,
-        head_dim: usize,
-    ) -> Self {
+    pub fn fused(qkv: Linear, out: candle_nn::Linear, num_heads: usize, head_dim: usize) -> Self {
         Self {
             qkv,
             out: out.into(),

@@ -189,7 +189,10 @@ impl InstructBlipConfig {
     pub fn from_value(value: &serde_json::Value) -> Result<Self, String> {
         let top: RawTop = serde_json::from_value(value.clone()).map_err(|e| e.to_string())?;
         if top.model_type != "instructblip" {
-            return Err(format!("model_type `{}` is not instructblip", top.model_type));
+            return Err(format!(
+                "model_type `{}` is not instructblip",
+                top.model_type
+            ));
         }
         let vision: BlipVisionConfig = sub(top.vision_config.as_ref(), "vision_config")?;
         let mut qformer: QFormerConfig = sub(top.qformer_config.as_ref(), "qformer_config")?;
@@ -303,8 +306,14 @@ mod tests {
     #[test]
     fn released_settings_resolve_and_count() {
         let c = InstructBlipConfig::from_value(&vicuna_7b()).unwrap();
-        assert_eq!((c.vision.hidden_size, c.vision.num_hidden_layers), (1408, 39));
-        assert_eq!((c.vision.image_size, c.vision.patch_size, c.vision.grid()), (224, 14, 16));
+        assert_eq!(
+            (c.vision.hidden_size, c.vision.num_hidden_layers),
+            (1408, 39)
+        );
+        assert_eq!(
+            (c.vision.image_size, c.vision.patch_size, c.vision.grid()),
+            (224, 14, 16)
+        );
         assert_eq!(c.qformer.encoder_hidden_size, 1408);
         let cross: Vec<bool> = (0..12).map(|l| c.qformer.has_cross_attention(l)).collect();
         assert_eq!(cross.iter().filter(|&&x| x).count(), 6);

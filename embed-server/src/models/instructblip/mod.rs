@@ -153,7 +153,11 @@ impl InstructBlip {
                     item.pixel_values.dims()
                 )));
             }
-            if let Some(id) = item.qformer_input_ids.iter().find(|&&i| i as usize >= q.vocab_size) {
+            if let Some(id) = item
+                .qformer_input_ids
+                .iter()
+                .find(|&&i| i as usize >= q.vocab_size)
+            {
                 return Err(ModelError::InvalidInput(format!(
                     "Q-Former token id {id} outside its vocabulary of {}",
                     q.vocab_size
@@ -165,7 +169,10 @@ impl InstructBlip {
             .to_device(&self.lm.device)?
             .to_dtype(self.lm.dtype)?;
         let image = self.tower.forward(&pixels)?;
-        let ids: Vec<&[u32]> = batch.iter().map(|i| i.qformer_input_ids.as_slice()).collect();
+        let ids: Vec<&[u32]> = batch
+            .iter()
+            .map(|i| i.qformer_input_ids.as_slice())
+            .collect();
         let queries = self.qformer.forward(&ids, &image)?;
         Ok(self.language_projection.forward(&queries)?)
     }

@@ -113,7 +113,10 @@ impl InstructBlipProcessor {
         // statistics; an int size is a square (`default_to_square`).
         match object.get("size").cloned() {
             None => {
-                object.insert("size".into(), serde_json::json!({"height": 384, "width": 384}));
+                object.insert(
+                    "size".into(),
+                    serde_json::json!({"height": 384, "width": 384}),
+                );
             }
             Some(serde_json::Value::Number(n)) => {
                 object.insert("size".into(), serde_json::json!({"height": n, "width": n}));

@@ -144,7 +144,9 @@ impl QFormerLayer {
                 .has_cross_attention(index)
                 .then(|| CrossAttention::load(vb.pp("crossattention"), c))
                 .transpose()?,
-            text: (!last).then(|| FeedForward::load(vb.clone(), "", c)).transpose()?,
+            text: (!last)
+                .then(|| FeedForward::load(vb.clone(), "", c))
+                .transpose()?,
             query: FeedForward::load(vb, "_query", c)?,
         })
     }
@@ -233,7 +235,11 @@ impl QFormer {
         } else {
             let padded: Vec<u32> = ids
                 .iter()
-                .flat_map(|row| row.iter().copied().chain(std::iter::repeat_n(0, l - row.len())))
+                .flat_map(|row| {
+                    row.iter()
+                        .copied()
+                        .chain(std::iter::repeat_n(0, l - row.len()))
+                })
                 .collect();
             let index = Tensor::from_vec(padded, b * l, device)?;
             let words = self
@@ -253,7 +259,7 @@ impl QFormer {
         let mask = additive_mask(&Tensor::from_vec(keep, (b, q + l), device)?, false)?;
         for layer in &self.layers {
             x = layer.forward(&x, &mask, image, q)?;
-            }
+        }
         x.narrow(1, 0, q)
     }
 }
