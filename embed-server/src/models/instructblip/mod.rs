@@ -136,14 +136,10 @@ impl InstructBlip {
         &self.config
     }
 
-    pub fn processor(&self) -> &InstructBlipProcessor {
-        &self.processor
-    }
-
     /// Each item's image features `[num_query_tokens, D]`: the batch's
     /// images through the tower at once, the Q-Former over them with each
     /// item's instruction, and the language projection.
-    pub fn image_features(&self, batch: &[&InstructBlipInput]) -> Result<Tensor> {
+    fn image_features(&self, batch: &[&InstructBlipInput]) -> Result<Tensor> {
         let side = self.config.vision.image_size;
         let q = &self.config.qformer;
         for item in batch {
