@@ -16,7 +16,7 @@ use serde_json::Value;
 use crate::models::lora::Adapter;
 use crate::models::{
     EmbedModel, ModelError, Result, aya_vision, clip, dinov2, gemma3, internvl, janus, llava,
-    molmo, otter, phi4_mm, pixtral, qwen2_vl, read_json, siglip, smolvlm, t5,
+    mllama, molmo, otter, phi4_mm, pixtral, qwen2_vl, read_json, siglip, smolvlm, t5,
 };
 use crate::service::Servable;
 
@@ -108,6 +108,9 @@ pub static FAMILIES: &[Family] = &[
     }),
     Family::new(&["gemma3"], |c| {
         boxed(gemma3::Gemma3::load(c.dir, c.device, c.dtype))
+    }),
+    Family::new(&["mllama"], |c| {
+        boxed(mllama::Mllama::load(c.dir, c.device, c.dtype))
     }),
     Family::new(&["t5", "mt5"], |c| {
         boxed(t5::T5::load(c.dir, c.config, c.device, c.dtype))

@@ -112,6 +112,12 @@ pub fn gemma3_models() -> PathBuf {
     made_by_script("make_gemma3.py", "refs/cases.json")
 }
 
+/// The tiny Llama-3.2-Vision checkpoints and reference outputs made by
+/// `tests/parity/make_mllama.py` (mllama/, mllama-hub/, refs/).
+pub fn mllama_models() -> PathBuf {
+    made_by_script("make_mllama.py", "refs/cases.json")
+}
+
 /// The output folder of `tests/parity/SCRIPT`, built once per version of the
 /// script and shared by the test binaries: made in a temporary folder, then
 /// renamed into place once `marker` exists in it.

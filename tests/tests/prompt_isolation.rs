@@ -1,7 +1,7 @@
 //! One user's prompt never fails another's: for every chat VLM family with a
 //! tiny checkpoint, a prompt holding one of the family's image placeholders
 //! as text (`<image>`, `<|image_pad|>`, `[IMG]`, Aya's `<|IMG_PATCH|>`,
-//! Janus's `<begin_of_image>`, Gemma-3's `<start_of_image>`, InternVL's
+//! Janus's `<begin_of_image>`, Gemma-3's `<start_of_image>`, Mllama's `<|image|>`, InternVL's
 //! `<IMG_CONTEXT>`, SmolVLM's `<fake_token_around_image>` and
 //! `<row_1_col_2>`, Phi-4's `<|image_1|>`, Molmo's `<im_patch>`, ...) is
 //! refused with 400
@@ -16,8 +16,8 @@ use std::time::Duration;
 use promptlam_tests::json_vector as vector;
 use promptlam_tests::{
     Server, assert_close, aya_vision_models, chat_turn, gemma3_models, internvl_models,
-    janus_models, llava_models, molmo_fixtures, phi4_mm_models, pixtral_models, png_b64, post_json,
-    qwen_vl_models, smolvlm_models,
+    janus_models, llava_models, mllama_models, molmo_fixtures, phi4_mm_models, pixtral_models,
+    png_b64, post_json, qwen_vl_models, smolvlm_models,
 };
 use serde_json::{Value, json};
 
@@ -218,6 +218,11 @@ fn gemma3_refuses_its_image_and_marker_tokens_in_prompts_alone() {
         gemma3_models().join("gemma3-hub"),
         &["<start_of_image>", "<image_soft_token>", "<end_of_image>"],
     );
+}
+
+#[test]
+fn mllama_refuses_its_image_token_in_prompts_alone() {
+    check_family(mllama_models().join("mllama-hub"), &["<|image|>"]);
 }
 
 #[test]

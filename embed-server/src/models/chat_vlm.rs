@@ -11,7 +11,7 @@ use std::ops::Range;
 use candle_core::{DType, Device, Tensor};
 use image::DynamicImage;
 
-use super::decoder::{Decoder, KvCache, LayerRopes, RopeAngles, SeqIndex};
+use super::decoder::{CrossAttention, Decoder, KvCache, LayerRopes, RopeAngles, SeqIndex};
 use super::greedy::{self, Generated, GreedyDecoder};
 use super::{
     Answer, BatchHiddenStates, EmbedModel, ImageMarkers, ModelError, ModelInfo, Prepared, Result,
@@ -117,6 +117,19 @@ pub trait ChatVlm: Sized {
         vec![Vec::new(); rows.len()]
     }
 
+    /// What the decoder's cross-attention layers attend to, for a family
+    /// whose stack has them (Mllama): of the padded prompts (`step` `None`:
+    /// the image states and every query's mask) or of decoding step `step`
+    /// (the mask alone: the cache holds the image keys and values); none
+    /// by default.
+    fn cross_attention(
+        &self,
+        _rows: &[&Self::Input],
+        _step: Option<usize>,
+    ) -> Result<Option<CrossAttention>> {
+        Ok(None)
+    }
+
     fn num_hidden_states(&self) -> usize {
         self.lm().decoder.num_layers() + 1
     }
@@ -133,7 +146,8 @@ pub trait ChatVlm: Sized {
         let (x, rope, lengths) = self.embed_prompts(batch)?;
         let index = SeqIndex::prompt(&lengths, x.dim(1)?).with_blocks(self.attention_blocks(batch));
         let sliding = self.sliding_angles(batch, None)?;
-        let (layers, _) = run_decoder(self.lm(), x, &rope, sliding, &index, None, taps)?;
+        let cross = self.cross_attention(batch, None)?;
+        let (layers, _) = run_decoder(self.lm(), x, &rope, sliding, cross, &index, None, taps)?;
         BatchHiddenStates::right_padded(taps.clone(), layers, &lengths)
     }
 
@@ -162,26 +176,25 @@ pub trait ChatVlm: Sized {
 }
 
 /// The decoder over `x`, its sliding-window layers rotated by `sliding`
-/// where the family gives them their own angles.
+/// where the family gives them their own angles, its cross-attention
+/// layers (if any) attending as `cross` says.
+#[allow(clippy::too_many_arguments)]
 fn run_decoder(
     lm: &ChatLm,
     x: Tensor,
     rope: &RopeAngles,
     sliding: Option<RopeAngles>,
+    cross: Option<CrossAttention>,
     index: &SeqIndex,
     cache: Option<&mut KvCache>,
     taps: &Taps,
 ) -> candle_core::Result<(Vec<Tensor>, Option<Tensor>)> {
-    match &sliding {
-        Some(sliding) => {
-            let ropes = LayerRopes {
-                full: rope,
-                sliding,
-            };
-            lm.decoder.forward_ropes(x, &ropes, index, cache, taps)
-        }
-        None => lm.decoder.forward(x, rope, index, cache, taps),
-    }
+    let ropes = LayerRopes {
+        full: rope,
+        sliding: sliding.as_ref().unwrap_or(rope),
+    };
+    lm.decoder
+        .forward_cross(x, &ropes, index, cache, taps, cross.as_ref())
 }
 
 /// A chat VLM as the server runs it: every item is an image and a prompt
@@ -284,11 +297,13 @@ impl<M: ChatVlm> GreedyDecoder for Greedy<'_, M> {
         let index =
             SeqIndex::prompt(&lengths, x.dim(1)?).with_blocks(self.0.attention_blocks(batch));
         let sliding = self.0.sliding_angles(batch, None)?;
+        let cross = self.0.cross_attention(batch, None)?;
         let (_, last) = run_decoder(
             self.0.lm(),
             x,
             &rope,
             sliding,
+            cross,
             &index,
             Some(cache),
             &Taps::default(),
@@ -314,8 +329,17 @@ impl<M: ChatVlm> GreedyDecoder for Greedy<'_, M> {
         let sliding = self.0.sliding_angles(rows, Some(step))?;
         let lengths: Vec<usize> = rows.iter().map(|r| M::seq_len(r)).collect();
         let index = SeqIndex::step(&lengths, padded, step);
-        let (tapped, last) =
-            run_decoder(self.0.lm(), x, &rope, sliding, &index, Some(cache), taps)?;
+        let cross = self.0.cross_attention(rows, Some(step))?;
+        let (tapped, last) = run_decoder(
+            self.0.lm(),
+            x,
+            &rope,
+            sliding,
+            cross,
+            &index,
+            Some(cache),
+            taps,
+        )?;
         let last = last.ok_or_else(|| ModelError::InvalidInput("no final state".into()))?;
         Ok((tapped, last))
     }

@@ -194,6 +194,31 @@ impl DecoderConfig {
     }
 }
 
+/// What a stack holds beyond its self-attention blocks.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct DecoderExtras {
+    /// Indices of the layers that attend to image states instead of to the
+    /// sequence ([`CrossAttentionLayer`]; Mllama's `cross_attention_layers`).
+    /// They count in `hidden_states` as the other layers do.
+    pub cross_attention_layers: Vec<usize>,
+    /// Rows of `embed_tokens` when the table is larger than the head's
+    /// `vocab_size` (Mllama embeds its image token past the head: 8 more).
+    pub embed_rows: Option<usize>,
+}
+
+/// What the cross-attention layers of a batch attend to.
+pub struct CrossAttention {
+    /// `[B, N, D]`: the image states; `None` in a decoding step, whose keys
+    /// and values the cache holds from the prompt pass.
+    pub states: Option<Tensor>,
+    /// `[B, 1, T, N]` additive `f32`: which image states each query sees.
+    pub mask: Tensor,
+    /// `[B, T, 1]` in the model's dtype: 0 for a query that sees no image
+    /// state (its MLP branch is dropped, transformers'
+    /// `full_text_row_masked_out_mask`), else 1.
+    pub rows: Tensor,
+}
+
 /// RMSNorm as transformers computes it: normalise in `f32`, cast back, then
 /// scale by the weight in the model's dtype.
 pub(crate) struct RmsNorm {
@@ -917,9 +942,146 @@ impl Layer {
     }
 }
 
+/// A SwiGLU MLP with separate projections: `down(act(gate(y)) * up(y))`.
+struct Mlp {
+    gate_proj: Linear,
+    up_proj: Linear,
+    down_proj: Linear,
+    act: Activation,
+}
+
+impl Mlp {
+    fn load(c: &DecoderConfig, vb: VarBuilder) -> candle_core::Result<Self> {
+        let (d, i) = (c.hidden_size, c.intermediate_size);
+        Ok(Self {
+            gate_proj: linear(d, i, c.mlp_bias, vb.pp("gate_proj"))?,
+            up_proj: linear(d, i, c.mlp_bias, vb.pp("up_proj"))?,
+            down_proj: linear(i, d, c.mlp_bias, vb.pp("down_proj"))?,
+            act: c.hidden_act,
+        })
+    }
+
+    fn forward(&self, y: &Tensor) -> candle_core::Result<Tensor> {
+        let ff = (self.act.forward(&self.gate_proj.forward(y)?)? * self.up_proj.forward(y)?)?;
+        self.down_proj.forward(&ff)
+    }
+}
+
+/// Mllama's cross-attention block: `h = x + tanh(g_attn) · cross_attn(ln1(x),
+/// images)`, then `h + tanh(g_mlp) · rows · mlp(ln2(h))`. Queries and keys
+/// get per-head RMSNorms (`cross_attn.{q,k}_norm`), no positions; the keys
+/// and values are the image states' (cached once per prompt). Names:
+/// `input_layernorm`, `cross_attn.{q,k,v,o}_proj`, `cross_attn.{q,k}_norm`,
+/// `cross_attn_attn_gate`, `post_attention_layernorm`, `mlp.*`,
+/// `cross_attn_mlp_gate`.
+pub(crate) struct CrossAttentionLayer {
+    input_layernorm: Norm,
+    q_proj: Linear,
+    k_proj: Linear,
+    v_proj: Linear,
+    o_proj: Linear,
+    q_norm: Norm,
+    k_norm: Norm,
+    /// `tanh(cross_attn_attn_gate)`, `[1]`.
+    attn_gate: Tensor,
+    post_attention_layernorm: Norm,
+    mlp: Mlp,
+    /// `tanh(cross_attn_mlp_gate)`, `[1]`.
+    mlp_gate: Tensor,
+    heads: usize,
+    kv_heads: usize,
+    head_dim: usize,
+}
+
+impl CrossAttentionLayer {
+    fn load(c: &DecoderConfig, vb: VarBuilder) -> candle_core::Result<Self> {
+        if c.projections != Projections::Separate {
+            candle_core::bail!("cross-attention layers take separate projections only");
+        }
+        let (d, hd) = (c.hidden_size, c.head_dim);
+        let (q, kv) = (c.num_attention_heads * hd, c.num_key_value_heads * hd);
+        let attn = vb.pp("cross_attn");
+        Ok(Self {
+            input_layernorm: Norm::load(c, vb.pp("input_layernorm"))?,
+            q_proj: linear(d, q, c.qkv_bias, attn.pp("q_proj"))?,
+            k_proj: linear(d, kv, c.qkv_bias, attn.pp("k_proj"))?,
+            v_proj: linear(d, kv, c.qkv_bias, attn.pp("v_proj"))?,
+            o_proj: linear(q, d, c.o_bias, attn.pp("o_proj"))?,
+            q_norm: Norm::load_sized(c, hd, attn.pp("q_norm"))?,
+            k_norm: Norm::load_sized(c, hd, attn.pp("k_norm"))?,
+            attn_gate: vb.get(1, "cross_attn_attn_gate")?.tanh()?,
+            post_attention_layernorm: Norm::load(c, vb.pp("post_attention_layernorm"))?,
+            mlp: Mlp::load(c, vb.pp("mlp"))?,
+            mlp_gate: vb.get(1, "cross_attn_mlp_gate")?.tanh()?,
+            heads: c.num_attention_heads,
+            kv_heads: c.num_key_value_heads,
+            head_dim: hd,
+        })
+    }
+
+    fn forward(
+        &self,
+        x: &Tensor,
+        cross: &CrossAttention,
+        past: Option<&(Tensor, Tensor)>,
+    ) -> candle_core::Result<(Tensor, (Tensor, Tensor))> {
+        let (b, t, _) = x.dims3()?;
+        let split = |y: Tensor, n: usize| {
+            let len = y.dim(1)?;
+            y.reshape((b, len, n, self.head_dim))?
+                .transpose(1, 2)?
+                .contiguous()
+        };
+        let normed = self.input_layernorm.forward(x)?;
+        let q = self
+            .q_norm
+            .forward(&split(self.q_proj.forward(&normed)?, self.heads)?)?;
+        let (k, v) = match (past, &cross.states) {
+            (Some((k, v)), _) => (k.clone(), v.clone()),
+            (None, Some(states)) => (
+                self.k_norm
+                    .forward(&split(self.k_proj.forward(states)?, self.kv_heads)?)?,
+                split(self.v_proj.forward(states)?, self.kv_heads)?,
+            ),
+            (None, None) => candle_core::bail!("a cross-attention layer without image states"),
+        };
+        let present = (k.clone(), v.clone());
+        let rep = self.heads / self.kv_heads;
+        let k = candle_transformers::utils::repeat_kv(k, rep)?;
+        let v = candle_transformers::utils::repeat_kv(v, rep)?;
+        let scale = (self.head_dim as f64).powf(-0.5);
+        let att = attend(&q, &k, &v, Some(scale), &Mask::Additive(&cross.mask))?
+            .transpose(1, 2)?
+            .reshape((b, t, self.heads * self.head_dim))?;
+        let att = self.o_proj.forward(&att)?;
+        let h = (x + att.broadcast_mul(&self.attn_gate)?)?;
+        let ff = self
+            .mlp
+            .forward(&self.post_attention_layernorm.forward(&h)?)?
+            .broadcast_mul(&cross.rows)?;
+        Ok(((h + ff.broadcast_mul(&self.mlp_gate)?)?, present))
+    }
+}
+
+/// A layer of the stack, by kind.
+enum Block {
+    SelfAttention(Layer),
+    CrossAttention(CrossAttentionLayer),
+}
+
+impl Block {
+    /// The sliding window of a self-attention layer.
+    fn window(&self) -> Option<usize> {
+        match self {
+            Self::SelfAttention(l) => l.window,
+            Self::CrossAttention(_) => None,
+        }
+    }
+}
+
 pub(crate) struct Decoder {
     embed_tokens: Tensor,
-    layers: Vec<Layer>,
+    layers: Vec<Block>,
     norm: Norm,
     /// `[vocab, D]`: `lm_head.weight`, or the embedding table when tied.
     lm_head: Tensor,
@@ -941,13 +1103,31 @@ impl Decoder {
     /// The decoder under `vb` (e.g. `model`), its `lm_head` under `head`
     /// (e.g. the root) unless the embeddings are tied.
     pub fn load(c: &DecoderConfig, vb: VarBuilder, head: VarBuilder) -> candle_core::Result<Self> {
+        Self::load_with(c, &DecoderExtras::default(), vb, head)
+    }
+
+    /// As [`Self::load`], with the layers and table of `extras`.
+    pub fn load_with(
+        c: &DecoderConfig,
+        extras: &DecoderExtras,
+        vb: VarBuilder,
+        head: VarBuilder,
+    ) -> candle_core::Result<Self> {
         let d = c.hidden_size;
-        let embed_tokens = vb.pp("embed_tokens").get((c.vocab_size, d), "weight")?;
+        let rows = extras.embed_rows.unwrap_or(c.vocab_size);
+        let embed_tokens = vb.pp("embed_tokens").get((rows, d), "weight")?;
         let layers = c
             .sliding_windows
             .iter()
             .enumerate()
-            .map(|(i, &w)| Layer::load(c, w, vb.pp("layers").pp(i)))
+            .map(|(i, &w)| {
+                let vb = vb.pp("layers").pp(i);
+                Ok(if extras.cross_attention_layers.contains(&i) {
+                    Block::CrossAttention(CrossAttentionLayer::load(c, vb)?)
+                } else {
+                    Block::SelfAttention(Layer::load(c, w, vb)?)
+                })
+            })
             .collect::<candle_core::Result<_>>()?;
         let lm_head = if c.tie_word_embeddings {
             embed_tokens.clone()
@@ -1023,22 +1203,31 @@ impl Decoder {
         cache: Option<&mut KvCache>,
         taps: &Taps,
     ) -> candle_core::Result<(Vec<Tensor>, Option<Tensor>)> {
+        self.forward_cross(x, ropes, index, cache, taps, None)
+    }
+
+    /// As [`Self::forward_ropes`], the cross-attention layers attending as
+    /// `cross` says (a stack that has them needs it).
+    pub fn forward_cross(
+        &self,
+        x: Tensor,
+        ropes: &LayerRopes,
+        index: &SeqIndex,
+        cache: Option<&mut KvCache>,
+        taps: &Taps,
+        cross: Option<&CrossAttention>,
+    ) -> candle_core::Result<(Vec<Tensor>, Option<Tensor>)> {
         let device = x.device().clone();
         // One mask per distinct window, shared by its layers.
-        let mut windows: Vec<Option<usize>> = self.layers.iter().map(|l| l.window).collect();
+        let mut windows: Vec<Option<usize>> = self.layers.iter().map(Block::window).collect();
         windows.sort_unstable();
         windows.dedup();
         let masks: Vec<(Option<usize>, CausalMask)> = windows
             .into_iter()
             .map(|w| (w, CausalMask::new(index, w, &device)))
             .collect();
-        run_layers(
-            &self.layers,
-            x,
-            cache,
-            taps,
-            |x| self.norm.forward(x),
-            |_, layer, x, past| match masks.iter().find(|(w, _)| *w == layer.window) {
+        let self_attention = |layer: &Layer, x: &Tensor, past: Option<&(Tensor, Tensor)>| {
+            match masks.iter().find(|(w, _)| *w == layer.window) {
                 Some((_, mask)) => {
                     let rope = if layer.window.is_some() {
                         ropes.sliding
@@ -1048,6 +1237,20 @@ impl Decoder {
                     layer.forward(x, rope, mask, past)
                 }
                 None => candle_core::bail!("no mask for window {:?}", layer.window),
+            }
+        };
+        run_layers(
+            &self.layers,
+            x,
+            cache,
+            taps,
+            |x| self.norm.forward(x),
+            |_, block, x, past| match (block, cross) {
+                (Block::CrossAttention(layer), Some(cross)) => layer.forward(x, cross, past),
+                (Block::CrossAttention(_), None) => {
+                    candle_core::bail!("a cross-attention layer without image states")
+                }
+                (Block::SelfAttention(layer), _) => self_attention(layer, x, past),
             },
         )
     }

@@ -68,6 +68,15 @@ impl Attention {
 
     /// `x` `[B, T, D]`; `mask` additive, broadcastable to `[B, heads, T, T]`.
     pub fn forward(&self, x: &Tensor, mask: Option<&Tensor>) -> candle_core::Result<Tensor> {
+        let mask = match mask {
+            Some(m) => Mask::Additive(m),
+            None => Mask::None,
+        };
+        self.forward_masked(x, &mask)
+    }
+
+    /// As [`Self::forward`] with any [`Mask`] (one built per tile, say).
+    pub fn forward_masked(&self, x: &Tensor, mask: &Mask) -> candle_core::Result<Tensor> {
         let (b, t, _) = x.dims3()?;
         let (h, hd) = (self.num_heads, self.head_dim);
         // [B, T, 3·H·hd] -> [3, B, H, T, hd], one copy for all three.
@@ -82,11 +91,7 @@ impl Attention {
             None => qkv.get(0)?,
         };
         let (k, v) = (qkv.get(1)?, qkv.get(2)?);
-        let mask = match mask {
-            Some(m) => Mask::Additive(m),
-            None => Mask::None,
-        };
-        let ctx = attend(&q, &k, &v, None, &mask)?
+        let ctx = attend(&q, &k, &v, None, mask)?
             .transpose(1, 2)?
             .reshape((b, t, h * hd))?;
         self.out.forward(&ctx)

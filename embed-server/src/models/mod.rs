@@ -32,6 +32,7 @@ pub mod janus;
 mod layers;
 pub mod llava;
 pub mod lora;
+pub mod mllama;
 mod markers;
 pub mod molmo;
 pub mod otter;

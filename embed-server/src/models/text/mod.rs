@@ -13,6 +13,7 @@ mod cohere2;
 mod gemma3;
 mod llama;
 mod mistral;
+mod mllama;
 pub(crate) mod olmo;
 mod phi3;
 mod qwen2;
@@ -38,6 +39,7 @@ const ARCHITECTURES: &[Arch] = &[
     phi3::ARCH,
     phi3::PHI4_MULTIMODAL,
     gemma3::ARCH,
+    mllama::ARCH,
 ];
 
 /// One text architecture: its config class's defaults and how its keys map

@@ -151,6 +151,7 @@ pub fn weights(
                     "vision_tower.vision_model.",
                     "vision_tower.",
                     "model.vision_model.",
+                    "vision_model.",
                 ],
                 vision_probe,
             ),
