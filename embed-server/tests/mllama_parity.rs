@@ -83,7 +83,12 @@ fn check_case(model: &Mllama, case: &Case) -> f32 {
 fn check_layout(layout: &str) {
     let f = fixture();
     let model = load(&format!("mllama{layout}"));
-    let cases: Vec<&Case> = f.cases.cases.iter().filter(|c| c.model == "mllama").collect();
+    let cases: Vec<&Case> = f
+        .cases
+        .cases
+        .iter()
+        .filter(|c| c.model == "mllama")
+        .collect();
     assert_eq!(cases.len(), 2 * IMAGES.len(), "cases");
     let mut worst = 0f32;
     for case in cases {
@@ -120,7 +125,10 @@ fn a_batch_of_mixed_tile_counts_equals_one_by_one() {
     let items: Vec<MllamaInput> = [
         ("frame", "Focus on the robot arm."),
         ("tiny", "What is the robot doing?"),
-        ("wide", "Do not describe background features. Focus on the robot arm and the drawer handle."),
+        (
+            "wide",
+            "Do not describe background features. Focus on the robot arm and the drawer handle.",
+        ),
         ("strip", "What?"),
     ]
     .iter()

@@ -1226,8 +1226,11 @@ impl Decoder {
             .into_iter()
             .map(|w| (w, CausalMask::new(index, w, &device)))
             .collect();
-        let self_attention = |layer: &Layer, x: &Tensor, past: Option<&(Tensor, Tensor)>| {
-            match masks.iter().find(|(w, _)| *w == layer.window) {
+        let self_attention =
+            |layer: &Layer, x: &Tensor, past: Option<&(Tensor, Tensor)>| match masks
+                .iter()
+                .find(|(w, _)| *w == layer.window)
+            {
                 Some((_, mask)) => {
                     let rope = if layer.window.is_some() {
                         ropes.sliding
@@ -1237,8 +1240,7 @@ impl Decoder {
                     layer.forward(x, rope, mask, past)
                 }
                 None => candle_core::bail!("no mask for window {:?}", layer.window),
-            }
-        };
+            };
         run_layers(
             &self.layers,
             x,

@@ -65,7 +65,11 @@ impl MllamaVisionConfig {
 
     /// Every parameter of the tower.
     fn parameter_count(&self) -> usize {
-        let (d, i, n) = (self.hidden_size, self.intermediate_size, self.tokens_per_tile());
+        let (d, i, n) = (
+            self.hidden_size,
+            self.intermediate_size,
+            self.tokens_per_tile(),
+        );
         let ids = self.supported_aspect_ratios.len() + 1;
         let tiles = self.max_num_tiles;
         let layer = 4 * d * d + 2 * d * i + i + d + 4 * d;
@@ -176,9 +180,7 @@ impl MllamaConfig {
 fn parse_vision(value: Option<&serde_json::Value>) -> Result<MllamaVisionConfig, String> {
     let raw: RawVision = match value {
         None | Some(serde_json::Value::Null) => RawVision::default(),
-        Some(v) => {
-            serde_json::from_value(v.clone()).map_err(|e| format!("vision_config: {e}"))?
-        }
+        Some(v) => serde_json::from_value(v.clone()).map_err(|e| format!("vision_config: {e}"))?,
     };
     let hidden_size = raw.hidden_size.unwrap_or(1280);
     let heads = raw
@@ -190,7 +192,16 @@ fn parse_vision(value: Option<&serde_json::Value>) -> Result<MllamaVisionConfig,
         .intermediate_layers_indices
         .unwrap_or_else(|| vec![3, 7, 15, 23, 30]);
     let supported_aspect_ratios = raw.supported_aspect_ratios.unwrap_or_else(|| {
-        vec![[1, 1], [1, 2], [1, 3], [1, 4], [2, 1], [2, 2], [3, 1], [4, 1]]
+        vec![
+            [1, 1],
+            [1, 2],
+            [1, 3],
+            [1, 4],
+            [2, 1],
+            [2, 2],
+            [3, 1],
+            [4, 1],
+        ]
     });
     let c = MllamaVisionConfig {
         hidden_size,
@@ -217,7 +228,9 @@ fn parse_vision(value: Option<&serde_json::Value>) -> Result<MllamaVisionConfig,
         return Err("vision image_size, patch_size and max_num_tiles must be positive, the image at least one patch".into());
     }
     if c.intermediate_layers_indices.is_empty() {
-        return Err("intermediate_layers_indices is empty: the tower's output stacks at least one".into());
+        return Err(
+            "intermediate_layers_indices is empty: the tower's output stacks at least one".into(),
+        );
     }
     if let Some(i) = c
         .intermediate_layers_indices
@@ -256,8 +269,14 @@ mod tests {
         }))
         .unwrap();
         assert_eq!(c.vision.tokens_per_tile(), 1601);
-        assert_eq!(c.extras.cross_attention_layers, [3, 8, 13, 18, 23, 28, 33, 38]);
-        assert_eq!((c.image_token_id, c.extras.embed_rows), (128256, Some(128264)));
+        assert_eq!(
+            c.extras.cross_attention_layers,
+            [3, 8, 13, 18, 23, 28, 33, 38]
+        );
+        assert_eq!(
+            (c.image_token_id, c.extras.embed_rows),
+            (128256, Some(128264))
+        );
         // transformers' meta-device count of MllamaForConditionalGeneration.
         assert_eq!(c.parameter_count(), 10_670_220_835);
         let bad = serde_json::json!({"model_type": "mllama",

@@ -229,8 +229,7 @@ impl Mllama {
         }
         let device = &self.lm.device;
         let mask = Tensor::from_vec(mask, (rows.len(), 1, t, width), device)?;
-        let gates =
-            Tensor::from_vec(gates, (rows.len(), t, 1), device)?.to_dtype(self.lm.dtype)?;
+        let gates = Tensor::from_vec(gates, (rows.len(), t, 1), device)?.to_dtype(self.lm.dtype)?;
         Ok((mask, gates))
     }
 
@@ -295,7 +294,11 @@ impl ChatVlm for Mllama {
                     "token id {id} outside the embedding table of {vocab}"
                 )));
             }
-            let e = self.lm.decoder.embed(&item.input_ids)?.to_dtype(self.lm.dtype)?;
+            let e = self
+                .lm
+                .decoder
+                .embed(&item.input_ids)?
+                .to_dtype(self.lm.dtype)?;
             rows.push(e.pad_with_zeros(0, 0, s - item.input_ids.len())?);
         }
         let lengths = batch.iter().map(|i| i.input_ids.len()).collect();
@@ -329,9 +332,8 @@ impl ChatVlm for Mllama {
                 }
             }
             Some(_) => {
-                let (mask, gates) = self.cross_mask(rows, 1, |r| {
-                    vec![r.input_ids.len().saturating_sub(1)]
-                })?;
+                let (mask, gates) =
+                    self.cross_mask(rows, 1, |r| vec![r.input_ids.len().saturating_sub(1)])?;
                 CrossAttention {
                     states: None,
                     mask,

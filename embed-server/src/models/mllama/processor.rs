@@ -127,7 +127,11 @@ impl MllamaProcessor {
                 if scale_w > scale_h { scale_h } else { scale_w }
             })
             .collect();
-        let up = scales.iter().copied().filter(|&s| s >= 1.0).reduce(f64::min);
+        let up = scales
+            .iter()
+            .copied()
+            .filter(|&s| s >= 1.0)
+            .reduce(f64::min);
         let selected = up.unwrap_or_else(|| {
             scales
                 .iter()
@@ -218,7 +222,8 @@ mod tests {
     use super::*;
 
     fn processor(tile: u32, max: usize) -> MllamaProcessor {
-        let dir = std::env::temp_dir().join(format!("mllama-processor-{}-{tile}", std::process::id()));
+        let dir =
+            std::env::temp_dir().join(format!("mllama-processor-{}-{tile}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
         std::fs::write(
             dir.join("preprocessor_config.json"),
@@ -233,7 +238,16 @@ mod tests {
     fn released_aspect_ratios_and_canvas_rule() {
         assert_eq!(
             supported_aspect_ratios(4),
-            vec![(1, 1), (1, 2), (1, 3), (1, 4), (2, 1), (2, 2), (3, 1), (4, 1)]
+            vec![
+                (1, 1),
+                (1, 2),
+                (1, 3),
+                (1, 4),
+                (2, 1),
+                (2, 2),
+                (3, 1),
+                (4, 1)
+            ]
         );
         let p = processor(560, 4);
         // A 128-px frame upscales to one tile; 1120x560 (w x h) to two

@@ -53,7 +53,10 @@ impl VisionLayer {
             d / c.attention_heads,
         )?;
         let gates = if gated {
-            Some((vb.get(1, "gate_attn")?.tanh()?, vb.get(1, "gate_ffn")?.tanh()?))
+            Some((
+                vb.get(1, "gate_attn")?.tanh()?,
+                vb.get(1, "gate_ffn")?.tanh()?,
+            ))
         } else {
             None
         };
@@ -283,6 +286,6 @@ impl VisionModel {
         // intermediate_layers_indices in order, stacked on a last axis.
         let k = intermediate.len();
         let inter = unpad(Tensor::stack(&intermediate, 3)?, d * k)?;
-        Tensor::cat(&[&last, &inter], 3)
+        Tensor::cat(&[&last, &inter], 3)?.contiguous()
     }
 }
