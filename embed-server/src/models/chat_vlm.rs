@@ -92,6 +92,12 @@ pub trait ChatVlm: Sized {
     fn markers(&self) -> &ImageMarkers;
     /// Tokens of an item's prompt, image tokens included.
     fn seq_len(input: &Self::Input) -> usize;
+    /// Positions an item costs a batch (`Prepared::tokens`): its sequence,
+    /// unless its image adds states outside it (Mllama's cross-attended
+    /// tiles).
+    fn cost_tokens(&self, input: &Self::Input) -> usize {
+        Self::seq_len(input)
+    }
     /// Hidden state 0 `[B, S, D]` of the right-padded `batch`, its rotary
     /// angles and each row's length.
     fn embed_prompts(&self, batch: &[&Self::Input]) -> Result<(Tensor, RopeAngles, Vec<usize>)>;
@@ -218,7 +224,10 @@ where
         let (image, prompt) = image_and_prompt(self.model_info(), image, prompt)?;
         let input = ChatVlm::process(self, image, prompt)?;
         let len = M::seq_len(&input);
-        language_item(input, len, self.lm().max_positions)
+        let cost = self.cost_tokens(&input);
+        let mut item = language_item(input, len, self.lm().max_positions)?;
+        item.tokens = cost;
+        Ok(item)
     }
 
     fn image_markers(&self) -> &ImageMarkers {

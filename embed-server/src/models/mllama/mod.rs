@@ -281,6 +281,13 @@ impl ChatVlm for Mllama {
         input.input_ids.len()
     }
 
+    /// The prompt plus the image states: every tile's tokens go through
+    /// the vision model and are attended by each cross-attention layer.
+    fn cost_tokens(&self, input: &MllamaInput) -> usize {
+        let v = &self.config.vision;
+        input.input_ids.len() + v.max_num_tiles * v.tokens_per_tile()
+    }
+
     fn embed_prompts(&self, batch: &[&MllamaInput]) -> Result<(Tensor, RopeAngles, Vec<usize>)> {
         if batch.is_empty() {
             return Err(ModelError::InvalidInput("empty batch".into()));
