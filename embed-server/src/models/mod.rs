@@ -34,6 +34,7 @@ mod layers;
 pub mod llava;
 pub mod lora;
 mod markers;
+pub mod mllama;
 pub mod molmo;
 pub mod otter;
 pub mod phi4_mm;
