@@ -16,7 +16,7 @@ use serde_json::Value;
 use crate::models::lora::Adapter;
 use crate::models::{
     EmbedModel, ModelError, Result, aya_vision, clip, dinov2, gemma3, internvl, janus, llava,
-    molmo, otter, phi4_mm, pixtral, qwen2_vl, read_json, siglip, smolvlm, t5,
+    molmo, moondream, otter, phi4_mm, pixtral, qwen2_vl, read_json, siglip, smolvlm, t5,
 };
 use crate::service::Servable;
 
@@ -114,6 +114,9 @@ pub static FAMILIES: &[Family] = &[
     }),
     Family::new(&["phi4_multimodal", "phi4mm"], |c| {
         boxed(phi4_mm::Phi4Mm::load(c.dir, c.device, c.dtype))
+    }),
+    Family::new(&["moondream1"], |c| {
+        boxed(moondream::Moondream::load(c.dir, c.device, c.dtype))
     }),
 ];
 

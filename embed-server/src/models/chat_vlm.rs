@@ -121,6 +121,12 @@ pub trait ChatVlm: Sized {
         self.lm().decoder.num_layers() + 1
     }
 
+    /// Tokens the answer's token `index` may not be
+    /// ([`GreedyDecoder::barred_tokens`]); none by default.
+    fn barred_tokens(&self, _index: usize) -> Vec<u32> {
+        Vec::new()
+    }
+
     /// The tapped decoder hidden states of a batch of any image sizes and
     /// lengths, right-padded; row `b` equals the item run alone on its real
     /// positions (`mask`).
@@ -322,5 +328,9 @@ impl<M: ChatVlm> GreedyDecoder for Greedy<'_, M> {
 
     fn logits(&self, h: &Tensor) -> Result<Tensor> {
         Ok(self.0.lm().decoder.logits(h)?)
+    }
+
+    fn barred_tokens(&self, index: usize) -> Vec<u32> {
+        self.0.barred_tokens(index)
     }
 }

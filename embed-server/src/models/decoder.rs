@@ -38,6 +38,8 @@ pub enum NormKind {
     /// Gemma's zero-centred RMSNorm: normalised and scaled by `1 + w`, both
     /// in `f32`, then cast back.
     OffsetRms,
+    /// LayerNorm with weight and bias (Phi's, Moondream's).
+    Layer,
 }
 
 /// How attention and the MLP meet the residual stream.
@@ -117,6 +119,11 @@ pub struct BlockLayout {
     pub embed_scale: Option<f64>,
     /// Logits soft-capped as `tanh(l / c) * c` (`final_logit_softcapping`).
     pub final_softcap: Option<f64>,
+    /// The MLP is `down(act(gate) * up)`; without the gate it is
+    /// `down(act(up))` (Phi's `fc1`/`fc2`, read as `up_proj`/`down_proj`).
+    pub gated_mlp: bool,
+    /// `lm_head` has a bias (Phi's, Moondream's).
+    pub lm_head_bias: bool,
 }
 
 impl BlockLayout {
@@ -133,6 +140,8 @@ impl BlockLayout {
         query_scale: None,
         embed_scale: None,
         final_softcap: None,
+        gated_mlp: true,
+        lm_head_bias: false,
     };
 }
 
@@ -175,9 +184,18 @@ impl DecoderConfig {
         let bias = |on: bool, n: usize| if on { n } else { 0 };
         let attention =
             d * q + 2 * d * kv + q * d + bias(self.qkv_bias, q + 2 * kv) + bias(self.o_bias, d);
-        let mlp = 3 * d * i + bias(self.mlp_bias, 2 * i + d);
+        let (mlp_inputs, mlp_biases) = if self.layout.gated_mlp {
+            (2, 2 * i + d)
+        } else {
+            (1, i + d)
+        };
+        let mlp = (mlp_inputs + 1) * d * i + bias(self.mlp_bias, mlp_biases);
         let embed = self.vocab_size * d;
-        let head = if self.tie_word_embeddings { 0 } else { embed };
+        let head = if self.tie_word_embeddings {
+            0
+        } else {
+            embed + bias(self.layout.lm_head_bias, self.vocab_size)
+        };
         let norms = match self.layout.residual {
             Residual::Sequential | Residual::NormAfter => 2 * d,
             Residual::Parallel => d,
@@ -190,7 +208,13 @@ impl DecoderConfig {
         } else {
             0
         };
-        embed + self.sliding_windows.len() * (norms + attention + mlp) + d + head
+        // A biased LayerNorm has as many biases as weights.
+        let norm_params = if self.layout.norm == NormKind::Layer {
+            2
+        } else {
+            1
+        };
+        embed + self.sliding_windows.len() * (norms * norm_params + attention + mlp) + d * norm_params + head
     }
 }
 
@@ -278,6 +302,7 @@ pub(crate) enum Norm {
     Rms(RmsNorm),
     Layer(BiasFreeLayerNorm),
     Offset(OffsetRmsNorm),
+    Biased(candle_nn::LayerNorm),
 }
 
 impl Norm {
@@ -292,6 +317,7 @@ impl Norm {
             NormKind::Rms => Self::Rms(RmsNorm::load(size, eps, vb)?),
             NormKind::BiasFreeLayer => Self::Layer(BiasFreeLayerNorm::load(size, eps, vb)?),
             NormKind::OffsetRms => Self::Offset(OffsetRmsNorm::load(size, eps, vb)?),
+            NormKind::Layer => Self::Biased(candle_nn::layer_norm(size, eps, vb)?),
         })
     }
 
@@ -300,6 +326,7 @@ impl Norm {
             Self::Rms(n) => n.forward(x),
             Self::Layer(n) => n.forward(x),
             Self::Offset(n) => n.forward(x),
+            Self::Biased(n) => n.forward(x),
         }
     }
 }
@@ -818,7 +845,8 @@ struct Layer {
     input_layernorm: Norm,
     self_attn: Attention,
     mlp_norm: MlpNorm,
-    gate_proj: Linear,
+    /// `None` without a gate ([`BlockLayout::gated_mlp`]).
+    gate_proj: Option<Linear>,
     up_proj: Linear,
     down_proj: Linear,
     act: Activation,
@@ -837,14 +865,19 @@ impl Layer {
             }
         };
         let (gate_proj, up_proj) = match c.projections {
+            // Without a gate there is nothing to fuse: `mlp.up_proj` alone.
+            _ if !c.layout.gated_mlp => (None, linear(d, i, c.mlp_bias, mlp.pp("up_proj"))?),
             Projections::Separate => (
-                linear(d, i, c.mlp_bias, mlp.pp("gate_proj"))?,
+                Some(linear(d, i, c.mlp_bias, mlp.pp("gate_proj"))?),
                 linear(d, i, c.mlp_bias, mlp.pp("up_proj"))?,
             ),
-            Projections::FusedGateUp => fused()?,
+            Projections::FusedGateUp => {
+                let (gate, up) = fused()?;
+                (Some(gate), up)
+            }
             Projections::FusedUpGate => {
                 let (up, gate) = fused()?;
-                (gate, up)
+                (Some(gate), up)
             }
         };
         let norm = || Norm::load(c, vb.pp("post_attention_layernorm"));
@@ -878,7 +911,10 @@ impl Layer {
         past: Option<&(Tensor, Tensor)>,
     ) -> candle_core::Result<(Tensor, (Tensor, Tensor))> {
         let mlp = |y: &Tensor| {
-            let ff = (self.act.forward(&self.gate_proj.forward(y)?)? * self.up_proj.forward(y)?)?;
+            let ff = match &self.gate_proj {
+                Some(gate) => (self.act.forward(&gate.forward(y)?)? * self.up_proj.forward(y)?)?,
+                None => self.act.forward(&self.up_proj.forward(y)?)?,
+            };
             self.down_proj.forward(&ff)
         };
         let pre_norm_attention = || {
@@ -923,6 +959,8 @@ pub(crate) struct Decoder {
     norm: Norm,
     /// `[vocab, D]`: `lm_head.weight`, or the embedding table when tied.
     lm_head: Tensor,
+    /// `lm_head.bias` ([`BlockLayout::lm_head_bias`]).
+    lm_head_bias: Option<Tensor>,
     /// Cohere2's `logit_scale`.
     logit_scale: Option<f64>,
     /// [`BlockLayout::embed_scale`] as a scalar of the table's dtype.
@@ -954,6 +992,11 @@ impl Decoder {
         } else {
             head.pp("lm_head").get((c.vocab_size, d), "weight")?
         };
+        let lm_head_bias = c
+            .layout
+            .lm_head_bias
+            .then(|| head.pp("lm_head").get(c.vocab_size, "bias"))
+            .transpose()?;
         let embed_scale = c
             .layout
             .embed_scale
@@ -965,6 +1008,7 @@ impl Decoder {
             norm: Norm::load(c, vb.pp("norm"))?,
             embed_scale,
             lm_head,
+            lm_head_bias,
             logit_scale: c.layout.logit_scale,
             final_softcap: c.layout.final_softcap,
         })
@@ -1060,6 +1104,10 @@ impl Decoder {
     /// Logits `[N, vocab]` of final states `[N, D]` (after the norm).
     pub fn logits(&self, h: &Tensor) -> candle_core::Result<Tensor> {
         let logits = h.matmul(&self.lm_head.t()?)?;
+        let logits = match &self.lm_head_bias {
+            Some(b) => logits.broadcast_add(b)?,
+            None => logits,
+        };
         let logits = match self.logit_scale {
             Some(scale) => (logits * scale)?,
             None => logits,

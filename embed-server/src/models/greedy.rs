@@ -69,6 +69,12 @@ pub(crate) trait GreedyDecoder {
     ) -> Result<(Vec<Tensor>, Tensor)>;
     /// Logits `[N, vocab]` of final states `[N, D]`.
     fn logits(&self, h: &Tensor) -> Result<Tensor>;
+    /// Tokens the answer's token `index` (0-based) may not be, their logits
+    /// set to `-inf` (Moondream bars its answer marker after the first);
+    /// none by default.
+    fn barred_tokens(&self, _index: usize) -> Vec<u32> {
+        Vec::new()
+    }
 }
 
 /// A row being decoded.
@@ -163,7 +169,10 @@ fn decode<M: GreedyDecoder>(
                 break;
             }
         }
-        let step_logits = model.logits(&next)?.to_dtype(DType::F32)?;
+        let step_logits = bar(
+            model.logits(&next)?.to_dtype(DType::F32)?,
+            &model.barred_tokens(step),
+        )?;
         let tokens = step_logits.argmax(1)?.to_vec1::<u32>()?;
         let live: Vec<&M::Input> = rows.iter().map(|r| batch[r.at].input).collect();
         let (tapped, last) = model.step(&live, &tokens, step, padded, &mut cache, taps)?;
@@ -187,6 +196,22 @@ fn decode<M: GreedyDecoder>(
         }
     }
     Ok(())
+}
+
+/// `logits` `[B, V]` with the columns of `barred` at `-inf`.
+fn bar(logits: Tensor, barred: &[u32]) -> Result<Tensor> {
+    if barred.is_empty() {
+        return Ok(logits);
+    }
+    let v = logits.dim(1)?;
+    let mut add = vec![0f32; v];
+    for &t in barred {
+        if let Some(x) = add.get_mut(t as usize) {
+            *x = f32::NEG_INFINITY;
+        }
+    }
+    let add = Tensor::from_vec(add, (1, v), logits.device())?;
+    Ok(logits.broadcast_add(&add)?)
 }
 
 fn finish<M: GreedyDecoder>(model: &M, row: &Row) -> Result<Generated> {

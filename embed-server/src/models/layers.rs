@@ -162,6 +162,26 @@ impl EncoderLayer {
         })
     }
 
+    /// A layer from its parts, for towers stored another way (Moondream's
+    /// fused `qkv`, split by the caller).
+    pub(crate) fn from_parts(
+        layer_norm1: LayerNorm,
+        self_attn: Attention,
+        layer_norm2: LayerNorm,
+        fc1: candle_nn::Linear,
+        fc2: candle_nn::Linear,
+        act: Activation,
+    ) -> Self {
+        Self {
+            layer_norm1,
+            self_attn,
+            layer_norm2,
+            fc1: fc1.into(),
+            fc2: fc2.into(),
+            act,
+        }
+    }
+
     /// The attention branch alone, `self_attn(layer_norm1(x))`, before the
     /// residual: what OTTER takes from CLIP's last layer.
     pub fn attention(&self, x: &Tensor, mask: Option<&Tensor>) -> candle_core::Result<Tensor> {
@@ -221,6 +241,16 @@ pub(crate) struct PatchEmbed {
 }
 
 impl PatchEmbed {
+    /// From the linear `[D, C·ph·pw]` a checkpoint stores instead of the
+    /// conv (Moondream's `patch_emb`), its inputs in (C, ph, pw) order.
+    pub fn from_linear(proj: candle_nn::Linear, channels: usize, patch: (usize, usize)) -> Self {
+        Self {
+            proj: proj.into(),
+            channels,
+            patch,
+        }
+    }
+
     /// `weight` `[D, C, ph, pw]` (plus `bias` `[D]` when `bias`).
     pub fn load(
         vb: VarBuilder,

@@ -34,6 +34,7 @@ pub mod llava;
 pub mod lora;
 mod markers;
 pub mod molmo;
+pub mod moondream;
 pub mod otter;
 pub mod phi4_mm;
 pub mod pixtral;

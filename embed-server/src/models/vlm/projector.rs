@@ -86,6 +86,16 @@ impl MlpProjector {
         })
     }
 
+    /// From its two layers, for a connector whose inner width is not the
+    /// text width (Moondream's `proj_mlp`).
+    pub fn from_linears(linear_1: Linear, act: Activation, linear_2: Linear) -> Self {
+        Self {
+            linear_1,
+            act,
+            linear_2,
+        }
+    }
+
     /// Parameters of a projector from `input` features to `d`.
     pub fn parameter_count(config: &ComposedConfig, input: usize, d: usize) -> usize {
         input * d + d * d + if config.projector_bias { 2 * d } else { 0 }
