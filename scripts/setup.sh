@@ -218,21 +218,23 @@ setup_cuda() {
   stamp_write cuda "$spec"
 }
 
-# The Molmo golden fixtures (tiny random models run by the HF remote code,
-# their inputs and outputs; tests/fixtures/molmo.tar.xz, README inside),
-# unpacked into .deps/fixtures/molmo, where the Molmo tests read them.
-setup_molmo_fixtures() {
-  local archive="$ROOT/tests/fixtures/molmo.tar.xz" spec
+# The golden fixtures of the families whose reference is remote code
+# (tiny random models run by that code, their inputs and outputs;
+# tests/fixtures/NAME.tar.xz, README inside), unpacked into
+# .deps/fixtures/NAME, where their tests read them.
+setup_fixtures() {
+  local name="$1" archive spec
+  archive="$ROOT/tests/fixtures/$name.tar.xz"
   spec="$(sha256sum "$archive" | cut -d' ' -f1)"
-  stamp_ok molmo-fixtures "$spec" && [[ -f "$DEPS/fixtures/molmo/cases.json" ]] && return
-  log "unpacking the Molmo fixtures into .deps/fixtures/molmo"
-  rm -rf "$DEPS/fixtures/molmo.tmp" && mkdir -p "$DEPS/fixtures/molmo.tmp"
+  stamp_ok "$name-fixtures" "$spec" && [[ -f "$DEPS/fixtures/$name/README.md" ]] && return
+  log "unpacking the $name fixtures into .deps/fixtures/$name"
+  rm -rf "$DEPS/fixtures/$name.tmp" && mkdir -p "$DEPS/fixtures/$name.tmp"
   "$PYTHON" -c 'import sys, tarfile; tarfile.open(sys.argv[1]).extractall(sys.argv[2])' \
-    "$archive" "$DEPS/fixtures/molmo.tmp"
-  rm -rf "$DEPS/fixtures/molmo"
-  mv "$DEPS/fixtures/molmo.tmp/molmo" "$DEPS/fixtures/molmo"
-  rm -rf "$DEPS/fixtures/molmo.tmp"
-  stamp_write molmo-fixtures "$spec"
+    "$archive" "$DEPS/fixtures/$name.tmp"
+  rm -rf "$DEPS/fixtures/$name"
+  mv "$DEPS/fixtures/$name.tmp/$name" "$DEPS/fixtures/$name"
+  rm -rf "$DEPS/fixtures/$name.tmp"
+  stamp_write "$name-fixtures" "$spec"
 }
 
 main() {
@@ -246,7 +248,8 @@ main() {
   setup_family_refs
   setup_real_dinov2
   setup_cuda
-  setup_molmo_fixtures
+  setup_fixtures molmo
+  setup_fixtures moondream
   log "ready (.deps, .venv)"
 }
 

@@ -13,7 +13,8 @@ copied. Writes, on CPU in float32:
                `HfMoondream`'s state-dict names (`model.vision.*`,
                `model.text.*`, `model.region.*`), tokenizer.json.
   refs/        crops__<image>.safetensors: the processor's uint8 crops
-               (global first) and the tiling; prefix__<image>.safetensors:
+               (global first) and the tiling; normalise.safetensors: the
+               crops' normalisation of each byte; prefix__<image>.safetensors:
                every hidden state of the BOS + image positions, which see
                only each other and so do not depend on the prompt (checked
                here); <case>.safetensors: input_ids, every hidden state of
@@ -90,11 +91,12 @@ def config_dict(tok: Tokenizer) -> dict:
     word = lambda w: tok.encode(w).ids  # noqa: E731
     task = lambda w: [1, *word(w), 2]  # noqa: E731
     return {
-        # head_dim 64: the code rotates 32 dims (`rot_dim`, asserted).
-        "text": dict(dim=128, ff_dim=96, n_layers=2, vocab_size=VOCAB, max_context=2048, n_heads=2, n_kv_heads=2, prefix_attn=730),
+        # head_dim 64: the code rotates 32 dims (`rot_dim`, asserted); one
+        # head keeps the 730-position states small enough to commit.
+        "text": dict(dim=64, ff_dim=96, n_layers=2, vocab_size=VOCAB, max_context=2048, n_heads=1, n_kv_heads=1, prefix_attn=730),
         # 27 layers: the code pools the local grid to enc_n_layers² = 729.
-        "vision": dict(enc_dim=16, enc_patch_size=14, enc_n_layers=27, enc_ff_dim=24, enc_n_heads=2, proj_out_dim=128, crop_size=378, in_channels=3, max_crops=12, overlap_margin=4, proj_inner_dim=40),
-        "region": dict(dim=128, coord_feat_dim=16, coord_out_dim=8, size_feat_dim=16, size_out_dim=8, inner_dim=16),
+        "vision": dict(enc_dim=16, enc_patch_size=14, enc_n_layers=27, enc_ff_dim=24, enc_n_heads=2, proj_out_dim=64, crop_size=378, in_channels=3, max_crops=12, overlap_margin=4, proj_inner_dim=40),
+        "region": dict(dim=64, coord_feat_dim=16, coord_out_dim=8, size_feat_dim=16, size_out_dim=8, inner_dim=16),
         "tokenizer": dict(
             bos_id=0, eos_id=0, answer_id=3, thinking_id=4, coord_id=5, size_id=6, start_ground_points_id=7, end_ground_id=9,
             templates={
@@ -125,11 +127,6 @@ def test_images() -> dict:
         "wide": Image.fromarray(blocks(420, 560, 70, 5).astype(np.uint8)),
         "tall": Image.fromarray(blocks(700, 400, 50, 6).astype(np.uint8)),
     }
-
-
-# The images whose hidden states are references (`tall` only checks the
-# crops and batches, for the fixture's size).
-REFERENCE_IMAGES = ["frame", "wide"]
 
 
 def round_mantissa(t: torch.Tensor, bits: int) -> torch.Tensor:
@@ -212,6 +209,10 @@ def main() -> None:
     # Decoded back, as the server sees them.
     images = {name: Image.open(out / f"{name}.png") for name in images}
 
+    # `prepare_crops`' normalisation of every byte value, as torch computes it.
+    save_file({"normalised": torch.arange(256, dtype=torch.uint8).to(torch.float32).div_(255.0).sub_(0.5).div_(0.5)},
+              refs / "normalise.safetensors")
+
     c = config.text
     prefix_len = 1 + (config.vision.crop_size // config.vision.enc_patch_size) ** 2
 
@@ -243,8 +244,6 @@ def main() -> None:
                 "crops": torch.from_numpy(crops["crops"]).contiguous(),
                 "tiling": torch.tensor(crops["tiling"], dtype=torch.int64),
             }, refs / f"crops__{image_name}.safetensors")
-            if image_name not in REFERENCE_IMAGES:
-                continue
             img_emb = model._run_vision_encoder(image)
             for prompt_name, prompt in PROMPTS.items():
                 want_generation = prompt_name == "doing"

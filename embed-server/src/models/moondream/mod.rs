@@ -115,17 +115,29 @@ impl Moondream {
             .into_iter()
             .chain(config.query.prefix.iter().copied())
             .chain(config.query.suffix.iter().copied());
-        if let Some(id) = format_ids.clone().find(|&i| i as usize >= vocab) {
+        if let Some(id) = format_ids.into_iter().find(|&i| i as usize >= vocab) {
             return Err(ModelError::Config {
                 path: dir.join("config.json"),
                 message: format!("token id {id} of the prompt format is outside the vocabulary of {vocab}"),
             });
         }
+        // The 2025-06 format's BOS is the tokenizer's special id 0; the
+        // earlier revisions' GPT-2 tokenizer (another prompt format) has
+        // plain text there.
+        let special = tokenizer.get_added_tokens_decoder();
+        if !special.get(&t.bos_id).is_some_and(|a| a.special) {
+            return Err(ModelError::Config {
+                path: tokenizer_path,
+                message: format!(
+                    "token {} (bos_id) is not a special token: a tokenizer of the revisions before 2025-06, whose prompt format is not served",
+                    t.bos_id
+                ),
+            });
+        }
         // A prompt holding a special token's text would get that token:
         // the format's markers (and every other special token) are refused.
         let markers = ImageMarkers::new(
-            tokenizer
-                .get_added_tokens_decoder()
+            special
                 .values()
                 .filter(|t| t.special)
                 .map(|t| t.content.clone()),
