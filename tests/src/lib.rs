@@ -322,6 +322,22 @@ pub fn molmo_fixtures() -> PathBuf {
     dir
 }
 
+/// The Moondream-2 golden fixtures (`$PROMPTLAM_MOONDREAM_FIXTURES`,
+/// default `<repo>/.deps/fixtures/moondream`, which `make setup` unpacks
+/// from `tests/fixtures/moondream.tar.xz`): the checkpoint `moondream/`,
+/// the images and `refs/`, as `check_vlm_routes` reads them.
+pub fn moondream_fixtures() -> PathBuf {
+    let dir = std::env::var_os("PROMPTLAM_MOONDREAM_FIXTURES")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| workspace_root().join(".deps/fixtures/moondream"));
+    assert!(
+        dir.join("README.md").is_file() && dir.join("refs/cases.json").is_file(),
+        "Moondream fixtures not found at {}: run `make setup` (it unpacks tests/fixtures/moondream.tar.xz), or set PROMPTLAM_MOONDREAM_FIXTURES",
+        dir.display()
+    );
+    dir
+}
+
 /// One float32 tensor of a `.safetensors` file, flattened: the format is an
 /// 8-byte little-endian header length, a JSON header giving each tensor's
 /// dtype and byte range, then the data (read by hand so the tests need no ML
@@ -367,6 +383,23 @@ fn f32_tensor(header: &serde_json::Value, data: &[u8], name: &str, path: &Path) 
 /// The mean over the rows of `[T, width]` tensor `name` of a reference file.
 pub fn mean_rows(path: &Path, name: &str, width: usize) -> Vec<f64> {
     let v = safetensors_f32(path, name);
+    let rows = v.len() / width;
+    (0..width)
+        .map(|d| (0..rows).map(|r| f64::from(v[r * width + d])).sum::<f64>() / rows as f64)
+        .collect()
+}
+
+/// The mean of a case's `name` rows (`refs`); a fixture that stores the
+/// image prefix's states once per image (`refs/prefix__<image>`:
+/// Moondream's, whose BOS + image see only each other) has them in front.
+fn prompt_mean(dir: &Path, image: &str, refs: &Path, name: &str, width: usize) -> Vec<f64> {
+    let prefix = dir.join(format!("refs/prefix__{image}.safetensors"));
+    let mut v = if prefix.is_file() {
+        safetensors_f32(&prefix, name)
+    } else {
+        Vec::new()
+    };
+    v.extend(safetensors_f32(refs, name));
     let rows = v.len() / width;
     (0..width)
         .map(|d| (0..rows).map(|r| f64::from(v[r * width + d])).sum::<f64>() / rows as f64)
@@ -467,7 +500,9 @@ pub fn check_vlm_routes(dir: &Path, served: &[Served<'_>], images: [&str; 3]) {
             let (status, r) = post_json(&client, &url, &json!({"items": [item], "layer": -2}));
             assert_eq!(status, 200, "{r}");
             let got = json_vector(&r["data"][0]["embedding"]);
-            let want = mean_rows(&refs, &format!("hidden_states.{}", layers - 2), width);
+            let image = case["image"].as_str().unwrap();
+            let name = format!("hidden_states.{}", layers - 2);
+            let want = prompt_mean(dir, image, &refs, &name, width);
             worst = worst.max(assert_close(
                 &got,
                 &want,

@@ -3,7 +3,8 @@
 //! as text (`<image>`, `<|image_pad|>`, `[IMG]`, Aya's `<|IMG_PATCH|>`,
 //! Janus's `<begin_of_image>`, Gemma-3's `<start_of_image>`, InternVL's
 //! `<IMG_CONTEXT>`, SmolVLM's `<fake_token_around_image>` and
-//! `<row_1_col_2>`, Phi-4's `<|image_1|>`, Molmo's `<im_patch>`, ...) is
+//! `<row_1_col_2>`, Phi-4's `<|image_1|>`, Molmo's `<im_patch>`,
+//! Moondream's special tokens, ...) is
 //! refused with 400
 //! naming the string and the item, while requests sent with it, which share
 //! its batches, get 200 and the vectors they get alone — through
@@ -16,7 +17,7 @@ use std::time::Duration;
 use promptlam_tests::json_vector as vector;
 use promptlam_tests::{
     Server, assert_close, aya_vision_models, chat_turn, gemma3_models, internvl_models,
-    janus_models, llava_models, molmo_fixtures, phi4_mm_models, pixtral_models, png_b64, post_json,
+    janus_models, llava_models, molmo_fixtures, moondream_fixtures, phi4_mm_models, pixtral_models, png_b64, post_json,
     qwen_vl_models, smolvlm_models,
 };
 use serde_json::{Value, json};
@@ -238,5 +239,16 @@ fn molmo_refuses_its_image_tokens_in_prompts_alone() {
     check_family(
         molmo_fixtures().join("tiny-d"),
         &["<im_patch>", "<im_start>", "<im_end>", "<im_col>"],
+    );
+}
+
+#[test]
+fn moondream_refuses_its_special_tokens_in_prompts_alone() {
+    // The prompt format is special token ids: BOS/EOS and the answer
+    // marker (id 3), `<|endoftext|>` and `<|md_reserved_2|>` in the tiny
+    // tokenizer.
+    check_family(
+        moondream_fixtures().join("moondream"),
+        &["<|endoftext|>", "<|md_reserved_2|>"],
     );
 }
