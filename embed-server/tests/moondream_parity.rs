@@ -78,7 +78,10 @@ fn crops_and_their_normalisation_match_the_code_exactly() {
             "{name}: tiling"
         );
         let want: Vec<u8> = r["crops"].flatten_all().unwrap().to_vec1().unwrap();
-        let ours: Vec<u8> = crops.iter().flat_map(|c| c.as_raw().iter().copied()).collect();
+        let ours: Vec<u8> = crops
+            .iter()
+            .flat_map(|c| c.as_raw().iter().copied())
+            .collect();
         assert_eq!(ours.len(), want.len(), "{name}: crops");
         let differ = ours.iter().zip(&want).filter(|(a, b)| a != b).count();
         assert_eq!(differ, 0, "{name}: {differ} crop bytes differ");
@@ -117,8 +120,15 @@ fn every_hidden_state_and_greedy_answer_match_the_code() {
     assert_eq!(f.cases.cases.len(), 6);
     for case in &f.cases.cases {
         let r = references(case);
-        let input = model().process(&f.image(&case.image), &case.prompt).unwrap();
-        assert_eq!(input.input_ids, ids(&r["input_ids"]), "{}: input_ids", case.case);
+        let input = model()
+            .process(&f.image(&case.image), &case.prompt)
+            .unwrap();
+        assert_eq!(
+            input.input_ids,
+            ids(&r["input_ids"]),
+            "{}: input_ids",
+            case.case
+        );
         let d = check_chat_case(
             model(),
             &input,

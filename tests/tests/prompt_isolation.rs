@@ -17,8 +17,8 @@ use std::time::Duration;
 use promptlam_tests::json_vector as vector;
 use promptlam_tests::{
     Server, assert_close, aya_vision_models, chat_turn, gemma3_models, internvl_models,
-    janus_models, llava_models, molmo_fixtures, moondream_fixtures, phi4_mm_models, pixtral_models, png_b64, post_json,
-    qwen_vl_models, smolvlm_models,
+    janus_models, llava_models, molmo_fixtures, moondream_fixtures, phi4_mm_models, pixtral_models,
+    png_b64, post_json, qwen_vl_models, smolvlm_models,
 };
 use serde_json::{Value, json};
 

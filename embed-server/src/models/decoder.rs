@@ -214,7 +214,10 @@ impl DecoderConfig {
         } else {
             1
         };
-        embed + self.sliding_windows.len() * (norms * norm_params + attention + mlp) + d * norm_params + head
+        embed
+            + self.sliding_windows.len() * (norms * norm_params + attention + mlp)
+            + d * norm_params
+            + head
     }
 }
 

@@ -369,7 +369,10 @@ impl Moondream2Config {
         let patch = v.in_channels * v.enc_patch_size.pow(2);
         let layer = 4 * d + (3 * d * d + 3 * d) + (d * d + d) + (d * f + f) + (f * d + d);
         let vision = patch * d + d + v.grid().pow(2) * d + v.enc_n_layers * layer + 2 * d;
-        let proj = 2 * d * v.proj_inner_dim + v.proj_inner_dim + v.proj_inner_dim * v.proj_out_dim + v.proj_out_dim;
+        let proj = 2 * d * v.proj_inner_dim
+            + v.proj_inner_dim
+            + v.proj_inner_dim * v.proj_out_dim
+            + v.proj_out_dim;
         vision + proj + self.decoder().parameter_count()
     }
 }
@@ -413,6 +416,10 @@ mod tests {
         assert!(with("text.unknown", 1.into()).contains("unknown field"));
         let mut v = hub();
         v["architectures"] = serde_json::json!(["Moondream"]);
-        assert!(Moondream2Config::from_value(&v).unwrap_err().contains("HfMoondream"));
+        assert!(
+            Moondream2Config::from_value(&v)
+                .unwrap_err()
+                .contains("HfMoondream")
+        );
     }
 }

@@ -118,7 +118,9 @@ impl Moondream {
         if let Some(id) = format_ids.into_iter().find(|&i| i as usize >= vocab) {
             return Err(ModelError::Config {
                 path: dir.join("config.json"),
-                message: format!("token id {id} of the prompt format is outside the vocabulary of {vocab}"),
+                message: format!(
+                    "token id {id} of the prompt format is outside the vocabulary of {vocab}"
+                ),
             });
         }
         // The 2025-06 format's BOS is the tokenizer's special id 0; the
@@ -198,12 +200,10 @@ impl Moondream {
     /// `[bos] + prefix + encode(question) + suffix + suffix` (see the
     /// module's doc).
     pub fn prompt_ids(&self, question: &str) -> Result<Vec<u32>> {
-        let encoding =
-            self.tokenizer
-                .encode(question, true)
-                .map_err(|e| ModelError::InvalidInput(format!(
-                    "tokenizing the prompt: {e}"
-                )))?;
+        let encoding = self
+            .tokenizer
+            .encode(question, true)
+            .map_err(|e| ModelError::InvalidInput(format!("tokenizing the prompt: {e}")))?;
         let q = &self.config.query;
         let mut ids = vec![self.config.config.tokenizer.bos_id];
         ids.extend(&q.prefix);
@@ -239,7 +239,10 @@ impl Moondream {
         let mut features = Vec::with_capacity(batch.len());
         for item in batch {
             let n = item.crops.pixel_values.dim(0)?;
-            features.push(self.vision.project(&encoded.narrow(0, at, n)?, item.crops.tiling)?);
+            features.push(
+                self.vision
+                    .project(&encoded.narrow(0, at, n)?, item.crops.tiling)?,
+            );
             at += n;
         }
         Ok(features)
@@ -254,7 +257,9 @@ impl Moondream {
                 (rows.iter().flat_map(|_| 0..s as u32).collect(), s)
             }
             Some(step) => (
-                rows.iter().map(|r| (Self::seq_len(r) + step) as u32).collect(),
+                rows.iter()
+                    .map(|r| (Self::seq_len(r) + step) as u32)
+                    .collect(),
                 1,
             ),
         };
@@ -321,7 +326,11 @@ impl ChatVlm for Moondream {
         let s = lengths.iter().copied().max().unwrap_or(0);
         let mut rows = Vec::with_capacity(batch.len());
         for ((item, feats), &n) in batch.iter().zip(&features).zip(&lengths) {
-            let text = self.lm.decoder.embed(&item.input_ids)?.to_dtype(self.lm.dtype)?;
+            let text = self
+                .lm
+                .decoder
+                .embed(&item.input_ids)?
+                .to_dtype(self.lm.dtype)?;
             let row = Tensor::cat(
                 &[
                     &text.narrow(0, 0, 1)?,
@@ -367,11 +376,26 @@ mod tests {
             ("text.embed_tokens.weight", "model.text.wte"),
             ("text.norm.bias", "model.text.post_ln.bias"),
             ("lm_head.bias", "model.text.lm_head.bias"),
-            ("text.layers.3.input_layernorm.weight", "model.text.blocks.3.ln.weight"),
-            ("text.layers.0.self_attn.qkv_proj.bias", "model.text.blocks.0.attn.qkv.bias"),
-            ("text.layers.1.self_attn.o_proj.weight", "model.text.blocks.1.attn.proj.weight"),
-            ("text.layers.12.mlp.up_proj.weight", "model.text.blocks.12.mlp.fc1.weight"),
-            ("text.layers.2.mlp.down_proj.bias", "model.text.blocks.2.mlp.fc2.bias"),
+            (
+                "text.layers.3.input_layernorm.weight",
+                "model.text.blocks.3.ln.weight",
+            ),
+            (
+                "text.layers.0.self_attn.qkv_proj.bias",
+                "model.text.blocks.0.attn.qkv.bias",
+            ),
+            (
+                "text.layers.1.self_attn.o_proj.weight",
+                "model.text.blocks.1.attn.proj.weight",
+            ),
+            (
+                "text.layers.12.mlp.up_proj.weight",
+                "model.text.blocks.12.mlp.fc1.weight",
+            ),
+            (
+                "text.layers.2.mlp.down_proj.bias",
+                "model.text.blocks.2.mlp.fc2.bias",
+            ),
         ] {
             assert_eq!(hub_name(ours), theirs);
         }

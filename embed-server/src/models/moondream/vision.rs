@@ -111,7 +111,9 @@ impl Vision {
         }
         let g = self.grid;
         let global = encoded.get(0)?;
-        let local = encoded.narrow(0, 1, rows * cols)?.reshape((rows * cols, g, g, d))?;
+        let local = encoded
+            .narrow(0, 1, rows * cols)?
+            .reshape((rows * cols, g, g, d))?;
         let stitched = self.stitch(&local, tiling)?;
         let pooled = adaptive_avg_pool(&stitched, g)?.reshape((g * g, d))?;
         self.proj_mlp
@@ -185,7 +187,13 @@ mod tests {
             .contiguous()
             .unwrap();
         let y = adaptive_avg_pool(&x, 3).unwrap();
-        let col: Vec<f32> = y.narrow(1, 0, 1).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+        let col: Vec<f32> = y
+            .narrow(1, 0, 1)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
         assert_eq!(col, vec![0.5, 2.0, 3.5]);
     }
 }
