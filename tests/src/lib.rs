@@ -468,7 +468,12 @@ pub fn check_vlm_routes(dir: &Path, served: &[Served<'_>], images: [&str; 3]) {
     let cases: Value =
         serde_json::from_slice(&std::fs::read(dir.join("refs/cases.json")).unwrap()).unwrap();
     let max_new_tokens = cases["max_new_tokens"].as_u64().unwrap();
-    let client = reqwest::blocking::Client::new();
+    // A debug build's batch of several-crop images (Moondream's) on a
+    // shared CPU outlasts reqwest's default 30 s.
+    let client = reqwest::blocking::Client::builder()
+        .timeout(std::time::Duration::from_secs(300))
+        .build()
+        .unwrap();
     for Served {
         folder,
         model,
