@@ -409,7 +409,7 @@ mod tests {
             v["config"][path.split('.').next().unwrap()][path.split('.').nth(1).unwrap()] = value;
             Moondream2Config::from_value(&v).unwrap_err()
         };
-        assert!(with("text.n_heads", 16.into()).contains("rotates 32"));
+        assert!(with("text.dim", 1024.into()).contains("rotates 32"));
         assert!(with("vision.enc_n_layers", 12.into()).contains("enc_n_layers"));
         assert!(with("vision.crop_size", 336.into()).contains("378"));
         assert!(with("text.group_size", 128.into()).contains("int4"));
