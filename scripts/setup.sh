@@ -218,15 +218,15 @@ setup_cuda() {
   stamp_write cuda "$spec"
 }
 
-# The golden fixtures of the families whose reference is custom code CI
-# cannot run (tiny random models, their inputs and the reference outputs;
-# tests/fixtures/NAME.tar.xz, README inside): Molmo (the HF remote code) and
-# SAIL (GitHub ByteDance-Seed/SAIL), unpacked into .deps/fixtures/NAME,
-# where their tests read them; MARKER is a file the unpacked tree holds.
+# The golden fixtures of the families whose reference is remote code
+# (tiny random models run by that code, their inputs and outputs;
+# tests/fixtures/NAME.tar.xz, README inside), unpacked into
+# .deps/fixtures/NAME, where their tests read them.
 setup_fixtures() {
-  local name="$1" marker="$2" archive="$ROOT/tests/fixtures/$1.tar.xz" spec
+  local name="$1" archive spec
+  archive="$ROOT/tests/fixtures/$name.tar.xz"
   spec="$(sha256sum "$archive" | cut -d' ' -f1)"
-  stamp_ok "$name-fixtures" "$spec" && [[ -f "$DEPS/fixtures/$name/$marker" ]] && return
+  stamp_ok "$name-fixtures" "$spec" && [[ -f "$DEPS/fixtures/$name/README.md" ]] && return
   log "unpacking the $name fixtures into .deps/fixtures/$name"
   rm -rf "$DEPS/fixtures/$name.tmp" && mkdir -p "$DEPS/fixtures/$name.tmp"
   "$PYTHON" -c 'import sys, tarfile; tarfile.open(sys.argv[1]).extractall(sys.argv[2])' \
@@ -248,8 +248,10 @@ main() {
   setup_family_refs
   setup_real_dinov2
   setup_cuda
-  setup_fixtures molmo cases.json
-  setup_fixtures sail refs/cases.json
+  setup_fixtures molmo
+  setup_fixtures moondream
+  setup_fixtures sa2va
+  setup_fixtures sail
   log "ready (.deps, .venv)"
 }
 

@@ -16,8 +16,8 @@ use serde_json::Value;
 use crate::models::lora::Adapter;
 use crate::models::{
     EmbedModel, ModelError, Result, aya_vision, clip, dinov2, gemma3, instructblip, internvl,
-    janus, llava, mllama, molmo, otter, phi4_mm, pixtral, qwen2_vl, read_json, sa2va, sail, siglip,
-    smolvlm, t5,
+    janus, llava, mllama, molmo, moondream, otter, phi4_mm, pixtral, qwen2_vl, read_json, sa2va,
+    sail, siglip, smolvlm, t5,
 };
 use crate::service::Servable;
 
@@ -124,6 +124,9 @@ pub static FAMILIES: &[Family] = &[
     }),
     Family::new(&["phi4_multimodal", "phi4mm"], |c| {
         boxed(phi4_mm::Phi4Mm::load(c.dir, c.device, c.dtype))
+    }),
+    Family::new(&["moondream1"], |c| {
+        boxed(moondream::Moondream::load(c.dir, c.device, c.dtype))
     }),
     // SAIL's config is a plain `mistral` one; the loader tells it from a
     // text-only Mistral (not served) by its `model.vis_embed` weight.

@@ -19,18 +19,12 @@ use embed_server::models::molmo::{Molmo, MolmoInputs, MolmoProcessor, ProcessorC
 use embed_server::models::{Answer, ModelError, Taps};
 use embed_server::pooling::{Reduce, pool};
 
+mod common;
+
 const TOL: f32 = 1e-4;
 
 fn fixtures() -> PathBuf {
-    let dir = std::env::var_os("PROMPTLAM_MOLMO_FIXTURES")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../.deps/fixtures/molmo"));
-    assert!(
-        dir.join("README.md").is_file(),
-        "Molmo fixtures not found at {}: run `make setup` (it unpacks tests/fixtures/molmo.tar.xz), or set PROMPTLAM_MOLMO_FIXTURES",
-        dir.display()
-    );
-    dir
+    common::golden_dir("molmo")
 }
 
 fn load_st(path: &Path) -> HashMap<String, Tensor> {

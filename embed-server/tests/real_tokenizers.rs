@@ -9,7 +9,6 @@
 use serde::Deserialize;
 
 // Only the script runner of the parity helpers is used here.
-#[allow(dead_code)]
 mod common;
 
 #[derive(Deserialize)]

@@ -15,8 +15,6 @@
 //! identical and the hidden states at the generated positions within the
 //! same tolerance; a batch of mixed image sizes equals one by one.
 
-use std::path::{Path, PathBuf};
-use std::process::Command;
 use std::sync::OnceLock;
 
 use candle_core::{DType, Device};
@@ -26,37 +24,18 @@ use embed_server::models::vlm::VlmInput;
 use embed_server::models::{ChatVlm, EmbedModel};
 
 mod chat;
-// Its script-running half is unused: this fixture is unpacked, not made.
-#[allow(dead_code)]
 mod common;
 mod composed;
 
 use chat::check_batch_equals_one_by_one;
-use common::{Case, Cases, Fixture};
+use common::{Case, Fixture};
 use composed::check_case;
 
-/// The archive unpacked once into this test's temporary folder.
+/// `<repo>/.deps/fixtures/sa2va` (or `$PROMPTLAM_SA2VA_FIXTURES`), where
+/// `make setup` unpacks `tests/fixtures/sa2va.tar.xz`.
 fn fixture() -> &'static Fixture {
     static FIXTURE: OnceLock<Fixture> = OnceLock::new();
-    FIXTURE.get_or_init(|| {
-        let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
-        let out = Path::new(env!("CARGO_TARGET_TMPDIR")).join("sa2va_parity");
-        let _ = std::fs::remove_dir_all(&out);
-        std::fs::create_dir_all(&out).unwrap();
-        let status = Command::new("tar")
-            .arg("-xJf")
-            .arg(root.join("tests/fixtures/sa2va.tar.xz"))
-            .arg("-C")
-            .arg(&out)
-            .status()
-            .expect("run tar");
-        assert!(status.success(), "unpacking tests/fixtures/sa2va.tar.xz");
-        let dir: PathBuf = out.join("sa2va");
-        let cases: Cases =
-            serde_json::from_str(&std::fs::read_to_string(dir.join("refs/cases.json")).unwrap())
-                .unwrap();
-        Fixture { dir, cases }
-    })
+    FIXTURE.get_or_init(|| Fixture::golden("sa2va"))
 }
 
 /// The checkpoints: `qwen_chat` on the 300M tower's layout, and Sa2VA-4B's

@@ -14,7 +14,6 @@
 //! rule's sizes for large images and its cap; a batch of mixed image sizes
 //! equals one by one.
 
-use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
 use candle_core::{DType, Device, Tensor};
@@ -23,8 +22,6 @@ use embed_server::models::sail::{Sail, SailInput, resized_size};
 use serde::Deserialize;
 
 mod chat;
-// `Fixture::make` runs a parity script; these fixtures are unpacked instead.
-#[allow(dead_code)]
 mod common;
 
 use chat::{check_batch_equals_one_by_one, check_chat_case};
@@ -34,19 +31,7 @@ use common::{Case, Fixture, excess, ids};
 /// `make setup` unpacks `tests/fixtures/sail.tar.xz`.
 fn fixture() -> &'static Fixture {
     static FIXTURE: OnceLock<Fixture> = OnceLock::new();
-    FIXTURE.get_or_init(|| {
-        let dir = std::env::var_os("PROMPTLAM_SAIL_FIXTURES")
-            .map(PathBuf::from)
-            .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../.deps/fixtures/sail"));
-        let cases = std::fs::read_to_string(dir.join("refs/cases.json")).unwrap_or_else(|e| {
-            panic!(
-                "SAIL fixtures not found at {}: {e}; run `make setup` (it unpacks tests/fixtures/sail.tar.xz), or set PROMPTLAM_SAIL_FIXTURES",
-                dir.display()
-            )
-        });
-        let cases = serde_json::from_str(&cases).unwrap();
-        Fixture { dir, cases }
-    })
+    FIXTURE.get_or_init(|| Fixture::golden("sail"))
 }
 
 fn load(name: &str) -> Sail {

@@ -119,38 +119,12 @@ pub fn gemma3_models() -> PathBuf {
     made_by_script("make_gemma3.py", "refs/cases.json")
 }
 
-/// The Sa2VA golden fixture (`tests/fixtures/sa2va.tar.xz`, made by
-/// `tests/parity/make_sa2va.py` from Sa2VA's remote code; README inside):
-/// sa2va/, refs/ and the test images, unpacked once per version of the
-/// archive.
+/// The Sa2VA golden fixture (`$PROMPTLAM_SA2VA_FIXTURES`, default
+/// `<repo>/.deps/fixtures/sa2va`, unpacked from `tests/fixtures/sa2va.tar.xz`;
+/// made by `tests/parity/make_sa2va.py` from Sa2VA's remote code): sa2va/,
+/// sa2va-phi3/, NAME.png, refs/.
 pub fn sa2va_models() -> PathBuf {
-    let archive = workspace_root().join("tests/fixtures/sa2va.tar.xz");
-    let bytes = std::fs::read(&archive).expect("read tests/fixtures/sa2va.tar.xz");
-    let hash = bytes.iter().fold(0xcbf29ce484222325u64, |h, b| {
-        (h ^ *b as u64).wrapping_mul(0x100000001b3)
-    });
-    let dir = std::env::temp_dir().join(format!("promptlam-sa2va-{hash:016x}"));
-    if dir.join("sa2va/refs/cases.json").exists() {
-        return dir.join("sa2va");
-    }
-    let staging = std::env::temp_dir().join(format!(
-        "promptlam-sa2va-{hash:016x}.{}.{:?}",
-        std::process::id(),
-        std::thread::current().id()
-    ));
-    std::fs::create_dir_all(&staging).expect("make the staging folder");
-    run_ok(
-        Command::new("tar")
-            .arg("-xJf")
-            .arg(&archive)
-            .arg("-C")
-            .arg(&staging),
-    );
-    // Another test may have won the race; its folder is as good as ours.
-    if std::fs::rename(&staging, &dir).is_err() {
-        let _ = std::fs::remove_dir_all(&staging);
-    }
-    dir.join("sa2va")
+    golden_fixtures("sa2va", "refs/cases.json")
 }
 
 /// The tiny Llama-3.2-Vision checkpoints and reference outputs made by
@@ -385,6 +359,14 @@ fn golden_fixtures(name: &str, marker: &str) -> PathBuf {
     dir
 }
 
+/// The Moondream-2 golden fixtures (`$PROMPTLAM_MOONDREAM_FIXTURES`,
+/// default `<repo>/.deps/fixtures/moondream`, which `make setup` unpacks
+/// from `tests/fixtures/moondream.tar.xz`): the checkpoint `moondream/`,
+/// the images and `refs/`, as `check_vlm_routes` reads them.
+pub fn moondream_fixtures() -> PathBuf {
+    golden_fixtures("moondream", "refs/cases.json")
+}
+
 /// One float32 tensor of a `.safetensors` file, flattened: the format is an
 /// 8-byte little-endian header length, a JSON header giving each tensor's
 /// dtype and byte range, then the data (read by hand so the tests need no ML
@@ -430,6 +412,23 @@ fn f32_tensor(header: &serde_json::Value, data: &[u8], name: &str, path: &Path) 
 /// The mean over the rows of `[T, width]` tensor `name` of a reference file.
 pub fn mean_rows(path: &Path, name: &str, width: usize) -> Vec<f64> {
     let v = safetensors_f32(path, name);
+    let rows = v.len() / width;
+    (0..width)
+        .map(|d| (0..rows).map(|r| f64::from(v[r * width + d])).sum::<f64>() / rows as f64)
+        .collect()
+}
+
+/// The mean of a case's `name` rows (`refs`); a fixture that stores the
+/// image prefix's states once per image (`refs/prefix__<image>`:
+/// Moondream's, whose BOS + image see only each other) has them in front.
+fn prompt_mean(dir: &Path, image: &str, refs: &Path, name: &str, width: usize) -> Vec<f64> {
+    let prefix = dir.join(format!("refs/prefix__{image}.safetensors"));
+    let mut v = if prefix.is_file() {
+        safetensors_f32(&prefix, name)
+    } else {
+        Vec::new()
+    };
+    v.extend(safetensors_f32(refs, name));
     let rows = v.len() / width;
     (0..width)
         .map(|d| (0..rows).map(|r| f64::from(v[r * width + d])).sum::<f64>() / rows as f64)
@@ -498,7 +497,12 @@ pub fn check_vlm_routes(dir: &Path, served: &[Served<'_>], images: [&str; 3]) {
     let cases: Value =
         serde_json::from_slice(&std::fs::read(dir.join("refs/cases.json")).unwrap()).unwrap();
     let max_new_tokens = cases["max_new_tokens"].as_u64().unwrap();
-    let client = reqwest::blocking::Client::new();
+    // A debug build's batch of several-crop images (Moondream's) on a
+    // shared CPU outlasts reqwest's default 30 s.
+    let client = reqwest::blocking::Client::builder()
+        .timeout(std::time::Duration::from_secs(300))
+        .build()
+        .unwrap();
     for Served {
         folder,
         model,
@@ -530,7 +534,9 @@ pub fn check_vlm_routes(dir: &Path, served: &[Served<'_>], images: [&str; 3]) {
             let (status, r) = post_json(&client, &url, &json!({"items": [item], "layer": -2}));
             assert_eq!(status, 200, "{r}");
             let got = json_vector(&r["data"][0]["embedding"]);
-            let want = mean_rows(&refs, &format!("hidden_states.{}", layers - 2), width);
+            let image = case["image"].as_str().unwrap();
+            let name = format!("hidden_states.{}", layers - 2);
+            let want = prompt_mean(dir, image, &refs, &name, width);
             worst = worst.max(assert_close(
                 &got,
                 &want,

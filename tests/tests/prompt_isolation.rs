@@ -4,7 +4,8 @@
 //! Janus's `<begin_of_image>`, Gemma-3's `<start_of_image>`, Mllama's
 //! `<|image|>`, InternVL's and Sa2VA's `<IMG_CONTEXT>`, SmolVLM's
 //! `<fake_token_around_image>` and `<row_1_col_2>`, Phi-4's `<|image_1|>`,
-//! Molmo's `<im_patch>`, SAIL's `<vpatch>`, InstructBLIP's `<image>`, ...) is
+//! Molmo's `<im_patch>`, SAIL's `<vpatch>`, InstructBLIP's `<image>`,
+//! Moondream's special tokens, ...) is
 //! refused with 400
 //! naming the string and the item, while requests sent with it, which share
 //! its batches, get 200 and the vectors they get alone — through
@@ -17,9 +18,9 @@ use std::time::Duration;
 use promptlam_tests::json_vector as vector;
 use promptlam_tests::{
     Server, assert_close, aya_vision_models, chat_turn, gemma3_models, instructblip_models,
-    internvl_models, janus_models, llava_models, mllama_models, molmo_fixtures, phi4_mm_models,
-    pixtral_models, png_b64, post_json, qwen_vl_models, sa2va_models, sail_fixtures,
-    smolvlm_models,
+    internvl_models, janus_models, llava_models, mllama_models, molmo_fixtures, moondream_fixtures,
+    phi4_mm_models, pixtral_models, png_b64, post_json, qwen_vl_models, sa2va_models,
+    sail_fixtures, smolvlm_models,
 };
 use serde_json::{Value, json};
 
@@ -275,5 +276,16 @@ fn sail_refuses_its_vision_tokens_in_prompts_alone() {
             "<vrow_sep>",
             "<|vis_cls|>",
         ],
+    );
+}
+
+#[test]
+fn moondream_refuses_its_special_tokens_in_prompts_alone() {
+    // The prompt format is special token ids: BOS/EOS and the answer
+    // marker (id 3), `<|endoftext|>` and `<|md_reserved_2|>` in the tiny
+    // tokenizer.
+    check_family(
+        moondream_fixtures().join("moondream"),
+        &["<|endoftext|>", "<|md_reserved_2|>"],
     );
 }

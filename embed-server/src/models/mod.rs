@@ -36,6 +36,7 @@ pub mod lora;
 mod markers;
 pub mod mllama;
 pub mod molmo;
+pub mod moondream;
 pub mod otter;
 pub mod phi4_mm;
 pub mod pixtral;

@@ -1,6 +1,9 @@
-//! What the chat-VLM parity tests share: running a parity script, the
-//! fixture it makes (tiny checkpoints, PNGs and `refs/<case>.safetensors`
-//! listed in `refs/cases.json`), and the comparisons.
+//! What the chat-VLM parity tests share: running a parity script (or
+//! finding the golden fixture `make setup` unpacked), the fixture it makes
+//! (tiny checkpoints, PNGs and `refs/<case>.safetensors` listed in
+//! `refs/cases.json`), and the comparisons. Each test binary uses its own
+//! part of it.
+#![allow(dead_code)]
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
@@ -44,6 +47,17 @@ impl Fixture {
         Self { dir, cases }
     }
 
+    /// The golden fixture `name` of a family whose reference is custom code
+    /// CI cannot run (`golden_dir`), with its `refs/cases.json`.
+    pub fn golden(name: &str) -> Self {
+        let dir = golden_dir(name);
+        let path = dir.join("refs/cases.json");
+        let text =
+            std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+        let cases = serde_json::from_str(&text).unwrap();
+        Self { dir, cases }
+    }
+
     /// The reference tensors of one case.
     pub fn refs(&self, case: &str) -> HashMap<String, Tensor> {
         let path = self.dir.join("refs").join(format!("{case}.safetensors"));
@@ -54,6 +68,25 @@ impl Fixture {
     pub fn image(&self, name: &str) -> image::DynamicImage {
         image::open(self.dir.join(format!("{name}.png"))).unwrap()
     }
+}
+
+/// `$PROMPTLAM_<NAME>_FIXTURES`, or `<repo>/.deps/fixtures/NAME`, where
+/// `make setup` unpacks `tests/fixtures/NAME.tar.xz` (README inside).
+pub fn golden_dir(name: &str) -> PathBuf {
+    let var = format!("PROMPTLAM_{}_FIXTURES", name.to_uppercase());
+    let dir = std::env::var_os(&var)
+        .map(PathBuf::from)
+        .unwrap_or_else(|| {
+            Path::new(env!("CARGO_MANIFEST_DIR"))
+                .join("../.deps/fixtures")
+                .join(name)
+        });
+    assert!(
+        dir.join("README.md").is_file(),
+        "{name} fixtures not found at {}: run `make setup` (it unpacks tests/fixtures/{name}.tar.xz), or set {var}",
+        dir.display()
+    );
+    dir
 }
 
 /// Runs `tests/parity/SCRIPT OUT` with the .venv Python, `OUT` a fresh
