@@ -438,7 +438,10 @@ fn dimensions_are_checked_before_any_image_is_decoded() {
 
 #[test]
 fn failed_abandoned_and_late_requests_stop_their_preprocessing() {
-    let server = dinov2(&["--max-queued-items", "300", "--request-timeout-secs", "4"]);
+    // The failed and abandoned requests do not depend on a deadline: a long
+    // one keeps a loaded machine from turning their answers into 504s. The
+    // late request gets a server of its own with a 4 s deadline.
+    let server = dinov2(&["--max-queued-items", "300", "--request-timeout-secs", "60"]);
     let client = client();
     let url = server.url("/v1/embed");
     let heavy = heavy_png_b64();
@@ -515,6 +518,8 @@ fn failed_abandoned_and_late_requests_stop_their_preprocessing() {
 
     // A request that cannot be preprocessed within its 4 s deadline gets 504
     // at the deadline, and the next request is not held up behind it.
+    let strict = dinov2(&["--max-queued-items", "300", "--request-timeout-secs", "4"]);
+    let url = strict.url("/v1/embed");
     let items: Vec<Value> = (0..250).map(|_| json!({"image": heavy})).collect();
     let started = Instant::now();
     let (status, body) = post(&client, &url, &json!({"items": items}));
